@@ -1,2 +1,3 @@
 import glovefw.app
+
 glovefw.app.main()

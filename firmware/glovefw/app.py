@@ -8,7 +8,7 @@
 import gc
 import sys
 
-from glovefw import compat, wire
+from glovefw import wire
 from glovefw import filters as F
 from glovefw import selftest
 from glovefw.compat import const, sleep_ms, sleep_us, ticks_add, ticks_diff, ticks_us
@@ -133,8 +133,17 @@ class App:
     def self_test(self, reason):
         selftest.run(self.imus, self.hall, self.hw.pwms, self.st)
         st = self.st
-        self.link.send_status(reason, st.imu_present, st.imu_sane, st.hall_ok, st.hall_uv, st.erm_ok,
-                              self.cfg.data["loop_hz"], self.restarts, st.free_heap)
+        self.link.send_status(
+            reason,
+            st.imu_present,
+            st.imu_sane,
+            st.hall_ok,
+            st.hall_uv,
+            st.erm_ok,
+            self.cfg.data["loop_hz"],
+            self.restarts,
+            st.free_heap,
+        )
         return st
 
     def boot(self):
@@ -193,9 +202,26 @@ class App:
         d = self.erm.out_u16  # applied duty: after the gain and the USB power cap
         loop_us = ticks_diff(ticks_us(), now)
         self.loop_us = loop_us
-        link.send_state(now, loop_us, self.overruns, ok, flags, _cd(b[0]), _cd(b[1]), _cd(b[2]), _cd(b[3]),
-                        _cd(fu.thumb_bend_e4), _cd(fu.thumb_rot_e4), pinch, hall.uv,
-                        d[0] >> 8, d[1] >> 8, d[2] >> 8, d[3] >> 8, d[4] >> 8)
+        link.send_state(
+            now,
+            loop_us,
+            self.overruns,
+            ok,
+            flags,
+            _cd(b[0]),
+            _cd(b[1]),
+            _cd(b[2]),
+            _cd(b[3]),
+            _cd(fu.thumb_bend_e4),
+            _cd(fu.thumb_rot_e4),
+            pinch,
+            hall.uv,
+            d[0] >> 8,
+            d[1] >> 8,
+            d[2] >> 8,
+            d[3] >> 8,
+            d[4] >> 8,
+        )
         self.loops += 1
 
     # -- host commands --------------------------------------------------------
@@ -267,7 +293,7 @@ class App:
             text = link.cmd_text()
             key = self.cfg.set_text(text)
         except ConfigError as e:
-            link.send_config_value(seq, e.code, e.msg[:wire.CONFIG_VALUE_TEXT_MAX])
+            link.send_config_value(seq, e.code, e.msg[: wire.CONFIG_VALUE_TEXT_MAX])
             return
         except (UnicodeError, ValueError):
             link.send_config_value(seq, BAD_ARGUMENT, "text is not UTF-8")
@@ -315,8 +341,11 @@ class App:
                 link.send_ack(mt, seq, FAILED, 0)
                 return
             self.apply_config()
-            link.send_log(20, "hall calibrated: open %d uV, pinched %d uV -> h_low_uv=%d h_high_uv=%d "
-                              "(CONFIG_SAVE to keep)" % (o, p, lo, hi))
+            link.send_log(
+                20,
+                "hall calibrated: open %d uV, pinched %d uV -> h_low_uv=%d h_high_uv=%d "
+                "(CONFIG_SAVE to keep)" % (o, p, lo, hi),
+            )
             link.send_ack(mt, seq, OK, hi)
         else:
             link.send_ack(mt, seq, BAD_ARGUMENT, step)
@@ -382,7 +411,7 @@ class App:
                         head = "loop crashed, restarting: %s: %s\n" % (type(e).__name__, e)
                         tb = format_exc(e)
                         room = wire.LOG_TEXT_MAX - len(head)
-                        self.link.send_log(40, (head + (tb[-room:] if room > 0 else ""))[:wire.LOG_TEXT_MAX])
+                        self.link.send_log(40, (head + (tb[-room:] if room > 0 else ""))[: wire.LOG_TEXT_MAX])
                         self.self_test(STATUS_RESTART)
                     except Exception:
                         pass

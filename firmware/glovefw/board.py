@@ -16,9 +16,15 @@ def build(cfg):
             buses.append(None)
             continue
         try:
-            buses.append(machine.I2C(b, scl=machine.Pin(pins["i2c%d_scl" % b]["gpio"]),
-                                     sda=machine.Pin(pins["i2c%d_sda" % b]["gpio"]),
-                                     freq=i2c["freq_hz"], timeout=i2c["timeout_us"]))
+            buses.append(
+                machine.I2C(
+                    b,
+                    scl=machine.Pin(pins["i2c%d_scl" % b]["gpio"]),
+                    sda=machine.Pin(pins["i2c%d_sda" % b]["gpio"]),
+                    freq=i2c["freq_hz"],
+                    timeout=i2c["timeout_us"],
+                )
+            )
         except Exception:
             buses.append(None)  # its IMUs report absent in the self-test and imu_ok
     try:
@@ -28,8 +34,11 @@ def build(cfg):
     pwms = []
     for name in ERM_PINS:
         try:
-            pwms.append(machine.PWM(machine.Pin(pins[name]["gpio"], machine.Pin.OUT),
-                                    freq=cfg["erm"]["pwm_freq_hz"], duty_u16=0))
+            pwms.append(
+                machine.PWM(
+                    machine.Pin(pins[name]["gpio"], machine.Pin.OUT), freq=cfg["erm"]["pwm_freq_hz"], duty_u16=0
+                )
+            )
         except Exception:
             pwms.append(None)  # reported as erm_ok bit 0 by the self-test
     return Hardware(buses, adc, pwms)

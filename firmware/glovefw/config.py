@@ -251,7 +251,7 @@ class Config:
         return c[i]
 
     def get_text(self, key):
-        """"key=<json>" for CONFIG_VALUE."""
+        """ "key=<json>" for CONFIG_VALUE."""
         return key + "=" + json.dumps(self.get(key))
 
     def set_text(self, text):
@@ -261,7 +261,7 @@ class Config:
             raise ConfigError(BAD_ARGUMENT, "expected key=<json value>")
         key = text[:eq].strip()
         try:
-            value = json.loads(text[eq + 1:])
+            value = json.loads(text[eq + 1 :])
         except ValueError:
             raise ConfigError(BAD_ARGUMENT, key + ": value is not valid JSON")
         self.set(key, value)

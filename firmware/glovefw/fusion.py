@@ -380,7 +380,7 @@ class Fusion:
             r = self._rel(r_hand, tv, rate_b, 0, dt_us)
             if r < fl:
                 r = fl
-            p = ((hxr >> 2) * (hxr >> 2) + (hz >> 2) * (hz >> 2))
+            p = (hxr >> 2) * (hxr >> 2) + (hz >> 2) * (hz >> 2)
             r3 = F.ramp_q15(-p, -ph, -pl)
             if r3 < r:
                 r = r3

@@ -18,8 +18,10 @@ from glovefw import wire
 try:
     from micropython import const
 except ImportError:
+
     def const(x):
         return x
+
 
 _MAX = const(240)  # wire.MAX_FRAME
 _ENC_MAX = const(244)  # MAX + MAX // 254 + 1 code bytes + 2 delimiters
@@ -105,7 +107,7 @@ class Link:
         self._enc_mv = memoryview(self._enc)
         # Fixed-size STATE frames always encode to the same length, so the
         # write can use one memoryview made once (a slice per frame allocates).
-        self._state_mv = self._enc_mv[0:wire.STATE_LEN + 3]
+        self._state_mv = self._enc_mv[0 : wire.STATE_LEN + 3]
         self._seq = 0
         self._rxbuf = bytearray(_MAX + 8)
         self._rxn = 0
@@ -132,7 +134,7 @@ class Link:
         e[end] = 0
         self._seq = (self._seq + 1) & 0xFFFF
         if mv is None:
-            mv = self._enc_mv[0:end + 1]
+            mv = self._enc_mv[0 : end + 1]
         try:
             self._tx.write(mv)
             self.tx_frames += 1
@@ -140,18 +142,65 @@ class Link:
             # A host that stopped reading must not stop the glove.
             self.tx_errors += 1
 
-    def send_state(self, t_us, loop_us, overruns, imu_ok, flags, b_index, b_middle, b_ring,
-                   b_little, thumb_bend, thumb_rot, pinch, hall_uv, e_thumb, e_index, e_middle,
-                   e_ring, e_little):
-        n = wire.pack_state(self._frame, self._seq, t_us, loop_us, overruns, imu_ok, flags,
-                            b_index, b_middle, b_ring, b_little, thumb_bend, thumb_rot, pinch,
-                            hall_uv, e_thumb, e_index, e_middle, e_ring, e_little)
+    def send_state(
+        self,
+        t_us,
+        loop_us,
+        overruns,
+        imu_ok,
+        flags,
+        b_index,
+        b_middle,
+        b_ring,
+        b_little,
+        thumb_bend,
+        thumb_rot,
+        pinch,
+        hall_uv,
+        e_thumb,
+        e_index,
+        e_middle,
+        e_ring,
+        e_little,
+    ):
+        n = wire.pack_state(
+            self._frame,
+            self._seq,
+            t_us,
+            loop_us,
+            overruns,
+            imu_ok,
+            flags,
+            b_index,
+            b_middle,
+            b_ring,
+            b_little,
+            thumb_bend,
+            thumb_rot,
+            pinch,
+            hall_uv,
+            e_thumb,
+            e_index,
+            e_middle,
+            e_ring,
+            e_little,
+        )
         self._finish(n, self._state_mv)
 
-    def send_status(self, reason, imu_present, imu_sane, hall_ok, hall_uv, erm_ok, loop_hz,
-                    restarts, free_heap):
-        n = wire.pack_status(self._frame, self._seq, reason, imu_present, imu_sane, hall_ok,
-                             hall_uv, erm_ok, loop_hz, restarts, free_heap)
+    def send_status(self, reason, imu_present, imu_sane, hall_ok, hall_uv, erm_ok, loop_hz, restarts, free_heap):
+        n = wire.pack_status(
+            self._frame,
+            self._seq,
+            reason,
+            imu_present,
+            imu_sane,
+            hall_ok,
+            hall_uv,
+            erm_ok,
+            loop_hz,
+            restarts,
+            free_heap,
+        )
         self._finish(n, None)
 
     def send_log(self, level, text):
@@ -159,8 +208,9 @@ class Link:
         self._finish(n, None)
 
     def send_version(self, token, glove_id, fw=(0, 1, 0)):
-        n = wire.pack_version(self._frame, self._seq, token, wire.PROTO_MAJOR, wire.PROTO_MINOR,
-                              fw[0], fw[1], fw[2], _utf8(glove_id))
+        n = wire.pack_version(
+            self._frame, self._seq, token, wire.PROTO_MAJOR, wire.PROTO_MINOR, fw[0], fw[1], fw[2], _utf8(glove_id)
+        )
         self._finish(n, None)
 
     def send_ack(self, cmd_type, cmd_seq, result, value=0):
@@ -246,7 +296,7 @@ class Link:
     def cmd_text(self, offset=0):
         """Trailing text of the last command (allocates: config commands only)."""
         start = wire.HEADER_LEN + offset
-        return bytes(self.cmd[start:self.cmd_len - wire.CRC_LEN]).decode()
+        return bytes(self.cmd[start : self.cmd_len - wire.CRC_LEN]).decode()
 
 
 class StdioRx:

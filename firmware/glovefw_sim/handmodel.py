@@ -51,16 +51,20 @@ def mm(a, b):
 
 
 def mv(a, v):
-    return (a[0][0] * v[0] + a[0][1] * v[1] + a[0][2] * v[2],
-            a[1][0] * v[0] + a[1][1] * v[1] + a[1][2] * v[2],
-            a[2][0] * v[0] + a[2][1] * v[1] + a[2][2] * v[2])
+    return (
+        a[0][0] * v[0] + a[0][1] * v[1] + a[0][2] * v[2],
+        a[1][0] * v[0] + a[1][1] * v[1] + a[1][2] * v[2],
+        a[2][0] * v[0] + a[2][1] * v[1] + a[2][2] * v[2],
+    )
 
 
 def mtv(a, v):
     """a^T v"""
-    return (a[0][0] * v[0] + a[1][0] * v[1] + a[2][0] * v[2],
-            a[0][1] * v[0] + a[1][1] * v[1] + a[2][1] * v[2],
-            a[0][2] * v[0] + a[1][2] * v[1] + a[2][2] * v[2])
+    return (
+        a[0][0] * v[0] + a[1][0] * v[1] + a[2][0] * v[2],
+        a[0][1] * v[0] + a[1][1] * v[1] + a[2][1] * v[2],
+        a[0][2] * v[0] + a[1][2] * v[1] + a[2][2] * v[2],
+    )
 
 
 def add(a, b):
@@ -194,8 +198,15 @@ def motion_by_name(name):
 class Noise:
     """JY61P-class sensor errors (the defaults are the benchmark's 'JY61P-class' set)."""
 
-    def __init__(self, acc_sigma_g=0.004, gyro_sigma_dps=0.08, acc_bias_g=0.01, gyro_bias_dps=0.8,
-                 hall_sigma_uv=2000, gyro_bias_walk_dps_rt_s=0.02):
+    def __init__(
+        self,
+        acc_sigma_g=0.004,
+        gyro_sigma_dps=0.08,
+        acc_bias_g=0.01,
+        gyro_bias_dps=0.8,
+        hall_sigma_uv=2000,
+        gyro_bias_walk_dps_rt_s=0.02,
+    ):
         self.acc_sigma_g = acc_sigma_g
         self.gyro_sigma_dps = gyro_sigma_dps
         self.acc_bias_g = acc_bias_g
@@ -221,9 +232,17 @@ class HandModel:
 
     H = 1e-3
 
-    def __init__(self, motion="rest", seed=1, noise=None, mount_pitch_deg=None,
-                 hall_quiescent_uv=1650000, hall_uv_per_g=900, hall_b_contact_g=450.0,
-                 hall_d0_mm=6.0):
+    def __init__(
+        self,
+        motion="rest",
+        seed=1,
+        noise=None,
+        mount_pitch_deg=None,
+        hall_quiescent_uv=1650000,
+        hall_uv_per_g=900,
+        hall_b_contact_g=450.0,
+        hall_d0_mm=6.0,
+    ):
         self.motion = motion_by_name(motion) if isinstance(motion, str) else motion
         self.rng = Rng(seed)
         self.noise = noise if noise is not None else Noise()

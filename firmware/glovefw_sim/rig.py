@@ -8,13 +8,23 @@ from glovefw_sim.handmodel import HandModel
 
 
 class Rig:
-    def __init__(self, link, motion="rest", seed=1, noise=None, cfg=None, model=None,
-                 config_path="config.json", collect=True, missing=()):
+    def __init__(
+        self,
+        link,
+        motion="rest",
+        seed=1,
+        noise=None,
+        cfg=None,
+        model=None,
+        config_path="config.json",
+        collect=True,
+        missing=(),
+    ):
         self.cfg = cfg or Config(config_path)
         c = self.cfg.data
         self.buses = [FakeI2C(), FakeI2C()]
         self.imus = []
-        for i, m in enumerate(c["imus"]):
+        for _i, m in enumerate(c["imus"]):
             d = FakeJY61P(m["addr"])
             if m["name"] not in missing:
                 self.buses[m["bus"]].add(d)

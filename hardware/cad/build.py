@@ -31,12 +31,30 @@ log = logging.getLogger("hardware.cad.build")
 BED_MM = (220.0, 220.0, 250.0)
 ANGULAR_TOLERANCE_RAD = 0.2
 PRINT_PROFILES = {
-    "PLA": {"layer_height_mm": 0.2, "nozzle_mm": 0.4, "walls": 3, "top_bottom_layers": 4,
-            "infill_percent": 25, "infill_pattern": "gyroid", "nozzle_c": 210, "bed_c": 60,
-            "supports": "none"},
-    "TPU": {"layer_height_mm": 0.2, "nozzle_mm": 0.4, "walls": 3, "top_bottom_layers": 4,
-            "infill_percent": 100, "infill_pattern": "rectilinear", "nozzle_c": 225, "bed_c": 50,
-            "speed_mm_s": 20, "material_note": "TPU 95A", "supports": "none"},
+    "PLA": {
+        "layer_height_mm": 0.2,
+        "nozzle_mm": 0.4,
+        "walls": 3,
+        "top_bottom_layers": 4,
+        "infill_percent": 25,
+        "infill_pattern": "gyroid",
+        "nozzle_c": 210,
+        "bed_c": 60,
+        "supports": "none",
+    },
+    "TPU": {
+        "layer_height_mm": 0.2,
+        "nozzle_mm": 0.4,
+        "walls": 3,
+        "top_bottom_layers": 4,
+        "infill_percent": 100,
+        "infill_pattern": "rectilinear",
+        "nozzle_c": 225,
+        "bed_c": 50,
+        "speed_mm_s": 20,
+        "material_note": "TPU 95A",
+        "supports": "none",
+    },
 }
 
 
@@ -52,16 +70,18 @@ def source_digest(folder: Path = HERE) -> str:
 
 
 def _params(fn) -> dict:
-    return {k: v.default for k, v in inspect.signature(fn).parameters.items()
-            if v.default is not inspect.Parameter.empty}
+    return {
+        k: v.default for k, v in inspect.signature(fn).parameters.items() if v.default is not inspect.Parameter.empty
+    }
 
 
 def build(out: Path, manifest_path: Path, only: list[str] | None = None) -> dict:
     try:
         from build123d import export_stl
     except ImportError as exc:
-        raise SystemExit("error: build123d is not installed; run `make stl` (installs the `cad` extra: "
-                         "pip install -e 'host[cad]')") from exc
+        raise SystemExit(
+            "error: build123d is not installed; run `make stl` (installs the `cad` extra: pip install -e 'host[cad]')"
+        ) from exc
     import components
     import parts
 
@@ -75,27 +95,30 @@ def build(out: Path, manifest_path: Path, only: list[str] | None = None) -> dict
         bb = solid.bounding_box()
         stl = out / f"{name}.stl"
         if only is None or name in only:
-            if not export_stl(solid, str(stl), tolerance=parts.STL_TOLERANCE_MM,
-                              angular_tolerance=ANGULAR_TOLERANCE_RAD):
+            if not export_stl(
+                solid, str(stl), tolerance=parts.STL_TOLERANCE_MM, angular_tolerance=ANGULAR_TOLERANCE_RAD
+            ):
                 raise SystemExit(f"error: STL export of {name} to {stl} failed")
             log.info("%s: %.1f s, %d bytes", name, time.monotonic() - t0, stl.stat().st_size)
         try:
             rel = stl.resolve().relative_to(HARDWARE).as_posix()
         except ValueError:
             rel = str(stl)
-        entries.append({
-            "name": name,
-            "file": rel,
-            "subsystem": subsystem,
-            "material": material,
-            "qty": qty,
-            "holds": holds,
-            "print": {"profile": material, "orientation": notes},
-            "volume_mm3": round(solid.volume, 1),
-            "bbox_mm": [round(v, 3) for v in (bb.min.X, bb.min.Y, bb.min.Z, bb.max.X, bb.max.Y, bb.max.Z)],
-            "parameters": _params(fn),
-            "pockets": [p.spec() for p in pockets],
-        })
+        entries.append(
+            {
+                "name": name,
+                "file": rel,
+                "subsystem": subsystem,
+                "material": material,
+                "qty": qty,
+                "holds": holds,
+                "print": {"profile": material, "orientation": notes},
+                "volume_mm3": round(solid.volume, 1),
+                "bbox_mm": [round(v, 3) for v in (bb.min.X, bb.min.Y, bb.min.Z, bb.max.X, bb.max.Y, bb.max.Z)],
+                "parameters": _params(fn),
+                "pockets": [p.spec() for p in pockets],
+            }
+        )
     manifest = {
         "generator": "hardware/cad/build.py (build123d); do not edit by hand, run `make stl`",
         "source_sha256": source_digest(),

@@ -28,11 +28,12 @@ import components as C
 # the component by the full clearance (OCC's deflection is approximate, hence 2x).
 STL_TOLERANCE_MM = 0.01
 ROUND_ALLOWANCE_MM = 2 * STL_TOLERANCE_MM
-M2_CLEAR_MM = 2.2          # M2 clearance hole
-M2_TAP_MM = 1.8            # M2 self-tapping into PLA
+M2_CLEAR_MM = 2.2  # M2 clearance hole
+M2_TAP_MM = 1.8  # M2 self-tapping into PLA
 
 
 # ---------------------------------------------------------------- primitives
+
 
 def bx(x0, x1, y0, y1, z0, z1):
     """Box from explicit extents."""
@@ -51,6 +52,7 @@ def cyl_y(cx, czc, y0, y1, r):
 
 # ---------------------------------------------------------------- pockets
 
+
 @dataclass
 class Pocket:
     """A blind pocket opening along +z (up=+1) or -z (up=-1) at `origin`.
@@ -63,6 +65,7 @@ class Pocket:
     floor has a hole at the centre. `mouth_mm` extends the cut beyond the
     opening plane (through a curved or raised mouth).
     """
+
     name: str
     component: object
     clearance_mm: float
@@ -95,8 +98,10 @@ class Pocket:
         c = self.component
         comp_z = c.z_mm if c.shape == "box" else c.thk_mm
         if self.recessed and self.depth_mm < comp_z:
-            raise ValueError(f"pocket {self.name}: depth {self.depth_mm} mm < component height {comp_z} mm "
-                             "but the pocket is marked recessed")
+            raise ValueError(
+                f"pocket {self.name}: depth {self.depth_mm} mm < component height {comp_z} mm "
+                "but the pocket is marked recessed"
+            )
         return {
             "name": self.name,
             "component": c.name,
@@ -132,9 +137,22 @@ def _cut(solid, pockets, extra=()):
 #   deck bottom = standoff; the horn pad arm swings below the deck between the
 #   legs; its contact pad protrudes `preload` past the skin plane.
 
-def servo_mount(clearance=0.25, wall=2.4, wall_h=12.0, standoff=4.5, deck=3.0, leg_w=3.0,
-                leg_gap=15.5, foot_w=5.5, foot_h=2.5, horn_hole_dia=21.0, horn_offset_y=0.0,
-                cable_notch_w=10.0, foot_hole_dy=12.0):
+
+def servo_mount(
+    clearance=0.25,
+    wall=2.4,
+    wall_h=12.0,
+    standoff=4.5,
+    deck=3.0,
+    leg_w=3.0,
+    leg_gap=15.5,
+    foot_w=5.5,
+    foot_h=2.5,
+    horn_hole_dia=21.0,
+    horn_offset_y=0.0,
+    cable_notch_w=10.0,
+    foot_hole_dy=12.0,
+):
     """Mount for one XL330 standing horn-down (footprint W x H = 20 x 34, D = 26 vertical).
 
     The servo sits on the deck, the horn reaches through the deck hole, and
@@ -148,26 +166,58 @@ def servo_mount(clearance=0.25, wall=2.4, wall_h=12.0, standoff=4.5, deck=3.0, l
     leg_out = leg_gap + leg_w
     top = standoff + deck
     y_out = hy + wall
-    body = (bx(-leg_out, leg_out, -y_out, y_out, standoff, top)                     # deck
-            + bx(-hx - wall, hx + wall, -y_out, y_out, top, top + wall_h))           # pocket walls
+    body = (
+        bx(-leg_out, leg_out, -y_out, y_out, standoff, top)  # deck
+        + bx(-hx - wall, hx + wall, -y_out, y_out, top, top + wall_h)
+    )  # pocket walls
     for sx in (-1, 1):
-        body = body + bx(min(sx * leg_gap, sx * leg_out), max(sx * leg_gap, sx * leg_out),
-                         -y_out, y_out, 0, standoff)                                  # leg
-        body = body + bx(min(sx * leg_gap, sx * (leg_out + foot_w)),
-                         max(sx * leg_gap, sx * (leg_out + foot_w)), -y_out, y_out, 0, foot_h)
-    pockets = [Pocket("servo", s, clearance, (0.0, 0.0, top + wall_h), wall_h, recessed=False,
-                      exits=[(90.0, 20.0)], floor_probe=(0.0, hy - 2.0))]
-    extra = [cz(0.0, horn_offset_y, standoff - 1, top + 0.01, horn_hole_dia / 2),
-             bx(-cable_notch_w / 2, cable_notch_w / 2, hy - 0.1, y_out + 1, top, top + wall_h + 1)]
+        body = body + bx(
+            min(sx * leg_gap, sx * leg_out), max(sx * leg_gap, sx * leg_out), -y_out, y_out, 0, standoff
+        )  # leg
+        body = body + bx(
+            min(sx * leg_gap, sx * (leg_out + foot_w)),
+            max(sx * leg_gap, sx * (leg_out + foot_w)),
+            -y_out,
+            y_out,
+            0,
+            foot_h,
+        )
+    pockets = [
+        Pocket(
+            "servo",
+            s,
+            clearance,
+            (0.0, 0.0, top + wall_h),
+            wall_h,
+            recessed=False,
+            exits=[(90.0, 20.0)],
+            floor_probe=(0.0, hy - 2.0),
+        )
+    ]
+    extra = [
+        cz(0.0, horn_offset_y, standoff - 1, top + 0.01, horn_hole_dia / 2),
+        bx(-cable_notch_w / 2, cable_notch_w / 2, hy - 0.1, y_out + 1, top, top + wall_h + 1),
+    ]
     for sx in (-1, 1):
         for dy in (-foot_hole_dy, foot_hole_dy):
             extra.append(cz(sx * (leg_out + foot_w / 2), dy, -1, foot_h + 1, M2_TAP_MM / 2))
     return _cut(body, pockets, extra), pockets
 
 
-def horn_pad(arm_thick=3.5, boss_h=3.7, boss_dia=19.0, arm_len=8.0, arm_w=10.0, end_dia=12.0,
-             horn_clearance=0.15, horn_depth=2.2, horn_pcd=12.0, horn_screw_dia=M2_CLEAR_MM,
-             socket_clearance=0.15, socket_depth=2.5):
+def horn_pad(
+    arm_thick=3.5,
+    boss_h=3.7,
+    boss_dia=19.0,
+    arm_len=8.0,
+    arm_w=10.0,
+    end_dia=12.0,
+    horn_clearance=0.15,
+    horn_depth=2.2,
+    horn_pcd=12.0,
+    horn_screw_dia=M2_CLEAR_MM,
+    socket_clearance=0.15,
+    socket_depth=2.5,
+):
     """Arm on the XL330 horn, swinging parallel to the skin; carries a TPU contact pad.
 
     Printed arm-plate down: the horn recess opens on the top of the boss, the
@@ -176,19 +226,21 @@ def horn_pad(arm_thick=3.5, boss_h=3.7, boss_dia=19.0, arm_len=8.0, arm_w=10.0, 
     screw pattern (4 x M2 on `horn_pcd`, centre hole) is UNCONFIRMED.
     """
     top = arm_thick + boss_h
-    body = (cz(0, 0, 0, top, boss_dia / 2) + bx(0, arm_len, -arm_w / 2, arm_w / 2, 0, arm_thick)
-            + cz(arm_len, 0, 0, arm_thick, end_dia / 2))
+    body = (
+        cz(0, 0, 0, top, boss_dia / 2)
+        + bx(0, arm_len, -arm_w / 2, arm_w / 2, 0, arm_thick)
+        + cz(arm_len, 0, 0, arm_thick, end_dia / 2)
+    )
     pockets = [
-        Pocket("horn", C.XL330_HORN, horn_clearance, (0.0, 0.0, top), horn_depth,
-               floor_probe=(horn_pcd / 2 - 3.0, 0.0)),
-        Pocket("pad_socket", C.CONTACT_PAD_STEM, socket_clearance, (arm_len, 0.0, 0.0), socket_depth,
-               up=-1),
+        Pocket(
+            "horn", C.XL330_HORN, horn_clearance, (0.0, 0.0, top), horn_depth, floor_probe=(horn_pcd / 2 - 3.0, 0.0)
+        ),
+        Pocket("pad_socket", C.CONTACT_PAD_STEM, socket_clearance, (arm_len, 0.0, 0.0), socket_depth, up=-1),
     ]
     extra = [cz(0, 0, -1, top + 1, 1.3)]
     for k in range(4):
         a = math.radians(45 + 90 * k)
-        extra.append(cz(horn_pcd / 2 * math.cos(a), horn_pcd / 2 * math.sin(a), -1, top + 1,
-                        horn_screw_dia / 2))
+        extra.append(cz(horn_pcd / 2 * math.cos(a), horn_pcd / 2 * math.sin(a), -1, top + 1, horn_screw_dia / 2))
     return _cut(body, pockets, extra), pockets
 
 
@@ -209,8 +261,18 @@ def band(length, width, thick, hole_dia=0.0, holes_x=(), slot=None):
     return _cut(body, [], extra)
 
 
-def cuff_half(length=120.0, width=44.0, thick=2.0, pitch=55.0, window_x=30.0, window_y=30.0,
-              foot_hole_x=21.25, foot_hole_dy=12.0, slot_w=26.0, slot_t=4.0):
+def cuff_half(
+    length=120.0,
+    width=44.0,
+    thick=2.0,
+    pitch=55.0,
+    window_x=30.0,
+    window_y=30.0,
+    foot_hole_x=21.25,
+    foot_hole_dy=12.0,
+    slot_w=26.0,
+    slot_t=4.0,
+):
     """Half of the TPU forearm cuff carrying two servo mounts; two halves make the cuff.
 
     The halves are joined at both ends by 25 mm hook-and-loop straps through
@@ -227,33 +289,40 @@ def cuff_half(length=120.0, width=44.0, thick=2.0, pitch=55.0, window_x=30.0, wi
                 extra.append(cz(xc + sx * foot_hole_x, dy, -1, thick + 1, M2_CLEAR_MM / 2))
     for sx in (-1, 1):
         x_in = sx * (length / 2 - 3.0)
-        extra.append(bx(min(x_in, x_in - sx * slot_t), max(x_in, x_in - sx * slot_t),
-                        -slot_w / 2, slot_w / 2, -1, thick + 1))
+        extra.append(
+            bx(min(x_in, x_in - sx * slot_t), max(x_in, x_in - sx * slot_t), -slot_w / 2, slot_w / 2, -1, thick + 1)
+        )
     return _cut(body, [], extra), []
 
 
 # ---------------------------------------------------------------- glove
 
-def glove_carrier(length=78.0, width=62.0, base=3.0, xiao_clearance=0.2, xiao_depth=4.0,
-                  boss_wall=2.0, drv_clearance=0.2, drv_depth=1.8, usb_gap=13.0):
+
+def glove_carrier(
+    length=78.0,
+    width=62.0,
+    base=3.0,
+    xiao_clearance=0.2,
+    xiao_depth=4.0,
+    boss_wall=2.0,
+    drv_clearance=0.2,
+    drv_depth=1.8,
+    usb_gap=13.0,
+):
     """Back-of-hand carrier: XIAO ESP32-S3 (USB-C toward the wrist, -x) and three L9110S."""
     xiao = C.XIAO
     xc, yc = -20.0, 16.0
     hx, hy = xiao.x_mm / 2 + xiao_clearance, xiao.y_mm / 2 + xiao_clearance
     top = base + xiao_depth
     body = bx(-length / 2, length / 2, -width / 2, width / 2, 0, base)
-    body = body + bx(xc - hx - boss_wall, xc + hx + boss_wall, yc - hy - boss_wall,
-                     yc + hy + boss_wall, 0, top)
-    pockets = [Pocket("xiao", xiao, xiao_clearance, (xc, yc, top), xiao_depth,
-                      exits=[(180.0, 45.0)])]
+    body = body + bx(xc - hx - boss_wall, xc + hx + boss_wall, yc - hy - boss_wall, yc + hy + boss_wall, 0, top)
+    pockets = [Pocket("xiao", xiao, xiao_clearance, (xc, yc, top), xiao_depth, exits=[(180.0, 45.0)])]
     for i, (dx, dy) in enumerate([(17.5, 15.5), (17.5, -15.5), (-18.5, -15.5)]):
         pockets.append(Pocket(f"l9110s_{i + 1}", C.L9110S, drv_clearance, (dx, dy, base), drv_depth))
-    extra = [bx(xc - hx - boss_wall - 1, xc - hx + 0.1, yc - usb_gap / 2, yc + usb_gap / 2, base,
-                top + 1)]
-    for sx in (-1, 1):      # wrist/hand strap slots (20 mm strap)
-        extra.append(bx(sx * (length / 2 - 3.5) - 1.0, sx * (length / 2 - 3.5) + 1.0, -11, 11, -1,
-                        base + 1))
-    for y in (-24.0, -10.0):   # palm linkage screws
+    extra = [bx(xc - hx - boss_wall - 1, xc - hx + 0.1, yc - usb_gap / 2, yc + usb_gap / 2, base, top + 1)]
+    for sx in (-1, 1):  # wrist/hand strap slots (20 mm strap)
+        extra.append(bx(sx * (length / 2 - 3.5) - 1.0, sx * (length / 2 - 3.5) + 1.0, -11, 11, -1, base + 1))
+    for y in (-24.0, -10.0):  # palm linkage screws
         extra.append(cz(-0.5, y, -1, base + 1, M2_CLEAR_MM / 2))
     return _cut(body, pockets, extra), pockets
 
@@ -269,9 +338,20 @@ def hand_imu_cradle(length=30.0, width=24.0, thick=4.5, clearance=0.2, depth=2.5
     return _cut(body, pockets, extra), pockets
 
 
-def fingertip_cap(finger_dia=18.0, fit=0.5, wall=2.4, length=22.0, end_wall=2.0, z_axis=7.0,
-                  imu_clearance=0.2, imu_depth=2.4, erm_clearance=0.2, erm_depth=2.9,
-                  between=0.8, exit_w=5.0):
+def fingertip_cap(
+    finger_dia=18.0,
+    fit=0.5,
+    wall=2.4,
+    length=22.0,
+    end_wall=2.0,
+    z_axis=7.0,
+    imu_clearance=0.2,
+    imu_depth=2.4,
+    erm_clearance=0.2,
+    erm_depth=2.9,
+    between=0.8,
+    exit_w=5.0,
+):
     """Cap on the back of a fingertip: JY61P on top, ERM pressing the nail from inside.
 
     The finger lies in a U channel along +y (closed at the tip end, open
@@ -292,10 +372,12 @@ def fingertip_cap(finger_dia=18.0, fit=0.5, wall=2.4, length=22.0, end_wall=2.0,
         Pocket("imu", imu, imu_clearance, (0.0, 0.0, top), imu_depth, exits=[(270.0, 25.0)]),
         Pocket("erm", C.ERM, erm_clearance, (0.0, 0.0, arch_top), erm_depth, up=-1, mouth_mm=2.0),
     ]
-    extra = [channel,
-             bx(-exit_w / 2, exit_w / 2, y0 - 1, -imu.y_mm / 2, imu_floor, top + 1),   # IMU wires out the back
-             cz(2.8, 0.0, erm_top - 0.1, imu_floor + 0.1, 0.8),                       # ERM leads up to the IMU
-             bx(-hx - 1, hx + 1, -4, 4, 1.5, 3.5)]                                    # finger strap slots
+    extra = [
+        channel,
+        bx(-exit_w / 2, exit_w / 2, y0 - 1, -imu.y_mm / 2, imu_floor, top + 1),  # IMU wires out the back
+        cz(2.8, 0.0, erm_top - 0.1, imu_floor + 0.1, 0.8),  # ERM leads up to the IMU
+        bx(-hx - 1, hx + 1, -4, 4, 1.5, 3.5),
+    ]  # finger strap slots
     return _cut(body, pockets, extra), pockets
 
 
@@ -320,8 +402,9 @@ def index_magnet_pad(length=16.0, width=14.0, thick=4.5, clearance=0.1, depth=2.
 
 def palm_linkage(length=150.0, width=16.0, thick=2.0, pad_len=40.0, pad_w=30.0, hole_pitch=14.0):
     """TPU linkage from the carrier round the hand edge to a palm pad and back."""
-    body = bx(-length / 2, length / 2, -width / 2, width / 2, 0, thick) + \
-        bx(-pad_len / 2, pad_len / 2, -pad_w / 2, pad_w / 2, 0, thick)
+    body = bx(-length / 2, length / 2, -width / 2, width / 2, 0, thick) + bx(
+        -pad_len / 2, pad_len / 2, -pad_w / 2, pad_w / 2, 0, thick
+    )
     xs = [-length / 2 + 5, -length / 2 + 5 + hole_pitch, length / 2 - 5, length / 2 - 5 - hole_pitch]
     extra = [cz(x, 0, -1, thick + 1, M2_CLEAR_MM / 2) for x in xs]
     return _cut(body, [], extra), []
@@ -340,18 +423,34 @@ TPU = "TPU"
 
 # name -> (function, subsystem, material, qty, holds, print notes)
 PARTS = {
-    "servo_mount": (servo_mount, "forearm", PLA, 4, "XL330-M288-T",
-                    "feet on the bed, pocket up; the deck bridges 31 mm between the legs, no supports"),
-    "horn_pad": (horn_pad, "forearm", PLA, 4, "XL330 horn; contact_pad",
-                 "arm plate on the bed, boss up; no supports"),
+    "servo_mount": (
+        servo_mount,
+        "forearm",
+        PLA,
+        4,
+        "XL330-M288-T",
+        "feet on the bed, pocket up; the deck bridges 31 mm between the legs, no supports",
+    ),
+    "horn_pad": (horn_pad, "forearm", PLA, 4, "XL330 horn; contact_pad", "arm plate on the bed, boss up; no supports"),
     "contact_pad": (contact_pad, "forearm", TPU, 4, "-", "disc on the bed, stem up"),
     "cuff_half": (cuff_half, "forearm", TPU, 2, "2x servo_mount", "flat"),
-    "glove_carrier": (glove_carrier, "glove", PLA, 1, "XIAO ESP32S3; 3x L9110S module",
-                      "flat, XIAO pocket up; no supports"),
+    "glove_carrier": (
+        glove_carrier,
+        "glove",
+        PLA,
+        1,
+        "XIAO ESP32S3; 3x L9110S module",
+        "flat, XIAO pocket up; no supports",
+    ),
     "hand_imu_cradle": (hand_imu_cradle, "glove", PLA, 1, "JY61P (hand)", "flat, pocket up"),
-    "fingertip_cap": (fingertip_cap, "glove", PLA, 5, "JY61P; 3 V coin ERM",
-                      "channel opening on the bed; the 19 mm arch and the ERM pocket ceiling bridge "
-                      "without supports"),
+    "fingertip_cap": (
+        fingertip_cap,
+        "glove",
+        PLA,
+        5,
+        "JY61P; 3 V coin ERM",
+        "channel opening on the bed; the 19 mm arch and the ERM pocket ceiling bridge without supports",
+    ),
     "thumb_pad": (thumb_pad, "glove", PLA, 1, "49E Hall sensor", "flat, pocket up"),
     "index_magnet_pad": (index_magnet_pad, "glove", PLA, 1, "5 x 2 mm magnet", "flat, pocket up"),
     "palm_linkage": (palm_linkage, "glove", TPU, 1, "-", "flat"),

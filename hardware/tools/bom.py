@@ -20,8 +20,17 @@ from pathlib import Path
 HARDWARE = Path(__file__).resolve().parents[1]
 BOM_CSV = HARDWARE / "bom.csv"
 README = HARDWARE / "README.md"
-COLUMNS = ("subsystem", "item", "part_number_or_spec", "qty", "unit", "unit_price_usd",
-           "price_date", "supplier", "notes")
+COLUMNS = (
+    "subsystem",
+    "item",
+    "part_number_or_spec",
+    "qty",
+    "unit",
+    "unit_price_usd",
+    "price_date",
+    "supplier",
+    "notes",
+)
 SUBSYSTEMS = ("forearm", "glove")
 # The paper's figures: $230 forearm wrench device, $70 glove, about $300 in all.
 PAPER_USD = {"forearm": 230.0, "glove": 70.0, "total": 300.0}
@@ -70,8 +79,19 @@ def load(path: Path = BOM_CSV) -> list[Line]:
                 raise BomError(f"{where}: {exc}") from exc
             if qty <= 0 or price <= 0:
                 raise BomError(f"{where}: qty and unit_price_usd must be positive")
-            lines.append(Line(row["subsystem"], row["item"], row["part_number_or_spec"], qty,
-                              row["unit"], price, date, row["supplier"], row["notes"]))
+            lines.append(
+                Line(
+                    row["subsystem"],
+                    row["item"],
+                    row["part_number_or_spec"],
+                    qty,
+                    row["unit"],
+                    price,
+                    date,
+                    row["supplier"],
+                    row["notes"],
+                )
+            )
     return lines
 
 
@@ -88,8 +108,9 @@ def report(lines: list[Line]) -> str:
     rows = []
     for key in (*SUBSYSTEMS, "total"):
         diff = t[key] - PAPER_USD[key]
-        rows.append(f"{key:8s} ${t[key]:7.2f}  paper ${PAPER_USD[key]:6.2f}  "
-                    f"diff {diff:+7.2f} ({diff / PAPER_USD[key]:+.0%})")
+        rows.append(
+            f"{key:8s} ${t[key]:7.2f}  paper ${PAPER_USD[key]:6.2f}  diff {diff:+7.2f} ({diff / PAPER_USD[key]:+.0%})"
+        )
     return "\n".join(rows)
 
 
@@ -100,18 +121,28 @@ def _qty(q: float) -> str:
 def render(lines: list[Line]) -> str:
     t = totals(lines)
     dates = sorted({ln.price_date for ln in lines})
-    L = [BEGIN, "",
-         "| Subsystem | Item | Part number / specification | Qty | Unit price (USD) | Cost (USD) |",
-         "|---|---|---|---|---|---|"]
+    L = [
+        BEGIN,
+        "",
+        "| Subsystem | Item | Part number / specification | Qty | Unit price (USD) | Cost (USD) |",
+        "|---|---|---|---|---|---|",
+    ]
     for ln in lines:
-        L.append(f"| {ln.subsystem} | {ln.item} | {ln.spec} | {_qty(ln.qty)} {ln.unit} | "
-                 f"{ln.unit_price_usd:.2f} | {ln.cost_usd:.2f} |")
+        L.append(
+            f"| {ln.subsystem} | {ln.item} | {ln.spec} | {_qty(ln.qty)} {ln.unit} | "
+            f"{ln.unit_price_usd:.2f} | {ln.cost_usd:.2f} |"
+        )
     L += ["", "| Subsystem | Total (USD) | Paper (USD) | Difference |", "|---|---|---|---|"]
     for key in (*SUBSYSTEMS, "total"):
         diff = t[key] - PAPER_USD[key]
         L.append(f"| {key} | {t[key]:.2f} | {PAPER_USD[key]:.0f} | {diff:+.2f} ({diff / PAPER_USD[key]:+.0%}) |")
-    L += ["", f"Prices are typical list prices as of {', '.join(d.isoformat() for d in dates)}, "
-          "not live quotes; re-check them before buying. Shipping and tax are not included.", "", END]
+    L += [
+        "",
+        f"Prices are typical list prices as of {', '.join(d.isoformat() for d in dates)}, "
+        "not live quotes; re-check them before buying. Shipping and tax are not included.",
+        "",
+        END,
+    ]
     return "\n".join(L)
 
 
@@ -119,7 +150,7 @@ def extract(md: str) -> str:
     i, j = md.find(BEGIN), md.find(END)
     if i < 0 or j < i:
         raise BomError("README.md has no generated BOM block; run `python hardware/tools/bom.py`")
-    return md[i:j + len(END)]
+    return md[i : j + len(END)]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -138,8 +169,10 @@ def main(argv: list[str] | None = None) -> int:
     if current == block:
         return 0
     if args.check:
-        print("error: the BOM table in hardware/README.md differs from bom.csv; "
-              "run `python hardware/tools/bom.py`", file=sys.stderr)
+        print(
+            "error: the BOM table in hardware/README.md differs from bom.csv; run `python hardware/tools/bom.py`",
+            file=sys.stderr,
+        )
         return 1
     README.write_text(md.replace(current, block), encoding="utf-8")
     print(f"{README}: BOM table regenerated")

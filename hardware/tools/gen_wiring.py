@@ -31,29 +31,38 @@ END = "<!-- END GENERATED -->"
 
 # XIAO ESP32-S3 silk-screen pad -> ESP32-S3 GPIO (MicroPython boards/SEEED_XIAO_ESP32S3/pins.csv).
 XIAO_PADS = {
-    "D0": 1, "D1": 2, "D2": 3, "D3": 4, "D4": 5, "D5": 6,
-    "D6": 43, "D7": 44, "D8": 7, "D9": 8, "D10": 9,
+    "D0": 1,
+    "D1": 2,
+    "D2": 3,
+    "D3": 4,
+    "D4": 5,
+    "D5": 6,
+    "D6": 43,
+    "D7": 44,
+    "D8": 7,
+    "D9": 8,
+    "D10": 9,
 }
 # ESP32-S3 ADC1 = GPIO1..GPIO10 (ADC2 is shared with Wi-Fi; avoid it).
 ADC1_GPIOS = {g: g - 1 for g in range(1, 11)}
-LEDC_CHANNELS = 8          # ESP32-S3 LEDC: 8 PWM channels, 4 timers
+LEDC_CHANNELS = 8  # ESP32-S3 LEDC: 8 PWM channels, 4 timers
 FINGERS = ("thumb", "index", "middle", "ring", "little")
 L9110S_CHANNELS_PER_MODULE = 2
 
 # Supply currents for the power budget. Each figure carries its source; the
 # UNCONFIRMED ones are estimates to be replaced by a measurement.
-XL330_STALL_A = 1.47       # XL330-M288-T stall current at 5.0 V (ROBOTIS e-Manual)
-XL330_STANDBY_A = 0.017    # XL330-M288-T standby current (ROBOTIS e-Manual)
+XL330_STALL_A = 1.47  # XL330-M288-T stall current at 5.0 V (ROBOTIS e-Manual)
+XL330_STANDBY_A = 0.017  # XL330-M288-T standby current (ROBOTIS e-Manual)
 XL330_COUNT = 4
-U2D2_PHB_MAX_A = 10.0      # U2D2 Power Hub Board maximum current (ROBOTIS e-Manual)
-L9110S_CONT_A = 0.8        # L9110S continuous current per channel (datasheet)
-ERM_A = 0.080              # 3 V 8 mm coin ERM, typical running current - UNCONFIRMED, no datasheet
-JY61P_A = 0.010            # JY61P supply current - UNCONFIRMED estimate
-HALL_A = 0.006             # 49E linear Hall, 6 mA typical at 5 V (Honeywell SS49E datasheet)
-ESP32S3_A = 0.100          # XIAO ESP32-S3 active, Wi-Fi off - UNCONFIRMED estimate
-USB2_PORT_A = 0.500        # USB 2.0 default port budget (USB 2.0 spec)
-USB3_PORT_A = 0.900        # USB 3.x default port budget (USB 3.0 spec)
-SUPPLY_MARGIN = 0.20       # design margin over the worst case for the servo supply
+U2D2_PHB_MAX_A = 10.0  # U2D2 Power Hub Board maximum current (ROBOTIS e-Manual)
+L9110S_CONT_A = 0.8  # L9110S continuous current per channel (datasheet)
+ERM_A = 0.080  # 3 V 8 mm coin ERM, typical running current - UNCONFIRMED, no datasheet
+JY61P_A = 0.010  # JY61P supply current - UNCONFIRMED estimate
+HALL_A = 0.006  # 49E linear Hall, 6 mA typical at 5 V (Honeywell SS49E datasheet)
+ESP32S3_A = 0.100  # XIAO ESP32-S3 active, Wi-Fi off - UNCONFIRMED estimate
+USB2_PORT_A = 0.500  # USB 2.0 default port budget (USB 2.0 spec)
+USB3_PORT_A = 0.900  # USB 3.x default port budget (USB 3.0 spec)
+SUPPLY_MARGIN = 0.20  # design margin over the worst case for the servo supply
 
 
 class WiringError(ValueError):
@@ -64,8 +73,7 @@ def load_config(path: Path = DEFAULT_CONFIG) -> dict:
     """Return the DEFAULTS dict of a firmware defaults.py, parsed as a literal."""
     tree = ast.parse(Path(path).read_text(encoding="utf-8"), filename=str(path))
     for node in tree.body:
-        if isinstance(node, ast.Assign) and any(
-                isinstance(t, ast.Name) and t.id == "DEFAULTS" for t in node.targets):
+        if isinstance(node, ast.Assign) and any(isinstance(t, ast.Name) and t.id == "DEFAULTS" for t in node.targets):
             try:
                 return ast.literal_eval(node.value)
             except ValueError as exc:
@@ -137,8 +145,9 @@ def erm_channels(cfg: dict) -> list[dict]:
     for i, finger in enumerate(FINGERS):
         module = i // L9110S_CHANNELS_PER_MODULE + 1
         ch = "AB"[i % L9110S_CHANNELS_PER_MODULE]
-        out.append({"finger": finger, "pin": f"erm_{finger}", "module": module, "channel": ch,
-                    "gain": cfg["erm"]["gain"][i]})
+        out.append(
+            {"finger": finger, "pin": f"erm_{finger}", "module": module, "channel": ch, "gain": cfg["erm"]["gain"][i]}
+        )
     return out
 
 
@@ -169,21 +178,30 @@ def render(cfg: dict) -> str:
     bus1_used = any(imu["bus"] == 1 for imu in cfg["imus"])
     erms = {e["pin"]: e for e in erm_channels(cfg)}
     L = [BEGIN, ""]
-    L += ["### Pin table (XIAO ESP32-S3)", "",
-          "| Signal | XIAO pad | GPIO | Connects to | Notes |",
-          "|---|---|---|---|---|"]
+    L += [
+        "### Pin table (XIAO ESP32-S3)",
+        "",
+        "| Signal | XIAO pad | GPIO | Connects to | Notes |",
+        "|---|---|---|---|---|",
+    ]
     for name, p in pins.items():
         if name.startswith("i2c"):
             bus = int(name[3])
             line = name.split("_")[1].upper()
             n_on = sum(1 for imu in cfg["imus"] if imu["bus"] == bus)
-            to = f"{line} of the {n_on} JY61P on bus {bus}" if n_on else f"{line} of I2C bus {bus} (unused: no IMU on bus {bus})"
+            to = (
+                f"{line} of the {n_on} JY61P on bus {bus}"
+                if n_on
+                else f"{line} of I2C bus {bus} (unused: no IMU on bus {bus})"
+            )
             note = f"I2C{bus}, {cfg['i2c']['freq_hz'] // 1000} kHz"
             if bus == 1:
                 note += "; split-bus option only" + ("" if bus1_used else " (not wired by default)")
         elif name == "hall":
             to = "49E Hall output (thumb pad)"
-            note = f"ADC1 channel {ADC1_GPIOS[p['gpio']]}; sensor powered from 3V3 so the output stays below the ADC limit"
+            note = (
+                f"ADC1 channel {ADC1_GPIOS[p['gpio']]}; sensor powered from 3V3 so the output stays below the ADC limit"
+            )
         elif name in erms:
             e = erms[name]
             to = f"L9110S #{e['module']} input {e['channel']}-IA ({e['finger']} ERM)"
@@ -191,46 +209,73 @@ def render(cfg: dict) -> str:
         else:
             to, note = "", ""
         L.append(f"| {name} | {p['pad']} | {p['gpio']} | {to} | {note} |")
-    L += ["| 3V3 | 3V3 | - | VCC of the JY61Ps, the 49E and the L9110S modules | see power budget |",
-          "| GND | GND | - | common ground of every module | |",
-          "| 5V | 5V | - | (not used; USB VBUS) | |", ""]
+    L += [
+        "| 3V3 | 3V3 | - | VCC of the JY61Ps, the 49E and the L9110S modules | see power budget |",
+        "| GND | GND | - | common ground of every module | |",
+        "| 5V | 5V | - | (not used; USB VBUS) | |",
+        "",
+    ]
 
-    L += ["### I2C addressing plan (six JY61P)", "",
-          f"All JY61P ship at 0x50. Re-address each one before assembly (`glovity glove readdress-imu`). "
-          f"Bus frequency {cfg['i2c']['freq_hz'] // 1000} kHz, timeout {cfg['i2c']['timeout_us']} us.", "",
-          "| IMU | Bus | Address | SDA | SCL |", "|---|---|---|---|---|"]
+    L += [
+        "### I2C addressing plan (six JY61P)",
+        "",
+        f"All JY61P ship at 0x50. Re-address each one before assembly (`glovity glove readdress-imu`). "
+        f"Bus frequency {cfg['i2c']['freq_hz'] // 1000} kHz, timeout {cfg['i2c']['timeout_us']} us.",
+        "",
+        "| IMU | Bus | Address | SDA | SCL |",
+        "|---|---|---|---|---|",
+    ]
     for imu in cfg["imus"]:
         sda, scl = bus_of[imu["bus"]]
         L.append(f"| {imu['name']} | {imu['bus']} | 0x{imu['addr']:02X} | {_pin(cfg, sda)} | {_pin(cfg, scl)} |")
     L.append("")
 
-    L += ["### ERM drivers (L9110S, two channels per module)", "",
-          "| Finger | XIAO pad | L9110S module | IA (PWM) | IB | Gain |", "|---|---|---|---|---|---|"]
+    L += [
+        "### ERM drivers (L9110S, two channels per module)",
+        "",
+        "| Finger | XIAO pad | L9110S module | IA (PWM) | IB | Gain |",
+        "|---|---|---|---|---|---|",
+    ]
     for e in erm_channels(cfg):
-        L.append(f"| {e['finger']} | {_pin(cfg, e['pin'])} | #{e['module']} | {e['channel']}-IA | "
-                 f"{e['channel']}-IB = GND | {e['gain']} |")
+        L.append(
+            f"| {e['finger']} | {_pin(cfg, e['pin'])} | #{e['module']} | {e['channel']}-IA | "
+            f"{e['channel']}-IB = GND | {e['gain']} |"
+        )
     n_mod = -(-len(FINGERS) // L9110S_CHANNELS_PER_MODULE)
     L += ["", f"{n_mod} modules; the spare channel(s) stay unconnected.", ""]
 
     pb = power_budget(cfg)
-    L += ["### Power budget", "",
-          "Glove, all from the XIAO 3V3 rail, which is fed from USB VBUS (5 V):", "",
-          "| Load | Qty | Each (mA) | Total (mA) | Source |", "|---|---|---|---|---|"]
+    L += [
+        "### Power budget",
+        "",
+        "Glove, all from the XIAO 3V3 rail, which is fed from USB VBUS (5 V):",
+        "",
+        "| Load | Qty | Each (mA) | Total (mA) | Source |",
+        "|---|---|---|---|---|",
+    ]
     for name, n, a, src in pb["glove"]:
         L.append(f"| {name} | {n} | {a * 1000:.0f} | {n * a * 1000:.0f} | {src} |")
-    L += [f"| **Glove total, worst case** | | | **{pb['glove_total_a'] * 1000:.0f}** | |",
-          f"| Glove without ERMs | | | {pb['glove_no_erm_a'] * 1000:.0f} | |", "",
-          f"Worst case {pb['glove_total_a'] * 1000:.0f} mA against {USB2_PORT_A * 1000:.0f} mA from a USB 2.0 port "
-          f"({'exceeds it' if pb['glove_total_a'] > USB2_PORT_A else 'fits'}) and {USB3_PORT_A * 1000:.0f} mA from a USB 3 port "
-          f"({'exceeds it' if pb['glove_total_a'] > USB3_PORT_A else 'fits'}). "
-          f"Per L9110S channel: {ERM_A * 1000:.0f} mA of {L9110S_CONT_A * 1000:.0f} mA continuous.", "",
-          f"Forearm device, 5 V through the U2D2 Power Hub Board (max {U2D2_PHB_MAX_A:.0f} A):", "",
-          "| Load | Qty | Each (A) | Total (A) | Source |", "|---|---|---|---|---|",
-          f"| XL330-M288-T at stall, 5.0 V | {XL330_COUNT} | {XL330_STALL_A:.2f} | {pb['servo_stall_total_a']:.2f} | ROBOTIS e-Manual |",
-          f"| XL330-M288-T standby | {XL330_COUNT} | {XL330_STANDBY_A:.3f} | {pb['servo_standby_total_a']:.3f} | ROBOTIS e-Manual |",
-          "",
-          f"Size the 5 V supply for all four servos stalled plus {SUPPLY_MARGIN:.0%} margin: "
-          f"at least {pb['servo_stall_total_a'] * (1 + SUPPLY_MARGIN):.1f} A.", "", END]
+    L += [
+        f"| **Glove total, worst case** | | | **{pb['glove_total_a'] * 1000:.0f}** | |",
+        f"| Glove without ERMs | | | {pb['glove_no_erm_a'] * 1000:.0f} | |",
+        "",
+        f"Worst case {pb['glove_total_a'] * 1000:.0f} mA against {USB2_PORT_A * 1000:.0f} mA from a USB 2.0 port "
+        f"({'exceeds it' if pb['glove_total_a'] > USB2_PORT_A else 'fits'}) and {USB3_PORT_A * 1000:.0f} mA from a USB 3 port "
+        f"({'exceeds it' if pb['glove_total_a'] > USB3_PORT_A else 'fits'}). "
+        f"Per L9110S channel: {ERM_A * 1000:.0f} mA of {L9110S_CONT_A * 1000:.0f} mA continuous.",
+        "",
+        f"Forearm device, 5 V through the U2D2 Power Hub Board (max {U2D2_PHB_MAX_A:.0f} A):",
+        "",
+        "| Load | Qty | Each (A) | Total (A) | Source |",
+        "|---|---|---|---|---|",
+        f"| XL330-M288-T at stall, 5.0 V | {XL330_COUNT} | {XL330_STALL_A:.2f} | {pb['servo_stall_total_a']:.2f} | ROBOTIS e-Manual |",
+        f"| XL330-M288-T standby | {XL330_COUNT} | {XL330_STANDBY_A:.3f} | {pb['servo_standby_total_a']:.3f} | ROBOTIS e-Manual |",
+        "",
+        f"Size the 5 V supply for all four servos stalled plus {SUPPLY_MARGIN:.0%} margin: "
+        f"at least {pb['servo_stall_total_a'] * (1 + SUPPLY_MARGIN):.1f} A.",
+        "",
+        END,
+    ]
     return "\n".join(L)
 
 
@@ -239,7 +284,7 @@ def extract(md: str) -> str:
     i, j = md.find(BEGIN), md.find(END)
     if i < 0 or j < 0 or j < i:
         raise WiringError("wiring.md has no generated block (markers missing); run `make wiring`")
-    return md[i:j + len(END)]
+    return md[i : j + len(END)]
 
 
 def update(md: str, block: str) -> str:
@@ -263,8 +308,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{args.wiring}: up to date")
         return 0
     if args.check:
-        sys.stdout.writelines(difflib.unified_diff(
-            current.splitlines(True), block.splitlines(True), "wiring.md", "generated from config"))
+        sys.stdout.writelines(
+            difflib.unified_diff(current.splitlines(True), block.splitlines(True), "wiring.md", "generated from config")
+        )
         print(f"\nerror: {args.wiring} differs from {args.config}; run `make wiring`", file=sys.stderr)
         return 1
     args.wiring.write_text(update(md, block), encoding="utf-8")

@@ -30,6 +30,7 @@ class StlError(ValueError):
 
 # ---------------------------------------------------------------- reading / writing
 
+
 def read_stl(path: str | Path) -> np.ndarray:
     """Triangles of an STL file as an (n, 3, 3) float64 array (vertex coordinates)."""
     path = Path(path)
@@ -37,13 +38,16 @@ def read_stl(path: str | Path) -> np.ndarray:
     if len(data) >= 84:
         (n,) = struct.unpack_from("<I", data, 80)
         if len(data) == 84 + 50 * n:
-            rec = np.frombuffer(data, dtype=np.dtype([("n", "<f4", 3), ("v", "<f4", (3, 3)),
-                                                      ("attr", "<u2")]), count=n, offset=84)
+            rec = np.frombuffer(
+                data, dtype=np.dtype([("n", "<f4", 3), ("v", "<f4", (3, 3)), ("attr", "<u2")]), count=n, offset=84
+            )
             return rec["v"].astype(np.float64)
     if data.lstrip()[:5].lower() == b"solid":
         return _read_ascii(path, data)
-    raise StlError(f"{path}: neither a binary STL (size {len(data)} does not match its triangle "
-                   "count) nor an ASCII STL (no 'solid' header)")
+    raise StlError(
+        f"{path}: neither a binary STL (size {len(data)} does not match its triangle "
+        "count) nor an ASCII STL (no 'solid' header)"
+    )
 
 
 def _read_ascii(path: Path, data: bytes) -> np.ndarray:
@@ -88,6 +92,7 @@ def write_stl(path: str | Path, tris: np.ndarray, ascii: bool = False, name: str
 
 # ---------------------------------------------------------------- topology
 
+
 def weld(tris: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Merge identical vertex coordinates: (vertices (m, 3), faces (n, 3) int)."""
     verts, inv = np.unique(tris.reshape(-1, 3), axis=0, return_inverse=True)
@@ -99,11 +104,11 @@ class MeshReport:
     triangles: int
     vertices: int
     edges: int
-    boundary_edges: int          # used by one triangle
-    nonmanifold_edges: int       # used by three or more
-    misoriented_edges: int       # a directed edge used twice: neighbours disagree on orientation
+    boundary_edges: int  # used by one triangle
+    nonmanifold_edges: int  # used by three or more
+    misoriented_edges: int  # a directed edge used twice: neighbours disagree on orientation
     degenerate_triangles: int
-    nonmanifold_vertices: int    # fan is not a single disc
+    nonmanifold_vertices: int  # fan is not a single disc
     volume_mm3: float
     euler: int
     problems: list[str] = field(default_factory=list)
@@ -117,8 +122,9 @@ def check_mesh(tris: np.ndarray, area_eps: float = 1e-12) -> MeshReport:
     verts, faces = weld(tris)
     n = len(faces)
     degenerate = (faces[:, 0] == faces[:, 1]) | (faces[:, 1] == faces[:, 2]) | (faces[:, 0] == faces[:, 2])
-    area2 = np.linalg.norm(np.cross(verts[faces[:, 1]] - verts[faces[:, 0]],
-                                    verts[faces[:, 2]] - verts[faces[:, 0]]), axis=1)
+    area2 = np.linalg.norm(
+        np.cross(verts[faces[:, 1]] - verts[faces[:, 0]], verts[faces[:, 2]] - verts[faces[:, 0]]), axis=1
+    )
     degenerate |= area2 <= area_eps
     directed = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
     und = np.sort(directed, axis=1)
@@ -131,12 +137,25 @@ def check_mesh(tris: np.ndarray, area_eps: float = 1e-12) -> MeshReport:
     v0, v1, v2 = verts[faces[:, 0]], verts[faces[:, 1]], verts[faces[:, 2]]
     volume = float(np.einsum("ij,ij->i", v0, np.cross(v1, v2)).sum() / 6.0)
     euler = len(verts) - len(und_counts) + n
-    rep = MeshReport(n, len(verts), len(und_counts), boundary, nonmanifold, misoriented,
-                     int(degenerate.sum()), bad_vertices, volume, euler)
-    for label, count in (("boundary edges (holes)", boundary), ("edges shared by >2 triangles", nonmanifold),
-                         ("inconsistently oriented edges", misoriented),
-                         ("degenerate triangles", rep.degenerate_triangles),
-                         ("non-manifold vertices", bad_vertices)):
+    rep = MeshReport(
+        n,
+        len(verts),
+        len(und_counts),
+        boundary,
+        nonmanifold,
+        misoriented,
+        int(degenerate.sum()),
+        bad_vertices,
+        volume,
+        euler,
+    )
+    for label, count in (
+        ("boundary edges (holes)", boundary),
+        ("edges shared by >2 triangles", nonmanifold),
+        ("inconsistently oriented edges", misoriented),
+        ("degenerate triangles", rep.degenerate_triangles),
+        ("non-manifold vertices", bad_vertices),
+    ):
         if count:
             rep.problems.append(f"{count} {label}")
     if n == 0:
@@ -175,6 +194,7 @@ def _nonmanifold_vertices(faces: np.ndarray, n_verts: int) -> int:
 
 # ---------------------------------------------------------------- ray casting
 
+
 def ray_distances(tris: np.ndarray, origin, direction, eps: float = 1e-9) -> np.ndarray:
     """Sorted distances along a unit ray to every triangle it crosses (Moller-Trumbore)."""
     o = np.asarray(origin, dtype=np.float64)
@@ -206,11 +226,12 @@ def nearest_hit(tris: np.ndarray, origin, direction) -> float:
 
 # ---------------------------------------------------------------- pockets
 
+
 @dataclass
 class PocketReport:
     name: str
     problems: list[str]
-    min_clearance_mm: float      # smallest measured wall gap to the component, over all probes
+    min_clearance_mm: float  # smallest measured wall gap to the component, over all probes
     max_clearance_mm: float
     depth_mm: float
 
@@ -227,9 +248,15 @@ def _expected_wall(shape: str, half_x: float, half_y: float, radius: float, thet
     return min(cand)
 
 
-def check_pocket(tris: np.ndarray, pocket: dict, component: dict, slack_mm: float = 0.05,
-                 round_allowance_mm: float = 0.02, step_deg: float = 30.0,
-                 depth_fractions=(0.15, 0.5, 0.85)) -> PocketReport:
+def check_pocket(
+    tris: np.ndarray,
+    pocket: dict,
+    component: dict,
+    slack_mm: float = 0.05,
+    round_allowance_mm: float = 0.02,
+    step_deg: float = 30.0,
+    depth_fractions=(0.15, 0.5, 0.85),
+) -> PocketReport:
     """Measure one pocket of a part by ray casting and compare it with its component.
 
     At several depths, rays from the pocket axis in every `step_deg` direction
@@ -289,8 +316,7 @@ def check_pocket(tris: np.ndarray, pocket: dict, component: dict, slack_mm: floa
     mouth = nearest_hit(tris, origin - n * depth * 0.5, n)
     if not math.isinf(mouth):
         problems.append(f"{name}: mouth is covered {mouth - depth * 0.5:.3f} mm above the opening plane")
-    return PocketReport(name, problems, min(gaps) if gaps else math.nan,
-                        max(gaps) if gaps else math.nan, floor)
+    return PocketReport(name, problems, min(gaps) if gaps else math.nan, max(gaps) if gaps else math.nan, floor)
 
 
 def main(argv: list[str]) -> int:

@@ -36,8 +36,12 @@ HZ = 100
 T_REST = 1.0  # flat hand, still: ZERO runs here
 T_BLEND = 1.0  # flat -> the motion's first pose
 SETTLE = 0.5
-MODES = (("gyro-only", F.MODE_GYRO), ("acc-only", F.MODE_ACC), ("fixed-alpha", F.MODE_FIXED),
-         ("adaptive", F.MODE_ADAPTIVE))
+MODES = (
+    ("gyro-only", F.MODE_GYRO),
+    ("acc-only", F.MODE_ACC),
+    ("fixed-alpha", F.MODE_FIXED),
+    ("adaptive", F.MODE_ADAPTIVE),
+)
 
 
 def with_lead_in(motion):
@@ -54,6 +58,7 @@ def with_lead_in(motion):
             p.pinch_mm = 40.0 + c * (q.pinch_mm - 40.0)
             return
         motion(t - T_REST - T_BLEND, p)
+
     return f
 
 
@@ -105,8 +110,11 @@ def run_filter(raw, mode):
         if i == 5:
             fu.start_zero()
         fu.update(imus, 1_000_000 // HZ)
-        out.append([b / 1e4 for b in fu.bend_e4] + [fu.thumb_bend_e4 / 1e4, fu.thumb_rot_e4 / 1e4]
-                   + [f.theta / 1e4 for f in fu.filt[1:]])
+        out.append(
+            [b / 1e4 for b in fu.bend_e4]
+            + [fu.thumb_bend_e4 / 1e4, fu.thumb_rot_e4 / 1e4]
+            + [f.theta / 1e4 for f in fu.filt[1:]]
+        )
         beta.append(sum(f.beta for f in fu.filt[1:]) / (4 * 32768.0))
     return out, beta
 
@@ -125,18 +133,35 @@ NOISE_NOTE = """   sensor model (glovefw_sim/handmodel.py Noise(), per axis, per
 
 
 def accuracy(motion_s, seeds):
-    print("== 1. bend accuracy (deg) on the same JY61P-class data, %d Hz, %.0f s per motion, mean over seeds %s"
-          % (HZ, motion_s, ",".join(map(str, seeds))))
+    print(
+        "== 1. bend accuracy (deg) on the same JY61P-class data, %d Hz, %.0f s per motion, mean over seeds %s"
+        % (HZ, motion_s, ",".join(map(str, seeds)))
+    )
     print(NOISE_NOTE)
     print("   baselines are the plain methods (no deadband, no rest calibration, no bias estimate); the adaptive")
-    print("   filter as shipped uses a %.1f deg/s deadband, the online bias integral and the rest calibration;"
-          % DEFAULTS["fusion"]["gyro_deadband_dps"])
-    print("   all start from the same ZERO. rms/max = output (after the 6-sample moving average) over the four fingers;")
+    print(
+        "   filter as shipped uses a %.1f deg/s deadband, the online bias integral and the rest calibration;"
+        % DEFAULTS["fusion"]["gyro_deadband_dps"]
+    )
+    print(
+        "   all start from the same ZERO. rms/max = output (after the 6-sample moving average) over the four fingers;"
+    )
     print("   pre-MA = rms of the complementary filter itself, before the moving average; thumb bend/rot = rms;")
-    print("   acc w = mean accelerometer weight 1 - alpha per step over the motion (fixed-alpha: 1 - alpha_min = %.3f)"
-          % (1.0 - DEFAULTS["fusion"]["alpha_min"]))
-    hdr = "%-14s %-12s %8s %8s %8s %10s %9s %7s %11s" % ("motion", "filter", "rms", "max", "pre-MA", "thumb bend",
-                                                         "thumb rot", "acc w", "change max")
+    print(
+        "   acc w = mean accelerometer weight 1 - alpha per step over the motion (fixed-alpha: 1 - alpha_min = %.3f)"
+        % (1.0 - DEFAULTS["fusion"]["alpha_min"])
+    )
+    hdr = "%-14s %-12s %8s %8s %8s %10s %9s %7s %11s" % (
+        "motion",
+        "filter",
+        "rms",
+        "max",
+        "pre-MA",
+        "thumb bend",
+        "thumb rot",
+        "acc w",
+        "change max",
+    )
     print(hdr)
     print("-" * len(hdr))
     start = int((T_REST + T_BLEND + SETTLE) * HZ)
@@ -164,9 +189,10 @@ def accuracy(motion_s, seeds):
         for label, _ in MODES:
             rms, mx, trms, change, rrms, bmean, prms = acc[label]
             results[(name, label)] = (rms, mx, change, trms, rrms)
-            print("%-14s %-12s %8.2f %8.2f %8.2f %10.2f %9.2f %7.4f %11s" % (
-                name, label, rms, mx, prms, trms, rrms, bmean,
-                "%.2f" % change if name == "hand_rotation" else "-"))
+            print(
+                "%-14s %-12s %8.2f %8.2f %8.2f %10.2f %9.2f %7.4f %11s"
+                % (name, label, rms, mx, prms, trms, rrms, bmean, "%.2f" % change if name == "hand_rotation" else "-")
+            )
         print()
     ok = True
     for name in ("fast_flexion", "hand_rotation", "pinch", "slow_flexion"):
@@ -180,21 +206,29 @@ def accuracy(motion_s, seeds):
             verdict = "FAIL"
         if name in ("fast_flexion", "hand_rotation", "pinch"):
             ok &= verdict == "PASS"
-        print("target: adaptive beats every baseline on %-13s: %s (adaptive %.3f, best baseline %.3f)%s" % (
-            name, verdict, a, best_other, "" if name != "slow_flexion" else " [not a dynamic set]"))
+        print(
+            "target: adaptive beats every baseline on %-13s: %s (adaptive %.3f, best baseline %.3f)%s"
+            % (name, verdict, a, best_other, "" if name != "slow_flexion" else " [not a dynamic set]")
+        )
     for name, lim in (("slow_flexion", 3.0), ("fast_flexion", 6.0)):
         r = results[(name, "adaptive")][0]
         ok &= r <= lim
         print("target: adaptive RMS <= %.0f deg on %-13s: %s (%.2f)" % (lim, name, "PASS" if r <= lim else "FAIL", r))
     ch = results[("hand_rotation", "adaptive")][2]
     ok &= ch <= 3.0
-    print("target: whole-hand rotation changes the bend by <= 3 deg: %s (max change %.2f deg over all seeds)" % (
-        "PASS" if ch <= 3.0 else "FAIL", ch))
-    worst = max(max(results[(n, "adaptive")][3], results[(n, "adaptive")][4])
-                for n in ("slow_flexion", "fast_flexion", "hand_rotation", "pinch"))
+    print(
+        "target: whole-hand rotation changes the bend by <= 3 deg: %s (max change %.2f deg over all seeds)"
+        % ("PASS" if ch <= 3.0 else "FAIL", ch)
+    )
+    worst = max(
+        max(results[(n, "adaptive")][3], results[(n, "adaptive")][4])
+        for n in ("slow_flexion", "fast_flexion", "hand_rotation", "pinch")
+    )
     ok &= worst <= 5.0
-    print("target: adaptive thumb bend and rotation RMS <= 5 deg on every motion: %s (worst %.2f)" % (
-        "PASS" if worst <= 5.0 else "FAIL", worst))
+    print(
+        "target: adaptive thumb bend and rotation RMS <= 5 deg on every motion: %s (worst %.2f)"
+        % ("PASS" if worst <= 5.0 else "FAIL", worst)
+    )
     return ok
 
 
@@ -203,8 +237,10 @@ def stream(duration_s):
     from glovity.devices.glove.twin import GloveTwin
 
     print("\n== 2. glove twin -> pty -> GloveLink, %.0f s per rate" % duration_s)
-    print("%-8s %10s %8s %7s %7s %6s %8s %9s" % ("loop_hz", "rate_hz", "states", "drops", "crc", "gaps", "missing",
-                                               "overruns"))
+    print(
+        "%-8s %10s %8s %7s %7s %6s %8s %9s"
+        % ("loop_hz", "rate_hz", "states", "drops", "crc", "gaps", "missing", "overruns")
+    )
     ok = True
     for hz in (100, 200):
         with GloveTwin(motion="demo", loop_hz=hz) as twin:
@@ -233,9 +269,20 @@ def stream(duration_s):
                 gaps = st["gaps"] - st0["gaps"] + seen["gaps"]
                 good = drops == 0 and crc == 0 and gaps == 0 and abs(rate - hz) < 0.02 * hz
                 ok &= good
-                print("%-8d %10.2f %8d %7d %7d %6d %8d %9d   %s" % (
-                    hz, rate, seen["n"], drops, crc, gaps, st["missing_frames"] - st0["missing_frames"],
-                    s1.overruns, "PASS" if good else "FAIL"))
+                print(
+                    "%-8d %10.2f %8d %7d %7d %6d %8d %9d   %s"
+                    % (
+                        hz,
+                        rate,
+                        seen["n"],
+                        drops,
+                        crc,
+                        gaps,
+                        st["missing_frames"] - st0["missing_frames"],
+                        s1.overruns,
+                        "PASS" if good else "FAIL",
+                    )
+                )
     return ok
 
 
@@ -248,8 +295,13 @@ def _stats(link):
             time.sleep(0.01)
     dec = link._decoder
     st = link._stats
-    return {"drops": dec.dropped, "crc_errors": dict(dec.errors)["crc"], "gaps": st.gaps,
-            "missing_frames": st.missing_frames, "states": st.states}
+    return {
+        "drops": dec.dropped,
+        "crc_errors": dict(dec.errors)["crc"],
+        "gaps": st.gaps,
+        "missing_frames": st.missing_frames,
+        "states": st.states,
+    }
 
 
 MP_SNIPPET = r"""
@@ -312,8 +364,10 @@ def mp_loop():
         _, n, alloc, fails, us = line[0].split()
         good = int(alloc) == 0 and int(fails) == 0
         ok &= good
-        print("%-8s %12s %16s %14s   heap_lock failures %s   %s" % (interp, n, alloc, us, fails,
-                                                                     "PASS" if good else "FAIL"))
+        print(
+            "%-8s %12s %16s %14s   heap_lock failures %s   %s"
+            % (interp, n, alloc, us, fails, "PASS" if good else "FAIL")
+        )
     print("   (x86 host; the ESP32-S3 at 240 MHz is slower: time it on first hardware, UNCONFIRMED)")
     return ok
 
@@ -321,8 +375,12 @@ def mp_loop():
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--duration-s", type=float, default=60.0, help="stream test length per rate (default 60)")
-    ap.add_argument("--motion-s", type=float, default=180.0,
-                    help="length of each scripted motion (default 180: a session of minutes, so gyro drift shows)")
+    ap.add_argument(
+        "--motion-s",
+        type=float,
+        default=180.0,
+        help="length of each scripted motion (default 180: a session of minutes, so gyro drift shows)",
+    )
     ap.add_argument("--seeds", default="3,5,11", help="sensor-noise seeds averaged (default 3,5,11)")
     ap.add_argument("--skip-stream", action="store_true")
     ap.add_argument("--skip-mp", action="store_true")

@@ -85,8 +85,9 @@ class SyntheticGlove:
             bend = 45 + 45 * phase
             pinch = max(0.0, math.sin(2 * math.pi * 0.2 * t_dev)) ** 4
             now = time.monotonic()
-            s = self.GloveState(seq, t_dev, now, (bend,) * 4, bend * 0.5, 20.0, pinch, 0,
-                                (True,) * 6, (0.0,) * 5, 1000, 0, 0)
+            s = self.GloveState(
+                seq, t_dev, now, (bend,) * 4, bend * 0.5, 20.0, pinch, 0, (True,) * 6, (0.0,) * 5, 1000, 0, 0
+            )
             self.last_t = now
             for fn in list(self.listeners):
                 fn(s)
@@ -108,6 +109,7 @@ def main() -> int:
     if mode == "auto":
         try:
             import glovity.devices.glove.twin  # noqa: F401
+
             mode = "twin"
         except ImportError:
             mode = "synthetic"
@@ -154,45 +156,66 @@ def main() -> int:
         if glove_twin:
             glove_twin.stop()
 
-    print(f"bench_hand: glove={mode}{' at %.0f Hz' % args.glove_hz if mode == 'synthetic' else ''}, "
-          f"RH56 twin with 115200 bps wire time, {dt:.1f} s")
-    print(f"  glove frame arrival -> ANGLE_SET bytes: n={len(lat)}  p50 {pct(lat, 0.5) * 1e3:.3f} ms  "
-          f"p99 {pct(lat, 0.99) * 1e3:.3f} ms  max {max(lat) * 1e3 if lat else float('nan'):.3f} ms  "
-          f"(target p99 < 1 ms)")
+    print(
+        f"bench_hand: glove={mode}{' at %.0f Hz' % args.glove_hz if mode == 'synthetic' else ''}, "
+        f"RH56 twin with 115200 bps wire time, {dt:.1f} s"
+    )
+    print(
+        f"  glove frame arrival -> ANGLE_SET bytes: n={len(lat)}  p50 {pct(lat, 0.5) * 1e3:.3f} ms  "
+        f"p99 {pct(lat, 0.99) * 1e3:.3f} ms  max {max(lat) * 1e3 if lat else float('nan'):.3f} ms  "
+        f"(target p99 < 1 ms)"
+    )
     host = [a - b for a, b in zip(lat, wait)]
-    print(f"    of which host processing (arrival -> command queued): p50 {pct(host, 0.5) * 1e3:.3f} ms  "
-          f"p99 {pct(host, 0.99) * 1e3:.3f} ms")
-    print(f"    and bus wait (queued -> bytes out, incl. a read in flight): p50 {pct(wait, 0.5) * 1e3:.3f} ms  "
-          f"p99 {pct(wait, 0.99) * 1e3:.3f} ms  frames that waited > 1 ms: "
-          f"{sum(w > 1e-3 for w in wait) / max(1, len(wait)) * 100:.1f} %")
+    print(
+        f"    of which host processing (arrival -> command queued): p50 {pct(host, 0.5) * 1e3:.3f} ms  "
+        f"p99 {pct(host, 0.99) * 1e3:.3f} ms"
+    )
+    print(
+        f"    and bus wait (queued -> bytes out, incl. a read in flight): p50 {pct(wait, 0.5) * 1e3:.3f} ms  "
+        f"p99 {pct(wait, 0.99) * 1e3:.3f} ms  frames that waited > 1 ms: "
+        f"{sum(w > 1e-3 for w in wait) / max(1, len(wait)) * 100:.1f} %"
+    )
     if len(during) == len(wait):  # both appended together (unless the deque wrapped mid-read)
-        for kind, label in (("read", "a read in flight"), ("write", "a write in flight"),
-                            ("", "the bus idle (thread wake-up)")):
+        for kind, label in (
+            ("read", "a read in flight"),
+            ("write", "a write in flight"),
+            ("", "the bus idle (thread wake-up)"),
+        ):
             ws = [w for w, d in zip(wait, during) if d == kind]
             slow = sum(w > 1e-3 for w in ws)
-            print(f"      frames that came with {label}: {len(ws) / max(1, len(wait)) * 100:.1f} %, "
-                  f"their wait p99 {pct(ws, 0.99) * 1e3:.3f} ms, > 1 ms: {slow / max(1, len(wait)) * 100:.1f} % "
-                  f"of all frames")
+            print(
+                f"      frames that came with {label}: {len(ws) / max(1, len(wait)) * 100:.1f} %, "
+                f"their wait p99 {pct(ws, 0.99) * 1e3:.3f} ms, > 1 ms: {slow / max(1, len(wait)) * 100:.1f} % "
+                f"of all frames"
+            )
     if offsets:
         late = [o - min(offsets) for o in offsets]
-        print(f"  glove frames' arrival after their device time, above the fastest (pty transport and "
-              f"reader thread; a reader busy writing shows here): p50 {pct(late, 0.5) * 1e3:.3f} ms  "
-              f"p99 {pct(late, 0.99) * 1e3:.3f} ms")
+        print(
+            f"  glove frames' arrival after their device time, above the fastest (pty transport and "
+            f"reader thread; a reader busy writing shows here): p50 {pct(late, 0.5) * 1e3:.3f} ms  "
+            f"p99 {pct(late, 0.99) * 1e3:.3f} ms"
+        )
     print(f"  ANGLE_SET writes done on the glove reader's thread (bus idle): {st.get('caller_writes', 0)}")
-    print(f"  reads deferred to keep the bus free for the next frame: {st.get('reads_deferred', 0)} "
-          f"(glove period {st.get('frame_period_ms')} ms, early-arrival margin {st.get('early_margin_ms')} ms)")
+    print(
+        f"  reads deferred to keep the bus free for the next frame: {st.get('reads_deferred', 0)} "
+        f"(glove period {st.get('frame_period_ms')} ms, early-arrival margin {st.get('early_margin_ms')} ms)"
+    )
     if synth:
         ls = synth.listener_s
-        print(f"  listener (retarget + command) on the reader thread: p50 {pct(ls, 0.5) * 1e6:.1f} us  "
-              f"p99 {pct(ls, 0.99) * 1e6:.1f} us")
-    print(f"  hand writes {writes / dt:.1f}/s   force reads {forces / dt:.1f}/s   haptics to glove "
-          f"{hap / dt:.1f}/s")
-    errs = {k: v for k, v in st.items() if k.startswith("RH56") or k in ("faults", "hand_timeouts",
-                                                                           "hand_bad_checksums")}
+        print(
+            f"  listener (retarget + command) on the reader thread: p50 {pct(ls, 0.5) * 1e6:.1f} us  "
+            f"p99 {pct(ls, 0.99) * 1e6:.1f} us"
+        )
+    print(f"  hand writes {writes / dt:.1f}/s   force reads {forces / dt:.1f}/s   haptics to glove {hap / dt:.1f}/s")
+    errs = {
+        k: v for k, v in st.items() if k.startswith("RH56") or k in ("faults", "hand_timeouts", "hand_bad_checksums")
+    }
     print(f"  bus faults: {errs or 'none'}")
     busy = st.get("commands_during_transaction", 0)
-    print(f"  glove frames that arrived while a bus transaction was in flight: {busy} "
-          f"({busy / max(1, st['writes']) * 100:.1f} % of writes, whole run)")
+    print(
+        f"  glove frames that arrived while a bus transaction was in flight: {busy} "
+        f"({busy / max(1, st['writes']) * 100:.1f} % of writes, whole run)"
+    )
     return 0
 
 

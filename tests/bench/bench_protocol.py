@@ -7,7 +7,6 @@ of a core at 200 Hz); 0 bytes allocated per firmware encode.
 """
 
 import argparse
-import subprocess
 import sys
 import tempfile
 import time
@@ -68,14 +67,14 @@ def host_decode(n_frames: int, repeats: int) -> tuple[float, float]:
         dec = codec.StreamDecoder()
         t0 = time.perf_counter()
         for i in range(0, len(blob), 4096):  # as a serial port delivers chunks
-            dec.feed(blob[i:i + 4096])
+            dec.feed(blob[i : i + 4096])
         dt = time.perf_counter() - t0
         assert dec.frames == n_frames and dec.dropped == 0
         best_stream = max(best_stream, n_frames / dt)
         dec = codec.StreamDecoder()
         t0 = time.perf_counter()
         for i in range(0, len(blob), 4096):
-            for j, d in enumerate(dec.feed(blob[i:i + 4096])):
+            for j, d in enumerate(dec.feed(blob[i : i + 4096])):
                 state_from_decoded(d, j, 0.0, 0.0)
         dt = time.perf_counter() - t0
         best_state = max(best_state, n_frames / dt)
@@ -85,8 +84,11 @@ def host_decode(n_frames: int, repeats: int) -> tuple[float, float]:
 def firmware(interp: str) -> tuple[int, int, float] | None:
     import run_mp
 
-    hap = [v for v in __import__("json").loads((REPO / "protocol/vectors/frames.json").read_text())["vectors"]
-           if v["name"] == "haptics"][0]["wire_hex"]
+    hap = [
+        v
+        for v in __import__("json").loads((REPO / "protocol/vectors/frames.json").read_text())["vectors"]
+        if v["name"] == "haptics"
+    ][0]["wire_hex"]
     with tempfile.TemporaryDirectory() as tmp:
         lib = run_mp.compile_tree(Path(tmp) / "lib")
         res = run_mp.run_code(_MP.replace("HAPTICS", repr(hap)), interp, lib, timeout_s=300)
@@ -114,8 +116,10 @@ def main() -> int:
             print(f"  firmware on {interp}: FAILED")
             return 1
         a_enc, a_parse, us = r
-        print(f"  firmware {interp:4}: bytes allocated per 200 send_state {a_enc}, per 50 command parses {a_parse} "
-              f"(target 0); send_state {us:.1f} us/frame on this host")
+        print(
+            f"  firmware {interp:4}: bytes allocated per 200 send_state {a_enc}, per 50 command parses {a_parse} "
+            f"(target 0); send_state {us:.1f} us/frame on this host"
+        )
     return 0
 
 

@@ -48,8 +48,14 @@ def cpu_split() -> tuple[set[int], set[int]] | None:
 
 def spawn_twin(args: list[str], cpus: set[int] | None = None):
     env = dict(os.environ, PYTHONUNBUFFERED="1")
-    proc = subprocess.Popen([sys.executable, "-m", "glovity", "twin", *args], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, env=env, cwd=str(REPO))
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "glovity", "twin", *args],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=env,
+        cwd=str(REPO),
+    )
     if cpus:
         try:
             os.sched_setaffinity(proc.pid, cpus)  # the emulated devices do not compete with the host path
@@ -87,15 +93,18 @@ def run_one(baud: int, duration_s: float, fast_sync_read: bool, pin: bool = True
     fa_proc, fa_info = spawn_twin(["forearm", "--baud", str(baud), "--return-delay-time", "0"], twin_cpus)
     try:
         ft = FT300(FT300Config(port=ft_info["port"]))
-        fa = Forearm(ForearmConfig(port=fa_info["port"], baud=baud, ramp_s=0.5, fast_sync_read=fast_sync_read),
-                     calibration=default_calibration([1, 2, 3, 4], "bench"))
+        fa = Forearm(
+            ForearmConfig(port=fa_info["port"], baud=baud, ramp_s=0.5, fast_sync_read=fast_sync_read),
+            calibration=default_calibration([1, 2, 3, 4], "bench"),
+        )
         ft.connect()
         fa.connect()
         cfg = load_map_config()
         mapper = WrenchMapper(cfg.with_servo_limits(fa.neutral_deg, fa.min_deg, fa.max_deg))
         n_window = int(duration_s * 110) + 100
-        path = WrenchPath(ft, fa, mapper, DynamicWindowFilter(cfg.filter),
-                          config=WrenchPathConfig(latency_window=n_window))
+        path = WrenchPath(
+            ft, fa, mapper, DynamicWindowFilter(cfg.filter), config=WrenchPathConfig(latency_window=n_window)
+        )
         frames0 = ft.stats["frames"]
         t0 = time.monotonic()
         path.start()
@@ -138,8 +147,9 @@ def main(argv=None) -> int:
     ap.add_argument("--duration-s", type=float, default=60.0, help="seconds per baud (default 60)")
     ap.add_argument("--bauds", default="1000000,4000000", help="comma-separated bauds (default 1000000,4000000)")
     ap.add_argument("--sync-read", action="store_true", help="status by plain sync read instead of fast sync read")
-    ap.add_argument("--no-pin", action="store_true",
-                    help="do not pin the twins to the last CPU and the path to the others")
+    ap.add_argument(
+        "--no-pin", action="store_true", help="do not pin the twins to the last CPU and the path to the others"
+    )
     ap.add_argument("--json", action="store_true", help="print one JSON object per baud")
     args = ap.parse_args(argv)
     bauds = [int(b) for b in args.bauds.split(",")]
@@ -157,20 +167,28 @@ def main(argv=None) -> int:
         for r in rows:
             print(json.dumps(r))
         return 0
-    print(f"wrench path: FT frame arrival -> sync-write bytes written (host side, twins in separate "
-          f"processes, {args.duration_s:g} s per baud)")
-    print(f"{'baud':>9} {'status read':>15} {'cycles':>7} {'rate Hz':>8} {'missed':>6} {'p50 ms':>7} "
-          f"{'p99 ms':>7} {'max ms':>7} {'late':>5} {'stale':>5} {'+wire ms':>8}  p99<1ms  100Hz")
+    print(
+        f"wrench path: FT frame arrival -> sync-write bytes written (host side, twins in separate "
+        f"processes, {args.duration_s:g} s per baud)"
+    )
+    print(
+        f"{'baud':>9} {'status read':>15} {'cycles':>7} {'rate Hz':>8} {'missed':>6} {'p50 ms':>7} "
+        f"{'p99 ms':>7} {'max ms':>7} {'late':>5} {'stale':>5} {'+wire ms':>8}  p99<1ms  100Hz"
+    )
     for r in rows:
         ok_lat = "yes" if r["p99_ms"] is not None and r["p99_ms"] < 1.0 else "NO"
         ok_rate = "yes" if r["rate_hz"] >= 99.0 and r["missed_frames"] == 0 and r["late_cycles"] == 0 else "NO"
-        print(f"{r['baud']:>9} {r['read']:>15} {r['cycles']:>7} {r['rate_hz']:>8.2f} {r['missed_frames']:>6} "
-              f"{r['p50_ms']:>7.3f} {r['p99_ms']:>7.3f} {r['max_ms']:>7.3f} {r['late_cycles']:>5} "
-              f"{r['stale_events']:>5} {r['wire_ms_computed']:>8.3f}  {ok_lat:>7}  {ok_rate:>5}")
+        print(
+            f"{r['baud']:>9} {r['read']:>15} {r['cycles']:>7} {r['rate_hz']:>8.2f} {r['missed_frames']:>6} "
+            f"{r['p50_ms']:>7.3f} {r['p99_ms']:>7.3f} {r['max_ms']:>7.3f} {r['late_cycles']:>5} "
+            f"{r['stale_events']:>5} {r['wire_ms_computed']:>8.3f}  {ok_lat:>7}  {ok_rate:>5}"
+        )
     r0 = rows[0]
-    print(f"host: {r0['cpus']} CPUs, twins {'pinned to the last CPU' if r0['pinned'] else 'not pinned'}, "
-          f"1-min load average at the end {', '.join(str(r['loadavg_1min']) for r in rows)} "
-          "(other work on the machine shows up in p99/max)")
+    print(
+        f"host: {r0['cpus']} CPUs, twins {'pinned to the last CPU' if r0['pinned'] else 'not pinned'}, "
+        f"1-min load average at the end {', '.join(str(r['loadavg_1min']) for r in rows)} "
+        "(other work on the machine shows up in p99/max)"
+    )
     print("late = cycles slower than one 10 ms frame; missed = FT frames the path did not process;")
     print("+wire = computed time of the 34-byte sync write on the wire (a pty has no baud), not included in p50/p99.")
     return 0

@@ -58,8 +58,12 @@ def compile_tree(out: Path, precompile: bool = True) -> Path:
             dst = out / rel
             dst.parent.mkdir(parents=True, exist_ok=True)
             if mpy:
-                subprocess.run([mpy, "-march=xtensawin", "-o", str(dst.with_suffix(".mpy")), str(src)],
-                               check=True, capture_output=True, text=True)
+                subprocess.run(
+                    [mpy, "-march=xtensawin", "-o", str(dst.with_suffix(".mpy")), str(src)],
+                    check=True,
+                    capture_output=True,
+                    text=True,
+                )
             else:
                 shutil.copy2(src, dst)
     for src in sorted(MP_DIR.rglob("*.py")):
@@ -78,8 +82,9 @@ def run_cpython(test: Path, timeout_s: float) -> subprocess.CompletedProcess:
         Path(tmp, "_mpenv.py").write_text(_mpenv(str(VECTORS), tmp))
         env = dict(os.environ, PYTHONPATH=os.pathsep.join([tmp, str(MP_DIR), str(FIRMWARE)]))
         code = f"import sys, mptest; sys.exit(1 if mptest.main({test.stem!r}) else 0)"
-        return subprocess.run([sys.executable, "-c", code], env=env, capture_output=True,
-                              text=True, timeout=timeout_s, cwd=tmp)
+        return subprocess.run(
+            [sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=timeout_s, cwd=tmp
+        )
 
 
 def run_unix(test: Path, timeout_s: float, lib: Path) -> subprocess.CompletedProcess:
@@ -87,8 +92,14 @@ def run_unix(test: Path, timeout_s: float, lib: Path) -> subprocess.CompletedPro
         Path(tmp, "_mpenv.py").write_text(_mpenv(str(VECTORS), tmp))
         env = dict(os.environ, MICROPYPATH=os.pathsep.join([tmp, str(lib), ".frozen"]))
         code = f"import sys, mptest; sys.exit(1 if mptest.main({test.stem!r}) else 0)"
-        return subprocess.run([tool("micropython"), "-X", "heapsize=8M", "-c", code], env=env,
-                              capture_output=True, text=True, timeout=timeout_s, cwd=tmp)
+        return subprocess.run(
+            [tool("micropython"), "-X", "heapsize=8M", "-c", code],
+            env=env,
+            capture_output=True,
+            text=True,
+            timeout=timeout_s,
+            cwd=tmp,
+        )
 
 
 def run_wasm(test: Path, timeout_s: float, lib: Path) -> subprocess.CompletedProcess:
@@ -108,8 +119,13 @@ def run_wasm(test: Path, timeout_s: float, lib: Path) -> subprocess.CompletedPro
         )
         manifest = Path(tmp, "manifest.json")
         manifest.write_text(json.dumps({"files": files, "code": code}))
-        return subprocess.run(["node", str(WASM_DIR / "run.mjs"), str(manifest)], capture_output=True,
-                              text=True, timeout=timeout_s, cwd=WASM_DIR)
+        return subprocess.run(
+            ["node", str(WASM_DIR / "run.mjs"), str(manifest)],
+            capture_output=True,
+            text=True,
+            timeout=timeout_s,
+            cwd=WASM_DIR,
+        )
 
 
 def run(test: Path, interp: str, timeout_s: float = 120.0, lib: Path | None = None) -> subprocess.CompletedProcess:
@@ -127,8 +143,9 @@ def run(test: Path, interp: str, timeout_s: float = 120.0, lib: Path | None = No
     raise ValueError(f"unknown interpreter {interp!r} (cpython, unix, wasm)")
 
 
-def run_code(code: str, interp: str, lib: Path, data: dict[str, bytes] | None = None,
-             timeout_s: float = 120.0) -> subprocess.CompletedProcess:
+def run_code(
+    code: str, interp: str, lib: Path, data: dict[str, bytes] | None = None, timeout_s: float = 120.0
+) -> subprocess.CompletedProcess:
     """Run a MicroPython snippet with the compiled firmware on sys.path.
 
     `data` files are placed in the current directory of the interpreter
@@ -138,26 +155,41 @@ def run_code(code: str, interp: str, lib: Path, data: dict[str, bytes] | None = 
     with tempfile.TemporaryDirectory() as tmp:
         for name, blob in data.items():
             Path(tmp, name).write_bytes(blob)
-        Path(tmp, "_mpenv.py").write_text(_mpenv("/vectors" if interp == "wasm" else str(VECTORS),
-                                                 "/data" if interp == "wasm" else tmp))
+        Path(tmp, "_mpenv.py").write_text(
+            _mpenv("/vectors" if interp == "wasm" else str(VECTORS), "/data" if interp == "wasm" else tmp)
+        )
         if interp == "unix":
             env = dict(os.environ, MICROPYPATH=os.pathsep.join([tmp, str(lib), ".frozen"]))
-            return subprocess.run([tool("micropython"), "-X", "heapsize=8M", "-c", code], env=env,
-                                  capture_output=True, text=True, timeout=timeout_s, cwd=tmp)
+            return subprocess.run(
+                [tool("micropython"), "-X", "heapsize=8M", "-c", code],
+                env=env,
+                capture_output=True,
+                text=True,
+                timeout=timeout_s,
+                cwd=tmp,
+            )
         if interp == "wasm":
             files = [[str(p), "/lib/" + str(p.relative_to(lib))] for p in sorted(lib.rglob("*")) if p.is_file()]
             files += [[str(Path(tmp, n)), "/data/" + n] for n in data]
             files.append([str(Path(tmp, "_mpenv.py")), "/lib/_mpenv.py"])
-            full = ("import os\ntry:\n    os.mkdir('/data')\nexcept OSError:\n    pass\n"
-                    "os.chdir('/data')\n" + code + "\n_rc = 0\n")
+            full = (
+                "import os\ntry:\n    os.mkdir('/data')\nexcept OSError:\n    pass\n"
+                "os.chdir('/data')\n" + code + "\n_rc = 0\n"
+            )
             manifest = Path(tmp, "manifest.json")
             manifest.write_text(json.dumps({"files": files, "code": full}))
-            return subprocess.run(["node", str(WASM_DIR / "run.mjs"), str(manifest)], capture_output=True,
-                                  text=True, timeout=timeout_s, cwd=WASM_DIR)
+            return subprocess.run(
+                ["node", str(WASM_DIR / "run.mjs"), str(manifest)],
+                capture_output=True,
+                text=True,
+                timeout=timeout_s,
+                cwd=WASM_DIR,
+            )
         if interp == "cpython":
             env = dict(os.environ, PYTHONPATH=os.pathsep.join([tmp, str(MP_DIR), str(FIRMWARE)]))
-            return subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
-                                  timeout=timeout_s, cwd=tmp)
+            return subprocess.run(
+                [sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=timeout_s, cwd=tmp
+            )
     raise ValueError(f"unknown interpreter {interp!r}")
 
 

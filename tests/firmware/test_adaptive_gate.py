@@ -29,7 +29,7 @@ def test_whole_hand_rotation_leans_on_the_gyro_and_the_accelerometer_returns_aft
     floor = round(DEFAULTS["fusion"]["acc_weight_floor"] * beta_max)
     moving, after, bends = [], [], []
     now = 0
-    for i in range(900):
+    for _i in range(900):
         now += 10000
         rig.push(now / 1e6)
         rig.app.step(now)

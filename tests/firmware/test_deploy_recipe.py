@@ -16,7 +16,6 @@ import re
 import select
 import shlex
 import shutil
-import signal
 import subprocess
 import sys
 import termios
@@ -32,9 +31,13 @@ BIN = Path(sys.executable).parent
 MICROPYTHON = BIN / "micropython"
 MPREMOTE = BIN / "mpremote"
 
-pytestmark = [pytest.mark.micropython,
-              pytest.mark.skipif(not (MICROPYTHON.exists() and MPREMOTE.exists()),
-                                 reason="micropython/mpremote not installed (make test installs them)")]
+pytestmark = [
+    pytest.mark.micropython,
+    pytest.mark.skipif(
+        not (MICROPYTHON.exists() and MPREMOTE.exists()),
+        reason="micropython/mpremote not installed (make test installs them)",
+    ),
+]
 
 
 def _raw_with_isig(fd: int) -> None:
@@ -63,9 +66,16 @@ class PtyBridge:
             os.set_blocking(fd, False)
         self.path = os.ttyname(self.b_slave)
         env = dict(os.environ, MICROPYPATH=micropypath)
-        self.proc = subprocess.Popen([str(MICROPYTHON), "-X", "heapsize=4M"], stdin=self.a_slave,
-                                     stdout=self.a_slave, stderr=self.a_slave, cwd=cwd, env=env,
-                                     start_new_session=False, preexec_fn=self._ctty)
+        self.proc = subprocess.Popen(
+            [str(MICROPYTHON), "-X", "heapsize=4M"],
+            stdin=self.a_slave,
+            stdout=self.a_slave,
+            stderr=self.a_slave,
+            cwd=cwd,
+            env=env,
+            start_new_session=False,
+            preexec_fn=self._ctty,
+        )
         self.tap = bytearray()
         self._lock = threading.Lock()
         self._stop = threading.Event()
@@ -144,8 +154,11 @@ def deploy_command_lines(port: str) -> list[list[str]]:
 
 def _stage_sim(dst: Path) -> None:
     """glovefw_sim (not deployed) plus a precompiled glovefw for the first streaming run."""
-    subprocess.run([sys.executable, str(REPO / "firmware/tools/build.py"), "--out", str(dst / "pre")], check=True,
-                   capture_output=True)
+    subprocess.run(
+        [sys.executable, str(REPO / "firmware/tools/build.py"), "--out", str(dst / "pre")],
+        check=True,
+        capture_output=True,
+    )
     shutil.copytree(REPO / "firmware/glovefw_sim", dst / "sim/glovefw_sim")
 
 
@@ -167,7 +180,7 @@ def _frames(data: bytes) -> list[bytes]:
 def _start_streaming(bridge: PtyBridge) -> None:
     """Type the start command into the friendly REPL (as main.py would run it); retry if the REPL was busy."""
     states = 0
-    for attempt in range(3):
+    for _attempt in range(3):
         bridge.take_tap()
         bridge.type("\x02")  # leave the raw REPL if an earlier mpremote left it there
         time.sleep(0.3)
@@ -213,8 +226,16 @@ def test_deploy_recipe_copies_the_build_onto_a_streaming_glove_and_mpremote_take
 
     # The deployed .mpy files run: stream from them, then take over again.
     _start_streaming(bridge)
-    r = _mpremote([str(MPREMOTE), "connect", bridge.path, "resume", "exec",
-                   "import glovefw.app; print('deployed', glovefw.app.FW_VERSION)"])
+    r = _mpremote(
+        [
+            str(MPREMOTE),
+            "connect",
+            bridge.path,
+            "resume",
+            "exec",
+            "import glovefw.app; print('deployed', glovefw.app.FW_VERSION)",
+        ]
+    )
     assert r.returncode == 0, r.stdout + r.stderr
     assert "deployed" in r.stdout
 

@@ -43,15 +43,23 @@ for c in cases:
 print('RESULT' + json.dumps(out))
 """
 
-step = st.tuples(st.integers(-65535, 65535), st.integers(0, 30000), st.integers(-1_800_000, 1_800_000),
-                 st.integers(0, 32768))
-case = st.fixed_dictionaries({
-    "beta": st.integers(0, 32768), "db": st.integers(0, 50), "theta0": st.integers(-1_799_999, 1_800_000),
-    "steps": st.lists(step, min_size=1, max_size=40), "n": st.integers(1, 12),
-    "lo": st.integers(0, 2_000_000), "hi": st.integers(2_000_001, 3_500_000), "pbeta": st.integers(33, 32768),
-    "hs": st.lists(st.integers(0, 3_600_000), min_size=1, max_size=30),
-    "vec": st.lists(st.tuples(st.integers(-(2**29), 2**29), st.integers(-(2**29), 2**29)), max_size=10),
-})
+step = st.tuples(
+    st.integers(-65535, 65535), st.integers(0, 30000), st.integers(-1_800_000, 1_800_000), st.integers(0, 32768)
+)
+case = st.fixed_dictionaries(
+    {
+        "beta": st.integers(0, 32768),
+        "db": st.integers(0, 50),
+        "theta0": st.integers(-1_799_999, 1_800_000),
+        "steps": st.lists(step, min_size=1, max_size=40),
+        "n": st.integers(1, 12),
+        "lo": st.integers(0, 2_000_000),
+        "hi": st.integers(2_000_001, 3_500_000),
+        "pbeta": st.integers(33, 32768),
+        "hs": st.lists(st.integers(0, 3_600_000), min_size=1, max_size=30),
+        "vec": st.lists(st.tuples(st.integers(-(2**29), 2**29), st.integers(-(2**29), 2**29)), max_size=10),
+    }
+)
 
 
 def _run(code, interp, lib, cases):
@@ -69,9 +77,9 @@ def test_filters_on_micropython_equal_cpython_and_keep_their_properties(interp, 
     ref = _run(SCRIPT, "cpython", compiled_lib, batch)
     got = _run(SCRIPT, interp, compiled_lib, batch)
     assert got == ref
-    for c, (th, avg, cav, stat, filt, z, at) in zip(batch, got):
+    for c, (th, _avg, cav, stat, filt, z, at) in zip(batch, got):
         assert all(-1_800_000 < x <= 1_800_000 for x in th)  # bounded (wrapped angle)
-        assert cav[c["n"] - 1:] == [c["theta0"]] * (c["n"] + 1)  # moving average of a constant
+        assert cav[c["n"] - 1 :] == [c["theta0"]] * (c["n"] + 1)  # moving average of a constant
         assert z == c["theta0"]  # gyro-only, zero rate: no drift
         assert all(0 <= x <= 10000 for x in filt)
         pairs = sorted(zip(c["hs"], stat))

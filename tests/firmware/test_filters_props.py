@@ -53,13 +53,13 @@ def test_gyro_integration_has_no_rounding_drift(steps):
     assert total == exact // 8192  # floor of the exact sum: the carry loses nothing
 
 
-@given(ANGLE, st.lists(st.tuples(st.integers(-900_000, 900_000), st.integers(-2000, 2000), Q15),
-                       min_size=1, max_size=300))
+@given(
+    ANGLE, st.lists(st.tuples(st.integers(-900_000, 900_000), st.integers(-2000, 2000), Q15), min_size=1, max_size=300)
+)
 def test_comp_filter_output_is_bounded_for_bounded_input(theta0, steps):
     beta_max = 655
     f = F.CompFilter(beta_max, 0)
     f.reset(theta0)
-    bound_acc = 900_000
     for acc, rate, rel in steps:
         th = f.update(rate, 10_000, acc, rel)
         assert -1_800_000 < th <= 1_800_000
@@ -87,7 +87,7 @@ def test_zero_gyro_with_untrusted_accelerometer_gives_no_drift(theta0, beta_max,
 def test_moving_average_of_a_constant_is_that_constant(n, start, c):
     m = F.MovingAverage(n, start)
     out = [m.update(c) for _ in range(2 * n)]
-    assert out[n - 1:] == [c] * (n + 1)
+    assert out[n - 1 :] == [c] * (n + 1)
 
 
 @given(st.integers(1, 32), st.lists(st.integers(-3_600_000, 3_600_000), min_size=1, max_size=100))
@@ -131,7 +131,7 @@ def test_pinch_level_is_continuous(lh, h, dh):
     p = F.Pinch(lo, lo + span, 32768)
     step = abs(p.static_level(h + dh) - p.static_level(h))
     # Lipschitz: the jump is at most the interpolation slope times dh (+ rounding)
-    assert step <= math.ceil(dh * 10000 / span * (1 + 2 ** -10)) + 2
+    assert step <= math.ceil(dh * 10000 / span * (1 + 2**-10)) + 2
 
 
 @given(PINCH, st.integers(33, 32768), st.lists(st.integers(0, 3_600_000), min_size=1, max_size=200))
@@ -149,6 +149,7 @@ def test_filtered_pinch_is_bounded_and_settles_on_the_static_level(lh, beta, hs)
 
 # -- fixed point vs a float64 reference over a 10-minute run --------------------
 
+
 class _Imu:
     def __init__(self):
         self.v = [0, 0, 0, 0, 0, 0]
@@ -161,7 +162,7 @@ def _ten_minute_inputs(seed: int, hz: int = 100, minutes: float = 10.0):
     n = int(minutes * 60 * hz)
     t = np.arange(n) / hz
     theta = 45 + 40 * np.sin(2 * np.pi * t / 7.0) * np.sin(2 * np.pi * t / 53.0)
-    burst = (np.sin(2 * np.pi * t / 30.0) > 0.7)  # fast clench episodes
+    burst = np.sin(2 * np.pi * t / 30.0) > 0.7  # fast clench episodes
     theta = theta + burst * 30 * np.sin(2 * np.pi * t / 0.5)
     pitch = 25 * np.sin(2 * np.pi * t / 41.0)
     roll = 50 * np.sin(2 * np.pi * t / 97.0)
@@ -204,7 +205,7 @@ def _float_reference(raw, cfg, hz):
     h, t = raw["hand"].astype(float), raw["tip"].astype(float)
     n = len(h)
     dt = 1.0 / hz
-    lsb_g, lsb_dps = 2048.0, 32768 / 2000
+    _lsb_g, lsb_dps = 2048.0, 32768 / 2000
     beta_max = 1 - cfg["alpha_min"]
     hx, hz_, tx, tz = (np.floor(v / 2) for v in (h[:, 0], h[:, 2], t[:, 0], t[:, 2]))  # the firmware's >> 1
     acc = np.degrees(np.arctan2(hx * tz - hz_ * tx, hx * tx + hz_ * tz))
@@ -213,27 +214,31 @@ def _float_reference(raw, cfg, hz):
     # As implemented, the magnitude and projection tests use acc // 8 (1/256 g).
     def mag_rel(v):
         v8 = np.floor(v[:, :3] / 8)
-        m2 = (v8 ** 2).sum(axis=1) / 256.0 ** 2
+        m2 = (v8**2).sum(axis=1) / 256.0**2
         d = np.abs(m2 - 1)
         return _ramp(d, (1 + cfg["acc_mag_tol_low_g"]) ** 2 - 1, (1 + cfg["acc_mag_tol_high_g"]) ** 2 - 1)
 
     h8 = np.floor(h[:, :3] / 8)
-    proj = (h8[:, 0] ** 2 + h8[:, 2] ** 2) / 256.0 ** 2
+    proj = (h8[:, 0] ** 2 + h8[:, 2] ** 2) / 256.0**2
     hg = h[:, 3:6]
     hand_rate = np.abs(hg).max(axis=1)
     hand_acc = np.abs(np.diff(hg, axis=0, prepend=np.zeros((1, 3)))).max(axis=1)
     rate_acc = np.abs(np.diff(rate_raw, prepend=0.0))
     per_step = lsb_dps * dt
-    motion = np.minimum.reduce([
-        mag_rel(h), mag_rel(t),
-        _ramp(np.abs(rate_raw), cfg["rate_low_dps"] * lsb_dps, cfg["rate_high_dps"] * lsb_dps),
-        _ramp(hand_rate, cfg["hand_rate_low_dps"] * lsb_dps, cfg["hand_rate_high_dps"] * lsb_dps),
-        _ramp(hand_acc, cfg["hand_accel_low_dps2"] * per_step, cfg["hand_accel_high_dps2"] * per_step),
-        _ramp(rate_acc, cfg["rate_accel_low_dps2"] * per_step, cfg["rate_accel_high_dps2"] * per_step),
-    ])
+    motion = np.minimum.reduce(
+        [
+            mag_rel(h),
+            mag_rel(t),
+            _ramp(np.abs(rate_raw), cfg["rate_low_dps"] * lsb_dps, cfg["rate_high_dps"] * lsb_dps),
+            _ramp(hand_rate, cfg["hand_rate_low_dps"] * lsb_dps, cfg["hand_rate_high_dps"] * lsb_dps),
+            _ramp(hand_acc, cfg["hand_accel_low_dps2"] * per_step, cfg["hand_accel_high_dps2"] * per_step),
+            _ramp(rate_acc, cfg["rate_accel_low_dps2"] * per_step, cfg["rate_accel_high_dps2"] * per_step),
+        ]
+    )
     # the motion tests never go below the floor; the projection test can
-    rel = np.minimum(np.maximum(motion, cfg["acc_weight_floor"]),
-                     1 - _ramp(proj, cfg["proj_low_g"] ** 2, cfg["proj_high_g"] ** 2))
+    rel = np.minimum(
+        np.maximum(motion, cfg["acc_weight_floor"]), 1 - _ramp(proj, cfg["proj_low_g"] ** 2, cfg["proj_high_g"] ** 2)
+    )
     theta = np.empty(n)
     th = 0.0
     bias = 0.0  # deg/s, the adaptive filter's online estimate
@@ -276,7 +281,7 @@ def test_fixed_point_stays_within_the_stated_bound_of_float64_over_ten_minutes()
         fu.update(imus, dt)
         out[i] = fu.bend_e4[0] / 1e4
     err = np.abs(out - ref)
-    print(f"fixed vs float64: max {err.max():.5f} deg, rms {np.sqrt(np.mean(err ** 2)):.5f} deg")
+    print(f"fixed vs float64: max {err.max():.5f} deg, rms {np.sqrt(np.mean(err**2)):.5f} deg")
     assert err.max() < FIXED_VS_FLOAT_BOUND_DEG, f"max {err.max():.4f} deg at sample {err.argmax()}"
     # and the run is meaningful: the filter tracks the true bend (outside the
     # 2 Hz clench bursts, where the 6-sample moving average lags by design)

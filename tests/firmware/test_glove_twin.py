@@ -34,7 +34,7 @@ def test_stream_decodes_and_bends_track_the_hand_pose(twin_link):
     assert link.info.glove_id == "glovity-glove"
     for pose in ([20.0, 40.0, 60.0, 80.0], [75.0, 50.0, 25.0, 5.0]):
         twin.set_pose(bends_deg=pose, thumb_bend_deg=30.0)
-        s = _settle(link, lambda s: all(abs(b - p) < 3.0 for b, p in zip(s.bend_deg, pose)))
+        s = _settle(link, lambda s, pose=pose: all(abs(b - p) < 3.0 for b, p in zip(s.bend_deg, pose)))
         assert s is not None
         assert all(abs(b - p) < 3.0 for b, p in zip(s.bend_deg, pose)), (s.bend_deg, pose)
         assert abs(s.thumb_bend_deg - 30.0) < 4.0
@@ -157,8 +157,12 @@ def test_cli_twin_glove_prints_its_port_and_serves_until_sigterm():
     import subprocess
     import sys
 
-    p = subprocess.Popen([sys.executable, "-m", "glovity", "twin", "glove", "--motion", "pinch", "--loop-hz", "200"],
-                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    p = subprocess.Popen(
+        [sys.executable, "-m", "glovity", "twin", "glove", "--motion", "pinch", "--loop-hz", "200"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     try:
         info = json.loads(p.stdout.readline())
         assert info["device"] == "glove" and info["loop_hz"] == 200 and info["motion"] == "pinch"
@@ -178,7 +182,9 @@ def test_cli_calibrate_hall_on_the_twin_and_readdress_dry_run(capsys):
     out = capsys.readouterr().out
     res = json.loads(out.strip().splitlines()[-1])
     assert res["open_uv"] < res["h_low_uv"] < res["h_high_uv"] < res["pinched_uv"]
-    assert main(["glove", "readdress-imu", "--from", "0x50", "--to", "0x54", "--dry-run", "--port", "/dev/ttyACM7"]) == 0
+    assert (
+        main(["glove", "readdress-imu", "--from", "0x50", "--to", "0x54", "--dry-run", "--port", "/dev/ttyACM7"]) == 0
+    )
     cmd = capsys.readouterr().out
     assert "connect /dev/ttyACM7 exec" in cmd and "r.run(0x50, 0x54, 0)" in cmd
     assert main(["glove", "readdress-imu", "--to", "0x90", "--dry-run"]) == 2
@@ -188,8 +194,9 @@ def test_replayed_trace_drives_the_twin(tmp_path):
     from glovity.cli.glove_fw import load_trace
 
     path = tmp_path / "trace.csv"
-    path.write_text("t_s,index,middle,ring,little,thumb_bend,thumb_rot,pinch_mm\n"
-                    "0,50,50,50,50,20,10,30\n10,50,50,50,50,20,10,30\n")
+    path.write_text(
+        "t_s,index,middle,ring,little,thumb_bend,thumb_rot,pinch_mm\n0,50,50,50,50,20,10,30\n10,50,50,50,50,20,10,30\n"
+    )
     with GloveTwin(motion=load_trace(str(path))) as twin:
         with GloveLink(GloveLinkConfig(port=twin.path)) as link:
             s = _settle(link, lambda s: all(abs(b - 50.0) < 3.0 for b in s.bend_deg))

@@ -39,8 +39,11 @@ def test_every_firmware_file_compiles_for_the_esp32(tmp_path):
     assert files
     bad = []
     for f in files:
-        r = subprocess.run([run_mp.tool("mpy-cross"), "-march=xtensawin", "-o", str(tmp_path / "x.mpy"), str(f)],
-                           capture_output=True, text=True)
+        r = subprocess.run(
+            [run_mp.tool("mpy-cross"), "-march=xtensawin", "-o", str(tmp_path / "x.mpy"), str(f)],
+            capture_output=True,
+            text=True,
+        )
         if r.returncode:
             bad.append(f"{f}: {r.stderr.strip()}")
     assert not bad, "\n".join(bad)

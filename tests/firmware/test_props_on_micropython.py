@@ -87,7 +87,8 @@ def test_firmware_cobs_and_crc_agree_with_reference_on_micropython(interp, compi
 
 host_cmds = st.sampled_from([m for m in codec.MESSAGES.values() if m.dir == "host_to_device"]).flatmap(
     lambda m: st.tuples(
-        st.just(m), st.integers(0, 0xFFFF),
+        st.just(m),
+        st.integers(0, 0xFFFF),
         st.fixed_dictionaries({f.name: st.integers(f.min, f.max) for f in m.fields}),
         st.text(st.characters(codec="ascii"), max_size=m.text.max_len) if m.text else st.just(""),
     )
@@ -97,8 +98,9 @@ host_cmds = st.sampled_from([m for m in codec.MESSAGES.values() if m.dir == "hos
 @pytest.mark.micropython
 @pytest.mark.parametrize("interp", INTERPS)
 @settings(max_examples=4, deadline=None)
-@given(cmds=st.lists(host_cmds, min_size=30, max_size=30),
-       noise=st.lists(st.binary(max_size=40), min_size=30, max_size=30))
+@given(
+    cmds=st.lists(host_cmds, min_size=30, max_size=30), noise=st.lists(st.binary(max_size=40), min_size=30, max_size=30)
+)
 def test_firmware_accepts_every_valid_command_and_nothing_else_on_micropython(interp, compiled_lib, cmds, noise):
     # Case k: noise, then a 0x00 (ends any partial garbage), then a valid command.
     cases, frames = [], []
@@ -107,7 +109,7 @@ def test_firmware_accepts_every_valid_command_and_nothing_else_on_micropython(in
         frames.append(frame)
         cases.append((junk + b"\x00" + codec.frame_host(frame)).hex())
     got = _run(_PARSE_SCRIPT, interp, compiled_lib, cases)
-    for frame, junk, accepted in zip(frames, noise, got):
+    for frame, accepted in zip(frames, got):
         assert accepted, "valid command not accepted"
         assert bytes.fromhex(accepted[-1]) == frame
         for extra in accepted[:-1]:  # anything else accepted must itself be a valid command

@@ -75,8 +75,9 @@ def test_config_errors_name_the_field():
 
 
 def test_connect_writes_mode_goal_current_and_the_calibrated_limits_into_the_servo_registers(twin):
-    cal = calib.ForearmCalibration("test", [calib.ServoCalibration(1, 175.0, 160.0, 200.0)] +
-                                   [calib.ServoCalibration(i) for i in (2, 3, 4)])
+    cal = calib.ForearmCalibration(
+        "test", [calib.ServoCalibration(1, 175.0, 160.0, 200.0)] + [calib.ServoCalibration(i) for i in (2, 3, 4)]
+    )
     with make(twin, calibration=cal, goal_current_ma=250.0):
         assert [twin.register(i, "operating_mode") for i in IDS] == [5] * 4
         assert [twin.register(i, "goal_current") for i in IDS] == [250] * 4
@@ -231,8 +232,7 @@ def test_saved_calibration_is_loaded_by_device_id(twin):
     cal = calib.ForearmCalibration("rig-7", [calib.ServoCalibration(i, 170.0, 150.0, 190.0) for i in IDS])
     path = calib.save(cal)
     assert path.name == "rig-7.json"
-    fa = Forearm(ForearmConfig(port=twin.path, device_id="rig-7", neutral_settle_s=0.2,
-                               rx_timeout_floor_ms=PATIENT_MS))
+    fa = Forearm(ForearmConfig(port=twin.path, device_id="rig-7", neutral_settle_s=0.2, rx_timeout_floor_ms=PATIENT_MS))
     with fa:
         assert np.allclose(fa.min_deg, 150.0) and np.allclose(fa.max_deg, 190.0)
         assert np.allclose(fa.neutral_deg, 170.0)
@@ -246,6 +246,7 @@ def test_invalid_calibration_is_rejected_naming_the_servo():
 
 # -- glovity wrench calibrate ---------------------------------------------------------
 
+
 def test_calibrate_non_interactive_captures_present_positions_as_neutral(twin, capsys):
     import json
 
@@ -253,8 +254,22 @@ def test_calibrate_non_interactive_captures_present_positions_as_neutral(twin, c
 
     for sid, deg in zip(IDS, [176.0, 181.0, 184.0, 179.0]):
         twin.move_by_hand(sid, deg)
-    rc = main(["wrench", "calibrate", "--port", twin.path, "--non-interactive", "--half-range-deg", "20",
-               "--device-id", "rig-1", "--rx-timeout-ms", str(PATIENT_MS), "--json"])
+    rc = main(
+        [
+            "wrench",
+            "calibrate",
+            "--port",
+            twin.path,
+            "--non-interactive",
+            "--half-range-deg",
+            "20",
+            "--device-id",
+            "rig-1",
+            "--rx-timeout-ms",
+            str(PATIENT_MS),
+            "--json",
+        ]
+    )
     assert rc == 0
     out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     saved = calib.load("rig-1", IDS)
@@ -277,8 +292,10 @@ def test_calibrate_interactive_captures_neutral_and_both_limits_at_each_enter(tw
         return ""
 
     monkeypatch.setattr("builtins.input", wearer)
-    assert main(["wrench", "calibrate", "--port", twin.path, "--device-id", "rig-2",
-                 "--rx-timeout-ms", str(PATIENT_MS)]) == 0
+    assert (
+        main(["wrench", "calibrate", "--port", twin.path, "--device-id", "rig-2", "--rx-timeout-ms", str(PATIENT_MS)])
+        == 0
+    )
     saved = {s.servo_id: s for s in calib.load("rig-2", IDS).servos}
     assert abs(saved[2].neutral_deg - 182.0) <= PULSE_DEG
     assert abs(saved[2].min_deg - 165.0) <= PULSE_DEG and abs(saved[2].max_deg - 200.0) <= PULSE_DEG
@@ -297,8 +314,10 @@ def test_calibrate_refuses_a_neutral_outside_the_captured_limits(twin, monkeypat
         return ""
 
     monkeypatch.setattr("builtins.input", wearer)
-    assert main(["wrench", "calibrate", "--port", twin.path, "--device-id", "rig-3",
-                 "--rx-timeout-ms", str(PATIENT_MS)]) == 1
+    assert (
+        main(["wrench", "calibrate", "--port", twin.path, "--device-id", "rig-3", "--rx-timeout-ms", str(PATIENT_MS)])
+        == 1
+    )
     assert not calib.storage.calibration_path("forearm", "rig-3").exists()
 
 
@@ -307,10 +326,15 @@ def test_no_command_leaves_the_safe_range_or_exceeds_the_slew_limit():
 
     clock = FakeClock()
     slew = 200.0
-    cal = calib.ForearmCalibration("p", [calib.ServoCalibration(1, 180.0, 150.0, 200.0),
-                                         calib.ServoCalibration(2, 170.0, 160.0, 190.0),
-                                         calib.ServoCalibration(3, 180.0, 120.0, 240.0),
-                                         calib.ServoCalibration(4, 185.0, 175.0, 195.0)])
+    cal = calib.ForearmCalibration(
+        "p",
+        [
+            calib.ServoCalibration(1, 180.0, 150.0, 200.0),
+            calib.ServoCalibration(2, 170.0, 160.0, 190.0),
+            calib.ServoCalibration(3, 180.0, 120.0, 240.0),
+            calib.ServoCalibration(4, 185.0, 175.0, 195.0),
+        ],
+    )
     angle = st.one_of(st.floats(-1e6, 1e6), st.just(float("nan")), st.just(float("inf")))
     with ForearmTwin(return_delay_time=0) as tw:
         fa = make(tw, clock, calibration=cal, ramp_s=0.3, slew_deg_per_s=slew)
@@ -318,8 +342,11 @@ def test_no_command_leaves_the_safe_range_or_exceeds_the_slew_limit():
             lo, hi = fa.min_deg, fa.max_deg
 
             @settings(max_examples=60, deadline=None)
-            @given(st.lists(st.tuples(st.lists(angle, min_size=4, max_size=4), st.floats(0.0, 0.2)),
-                            min_size=1, max_size=8))
+            @given(
+                st.lists(
+                    st.tuples(st.lists(angle, min_size=4, max_size=4), st.floats(0.0, 0.2)), min_size=1, max_size=8
+                )
+            )
             def check(commands):
                 prev = fa.commanded_deg
                 for angles, dt in commands:

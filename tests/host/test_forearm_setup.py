@@ -62,6 +62,7 @@ def writes(twin):
 
 # -- the twin's baud emulation, which the setup tests rely on ------------------------------
 
+
 def test_twin_servo_answers_only_a_client_at_its_own_baud(make_twin):
     twin = make_twin(servo_ids=(1,), baud=57_600)
     assert sdk_ping(twin.path, 57_600, 1) == (xl330.MODEL_NUMBER, sdk.COMM_SUCCESS)
@@ -73,6 +74,7 @@ def test_twin_servo_answers_only_a_client_at_its_own_baud(make_twin):
 
 # -- the main path ------------------------------------------------------------------------
 
+
 @pytest.mark.parametrize("status_id", ["new", "old"])
 def test_factory_servo_found_at_57600_is_readdressed_to_id_3_at_1mbps(make_twin, status_id):
     twin = make_twin(servo_ids=(1,), baud=fs.FACTORY_BAUD)
@@ -81,8 +83,11 @@ def test_factory_servo_found_at_57600_is_readdressed_to_id_3_at_1mbps(make_twin,
         res = su.setup(3, 1_000_000)
     assert (res.found.servo_id, res.found.baud, res.found.model_number) == (1, 57_600, 1200)
     # torque off, then ID (to the old id), then Baud Rate (to the new id): the order matters
-    assert res.written == [(1, xl330.ADDR_TORQUE_ENABLE, 0), (1, xl330.ADDR_ID, 3),
-                           (3, xl330.ADDR_BAUD_RATE, xl330.BAUD_TO_CODE[1_000_000])]
+    assert res.written == [
+        (1, xl330.ADDR_TORQUE_ENABLE, 0),
+        (1, xl330.ADDR_ID, 3),
+        (3, xl330.ADDR_BAUD_RATE, xl330.BAUD_TO_CODE[1_000_000]),
+    ]
     assert res.verified is not None and (res.verified.servo_id, res.verified.baud) == (3, 1_000_000)
     assert sorted(twin.servos) == [3]
     assert twin.register(3, "id") == 3 and twin.register(3, "baud_rate") == 3
@@ -104,8 +109,14 @@ def test_four_servos_set_up_one_at_a_time_then_the_forearm_driver_connects(make_
     for servo in done:
         twin.plug_in(servo)
     assert twin.settings()["servo_ids"] == [1, 2, 3, 4]
-    cfg = ForearmConfig(port=twin.path, baud=1_000_000, servo_ids=[1, 2, 3, 4], rx_timeout_floor_ms=250.0,
-                        return_delay_time_us=0, neutral_settle_s=0.2)
+    cfg = ForearmConfig(
+        port=twin.path,
+        baud=1_000_000,
+        servo_ids=[1, 2, 3, 4],
+        rx_timeout_floor_ms=250.0,
+        return_delay_time_us=0,
+        neutral_settle_s=0.2,
+    )
     with Forearm(cfg, calibration=calib.default_calibration([1, 2, 3, 4], "test")) as fa:
         st_ = fa.read_status()
         assert st_ is not None and len(st_.position_deg) == 4
@@ -133,11 +144,13 @@ def test_servo_at_another_baud_and_id_is_moved_to_2mbps(make_twin):
 
 # -- refusals -------------------------------------------------------------------------------
 
+
 def test_two_servos_on_the_bus_are_refused_naming_both(make_twin):
     twin = make_twin(servo_ids=(1, 2), baud=57_600)
     with setup_on(twin, scan_ids=(1, 2)) as su:
-        with pytest.raises(DeviceError, match="found servos 1 and 2 at 57600 bps: connect only the servo "
-                                              "you want to set up") as exc:
+        with pytest.raises(
+            DeviceError, match="found servos 1 and 2 at 57600 bps: connect only the servo you want to set up"
+        ) as exc:
             su.setup(3, 1_000_000)
     assert twin.path in str(exc.value)
     assert writes(twin) == 0 and sorted(twin.servos) == [1, 2]
@@ -168,8 +181,11 @@ def test_other_model_is_refused_and_not_written(make_twin):
     twin = make_twin(servo_ids=(), baud=57_600)
     twin.add_servo(1, model_number=1190)
     with setup_on(twin, bauds=(57_600, 1_000_000)) as su:
-        with pytest.raises(DeviceError, match=r"servo 1 at 57600 bps is model 1190, not an XL330-M288 "
-                                              r"\(model number 1200\)"):
+        with pytest.raises(
+            DeviceError,
+            match=r"servo 1 at 57600 bps is model 1190, not an XL330-M288 "
+            r"\(model number 1200\)",
+        ):
             su.setup(3, 1_000_000)
     assert writes(twin) == 0 and sorted(twin.servos) == [1]
 
@@ -200,6 +216,7 @@ def test_unopenable_port_names_it_and_the_fix(tmp_path):
 
 # -- scan ---------------------------------------------------------------------------------
 
+
 def test_broadcast_scan_lists_every_servo_with_id_model_firmware_and_baud(make_twin):
     twin = make_twin(servo_ids=(17,), baud=57_600)
     twin.add_servo(5, baud=1_000_000)
@@ -210,12 +227,17 @@ def test_broadcast_scan_lists_every_servo_with_id_model_firmware_and_baud(make_t
     assert scan.scan_ids is None and writes(twin) == 0
 
 
-@given(st.lists(st.tuples(st.integers(0, 252), st.sampled_from(ALL_BAUDS)), min_size=1, max_size=6,
-                unique_by=lambda p: p[0]))
+@given(
+    st.lists(
+        st.tuples(st.integers(0, 252), st.sampled_from(ALL_BAUDS)), min_size=1, max_size=6, unique_by=lambda p: p[0]
+    )
+)
 def test_refusal_text_names_every_servo_with_its_own_baud(pairs):
     text = fs.describe_servos([fs.FoundServo(i, 1200, 52, b) for i, b in pairs])
-    parsed = {int(baud): sorted(int(i) for i in re.findall(r"\d+", ids))
-              for ids, baud in re.findall(r"servos? ((?:\d+(?:, | and )?)+) at (\d+) bps", text)}
+    parsed = {
+        int(baud): sorted(int(i) for i in re.findall(r"\d+", ids))
+        for ids, baud in re.findall(r"servos? ((?:\d+(?:, | and )?)+) at (\d+) bps", text)
+    }
     expected = {}
     for i, b in pairs:
         expected.setdefault(b, []).append(i)
@@ -224,14 +246,49 @@ def test_refusal_text_names_every_servo_with_its_own_baud(pairs):
 
 # -- CLI ------------------------------------------------------------------------------------
 
+
 def test_cli_setup_servo_readdresses_and_scan_lists_the_result(make_twin, capsys):
     twin = make_twin(servo_ids=(1,), baud=57_600)
-    assert main(["wrench", "setup-servo", "--id", "2", "--port", twin.path, "--scan-ids", "1-2",
-                 "--scan-bauds", "57600,1000000", "--rx-timeout-ms", str(PATIENT_MS), "--json"]) == 0
+    assert (
+        main(
+            [
+                "wrench",
+                "setup-servo",
+                "--id",
+                "2",
+                "--port",
+                twin.path,
+                "--scan-ids",
+                "1-2",
+                "--scan-bauds",
+                "57600,1000000",
+                "--rx-timeout-ms",
+                str(PATIENT_MS),
+                "--json",
+            ]
+        )
+        == 0
+    )
     out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert out["found"]["id"] == 1 and out["verified"] == {**out["verified"], "id": 2, "baud": 1_000_000}
-    assert main(["wrench", "setup-servo", "--scan", "--port", twin.path, "--scan-ids", "1-2",
-                 "--scan-bauds", "57600,1000000", "--rx-timeout-ms", str(PATIENT_MS)]) == 0
+    assert (
+        main(
+            [
+                "wrench",
+                "setup-servo",
+                "--scan",
+                "--port",
+                twin.path,
+                "--scan-ids",
+                "1-2",
+                "--scan-bauds",
+                "57600,1000000",
+                "--rx-timeout-ms",
+                str(PATIENT_MS),
+            ]
+        )
+        == 0
+    )
     table = capsys.readouterr().out
     assert "XL330-M288" in table and "1000000 (3)" in table
 

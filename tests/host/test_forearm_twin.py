@@ -231,8 +231,12 @@ def test_glovity_twin_forearm_prints_its_settings_serves_the_sdk_and_stops_on_si
 
     src = Path(__file__).resolve().parents[2] / "host" / "src"
     env = dict(os.environ, PYTHONUNBUFFERED="1", PYTHONPATH=str(src))
-    proc = subprocess.Popen([sys.executable, "-m", "glovity", "twin", "forearm", "--baud", "4000000",
-                             "--return-delay-time", "0"], stdout=subprocess.PIPE, text=True, env=env)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "glovity", "twin", "forearm", "--baud", "4000000", "--return-delay-time", "0"],
+        stdout=subprocess.PIPE,
+        text=True,
+        env=env,
+    )
     try:
         info = json.loads(proc.stdout.readline())
         assert info["device"] == "forearm" and info["baud"] == 4_000_000

@@ -204,6 +204,7 @@ def test_twin_does_not_answer_modbus_while_streaming(twin):
 
 def test_twin_satisfies_the_ros_driver_start_up_sequence(twin):
     """Raw bytes as the ROS driver sends them: listen, jam, wait, read 500 (first char 'F'), info, start."""
+
     def read_for(ser, s):
         out = bytearray()
         t_end = time.monotonic() + s
@@ -287,15 +288,36 @@ def test_cli_twin_prints_its_settings_and_monitor_reads_it_as_json(tmp_path):
     import sys
 
     env = dict(os.environ, PYTHONUNBUFFERED="1")
-    proc = subprocess.Popen([sys.executable, "-m", "glovity", "twin", "ft300", "--serial", "CLI-0042",
-                             "--wrench", "1,2,3,0.1,0.2,0.3"], stdout=subprocess.PIPE, text=True, env=env)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "glovity", "twin", "ft300", "--serial", "CLI-0042", "--wrench", "1,2,3,0.1,0.2,0.3"],
+        stdout=subprocess.PIPE,
+        text=True,
+        env=env,
+    )
     try:
         info = json.loads(proc.stdout.readline())
         assert info["device"] == "ft300" and info["baud"] == 19200 and info["slave_id"] == 9
         assert info["serial"] == "CLI-0042"
-        out = subprocess.run([sys.executable, "-m", "glovity", "ft", "monitor", "--port", info["port"],
-                              "--json", "--duration-s", "0.6", "--print-hz", "5"],
-                             capture_output=True, text=True, env=env, timeout=20)
+        out = subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "glovity",
+                "ft",
+                "monitor",
+                "--port",
+                info["port"],
+                "--json",
+                "--duration-s",
+                "0.6",
+                "--print-hz",
+                "5",
+            ],
+            capture_output=True,
+            text=True,
+            env=env,
+            timeout=20,
+        )
         assert out.returncode == 0, out.stderr
         recs = [json.loads(line) for line in out.stdout.splitlines()]
         assert len(recs) >= 2

@@ -4,7 +4,6 @@ import os
 import time
 
 import pytest
-import serial
 
 from glove_fakes import FirmwareLinkGlove
 from glovity.devices.glove.link import GloveLink, GloveLinkConfig
@@ -55,7 +54,7 @@ def test_device_clock_is_unwrapped_across_the_2_30_wrap(glove):
 def test_repl_text_between_frames_is_skipped_without_losing_a_frame(glove):
     with GloveLink(GloveLinkConfig(port=glove.path)) as link:
         assert link.wait_state(1.0)
-        glove.text_before_next = b"Traceback (most recent call last):\r\n  File \"main.py\"\r\nMicroPython v1.28\r\n>>> "
+        glove.text_before_next = b'Traceback (most recent call last):\r\n  File "main.py"\r\nMicroPython v1.28\r\n>>> '
         assert _wait(lambda: link.stats["skipped_bytes"] > 0)
         n = link.stats["states"]
         assert _wait(lambda: link.stats["states"] >= n + 20)

@@ -11,12 +11,10 @@ from glovity.devices.glove.twin import GloveTwin
 from glovity.devices.rh56.driver import RH56, HandBus, HandBusConfig, RH56Config
 from glovity.devices.rh56.twin import RH56Twin, VirtualObject
 from glovity.paths.hand_path import HandPath, HandPathConfig
-from glovity.paths.retarget import (RetargetCalibration, Retargeter, load_calibration,
-                                    load_profile)
+from glovity.paths.retarget import RetargetCalibration, Retargeter, load_calibration, load_profile
 
 PROFILE = load_profile("rh56_right")
-POSE = (PROFILE.pinch_pose["index"], PROFILE.pinch_pose["thumb_bend"],
-        PROFILE.pinch_pose["thumb_rotation"])
+POSE = (PROFILE.pinch_pose["index"], PROFILE.pinch_pose["thumb_bend"], PROFILE.pinch_pose["thumb_rotation"])
 
 
 def wait_for(pred, timeout_s=5.0):
@@ -35,8 +33,7 @@ def rig():
         link.connect()
         hand = RH56(RH56Config(port=hand_twin.path))
         bus = HandBus(hand, HandBusConfig(ramp_s=0.2))
-        path = HandPath(link, bus, Retargeter(PROFILE, RetargetCalibration(glove_id=link.glove_id)),
-                        HandPathConfig())
+        path = HandPath(link, bus, Retargeter(PROFILE, RetargetCalibration(glove_id=link.glove_id)), HandPathConfig())
         try:
             with path:
                 yield glove_twin, hand_twin, link, path
@@ -100,6 +97,7 @@ def test_calibration_captured_from_the_glove_twin_round_trips_through_its_file()
     }
     with GloveTwin(motion="rest") as glove_twin:
         with GloveLink(GloveLinkConfig(port=glove_twin.path)) as link:
+
             def before_step(step, text):
                 glove_twin.set_pose(**poses[step])
                 time.sleep(0.6)  # let the firmware's fusion settle on the new pose
@@ -146,8 +144,20 @@ def test_haptics_test_cli_pulses_each_erm_of_the_glove_twin_in_order_then_all_of
         t = threading.Thread(target=watch)
         t.start()
         try:
-            rc = main(["glove", "haptics-test", "--port", glove_twin.path, "--duty", "0.8",
-                       "--pulse-s", "0.25", "--gap-s", "0.05"])
+            rc = main(
+                [
+                    "glove",
+                    "haptics-test",
+                    "--port",
+                    glove_twin.path,
+                    "--duty",
+                    "0.8",
+                    "--pulse-s",
+                    "0.25",
+                    "--gap-s",
+                    "0.05",
+                ]
+            )
         finally:
             done.set()
             t.join()

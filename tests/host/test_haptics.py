@@ -61,6 +61,7 @@ def test_haptics_config_errors_name_the_field():
 
 # -- the path, with a glove stand-in ----------------------------------------------
 
+
 @dataclass(frozen=True)
 class State:
     seq: int
@@ -113,8 +114,12 @@ def rig():
         hand = RH56(RH56Config(port=twin.path, timeout_s=0.05))
         bus = HandBus(hand, HandBusConfig(ramp_s=0, idle_period_s=0.005, max_consecutive_failures=2))
         glove = GloveStandIn()
-        path = HandPath(glove, bus, Retargeter(load_profile("rh56_right"), RetargetCalibration()),
-                        HandPathConfig(haptics=HapticsConfig(dead_zone_g=20, saturation_g=500)))
+        path = HandPath(
+            glove,
+            bus,
+            Retargeter(load_profile("rh56_right"), RetargetCalibration()),
+            HandPathConfig(haptics=HapticsConfig(dead_zone_g=20, saturation_g=500)),
+        )
         with path:
             yield twin, glove, path
         hand.close()
@@ -197,6 +202,10 @@ def test_full_pinch_from_the_glove_puts_the_hand_twin_exactly_in_the_pinch_pose(
     twin.set_object(None)
     feed(glove, 20.0, 150, pinch=1.0)  # fingers only lightly bent, but the Hall says tips touch
     pose = load_profile("rh56_right").pinch_pose
-    assert wait_for(lambda: tuple(round(a) for a in twin.angles()[3:]) ==
-                    (pose["index"], pose["thumb_bend"], pose["thumb_rotation"]), 2.0)
+    assert wait_for(
+        lambda: (
+            tuple(round(a) for a in twin.angles()[3:]) == (pose["index"], pose["thumb_bend"], pose["thumb_rotation"])
+        ),
+        2.0,
+    )
     assert twin.angle_set()[3:] == (pose["index"], pose["thumb_bend"], pose["thumb_rotation"])

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import importlib.util
 import json
-import math
 import shutil
 import sys
 from pathlib import Path
@@ -59,12 +58,15 @@ def mesh(part: str) -> np.ndarray:
 
 # ---------------------------------------------------------------- BOM
 
+
 def test_bom_totals_are_within_the_stated_tolerance_of_the_papers_figures(capsys):
     lines = bom.load()
     t = bom.totals(lines)
     with capsys.disabled():
-        print("\nBOM totals against the paper (tolerance +-%.0f%% per subsystem, +-%.0f%% total):\n%s"
-              % (SUBSYSTEM_TOLERANCE * 100, TOTAL_TOLERANCE * 100, bom.report(lines)))
+        print(
+            "\nBOM totals against the paper (tolerance +-%.0f%% per subsystem, +-%.0f%% total):\n%s"
+            % (SUBSYSTEM_TOLERANCE * 100, TOTAL_TOLERANCE * 100, bom.report(lines))
+        )
     for key in bom.SUBSYSTEMS:
         rel = (t[key] - bom.PAPER_USD[key]) / bom.PAPER_USD[key]
         assert abs(rel) <= SUBSYSTEM_TOLERANCE, f"{key}: ${t[key]:.2f} is {rel:+.0%} from ${bom.PAPER_USD[key]:.0f}"
@@ -73,10 +75,26 @@ def test_bom_totals_are_within_the_stated_tolerance_of_the_papers_figures(capsys
 
 
 REQUIRED = {
-    "forearm": [("XL330-M288-T", 4), ("U2D2", 1), ("Power Hub", 1), ("5 V", 1), ("Cable", 1),
-                ("screw", 1), ("strap", 1)],
-    "glove": [("XIAO ESP32S3", 1), ("JY61P", 6), ("49E", 1), ("magnet", 1), ("ERM", 5),
-              ("L9110S", 3), ("prototype board", 1), ("wire", 1), ("strap", 1)],
+    "forearm": [
+        ("XL330-M288-T", 4),
+        ("U2D2", 1),
+        ("Power Hub", 1),
+        ("5 V", 1),
+        ("Cable", 1),
+        ("screw", 1),
+        ("strap", 1),
+    ],
+    "glove": [
+        ("XIAO ESP32S3", 1),
+        ("JY61P", 6),
+        ("49E", 1),
+        ("magnet", 1),
+        ("ERM", 5),
+        ("L9110S", 3),
+        ("prototype board", 1),
+        ("wire", 1),
+        ("strap", 1),
+    ],
 }
 
 
@@ -101,14 +119,17 @@ def test_bom_quantities_cover_the_firmware_config():
     assert drivers * gw.L9110S_CHANNELS_PER_MODULE >= n_erm_pins
 
 
-DENSITY_G_CM3 = {"PLA": 1.24, "TPU": 1.21}     # typical filament datasheet figures
+DENSITY_G_CM3 = {"PLA": 1.24, "TPU": 1.21}  # typical filament datasheet figures
 
 
 @pytest.mark.parametrize("subsystem", ["forearm", "glove"])
 @pytest.mark.parametrize("material", ["PLA", "TPU"])
 def test_bom_filament_covers_the_parts_printed_solid(subsystem, material):
-    need_g = sum(p["volume_mm3"] / 1000 * DENSITY_G_CM3[material] * p["qty"] for p in manifest["parts"]
-                 if p["subsystem"] == subsystem and p["material"] == material)
+    need_g = sum(
+        p["volume_mm3"] / 1000 * DENSITY_G_CM3[material] * p["qty"]
+        for p in manifest["parts"]
+        if p["subsystem"] == subsystem and p["material"] == material
+    )
     have = [ln for ln in bom.load() if ln.subsystem == subsystem and ln.item == f"{material} filament"]
     assert len(have) == 1 and have[0].unit == "kg"
     assert have[0].qty * 1000 >= need_g, f"{subsystem} {material}: BOM {have[0].qty * 1000:.0f} g < {need_g:.0f} g"
@@ -137,6 +158,7 @@ def test_readme_bom_table_is_generated_from_bom_csv():
 
 
 # ---------------------------------------------------------------- printed parts
+
 
 def test_every_stl_is_in_the_manifest_and_every_part_has_an_stl():
     on_disk = {p.relative_to(HW).as_posix() for p in (HW / "stl").glob("*.stl")}
@@ -186,9 +208,11 @@ def test_pocket_clears_its_component_by_the_stated_clearance(part, pocket, capsy
     comp = manifest["components"][spec["component"]]
     rep = mc.check_pocket(mesh(part), spec, comp)
     with capsys.disabled():
-        print(f"\n  {part}/{pocket}: {comp['name']}, clearance stated {spec['clearance_mm']:.2f} mm, "
-              f"measured {rep.min_clearance_mm:.3f}..{rep.max_clearance_mm:.3f} mm, depth {rep.depth_mm:.2f} mm",
-              end="")
+        print(
+            f"\n  {part}/{pocket}: {comp['name']}, clearance stated {spec['clearance_mm']:.2f} mm, "
+            f"measured {rep.min_clearance_mm:.3f}..{rep.max_clearance_mm:.3f} mm, depth {rep.depth_mm:.2f} mm",
+            end="",
+        )
     assert not rep.problems, "\n".join(rep.problems)
 
 
@@ -208,12 +232,14 @@ def test_pocket_check_fails_when_a_real_pocket_wall_moves_in_by_0_1_mm():
 def test_stls_and_manifest_were_built_from_the_current_cad_sources():
     # Same digest as hardware/cad/build.py's source_digest(), recomputed here without build123d.
     import hashlib
+
     h = hashlib.sha256()
     for name in ("components.py", "parts.py", "build.py"):
         data = (HW / "cad" / name).read_bytes().replace(b"\r\n", b"\n")
         h.update(name.encode() + b"\0" + data + b"\0")
-    assert manifest["source_sha256"] == h.hexdigest(), \
+    assert manifest["source_sha256"] == h.hexdigest(), (
         "hardware/cad changed since the STLs were generated: run `make stl` and commit hardware/stl"
+    )
 
 
 def test_manifest_components_are_the_ones_in_components_py():
@@ -248,6 +274,7 @@ def test_horn_pad_swings_clear_of_the_servo_mount_legs_and_feet_match_the_cuff()
 
 # ---------------------------------------------------------------- the STL checker itself
 
+
 def _quad(axis, sign, c, a0, a1, b0, b1):
     """Two triangles of an axis-aligned rectangle, normal along sign * axis."""
     a_ax, b_ax = (axis + 1) % 3, (axis + 2) % 3
@@ -256,6 +283,7 @@ def _quad(axis, sign, c, a0, a1, b0, b1):
         v = [0.0, 0.0, 0.0]
         v[axis], v[a_ax], v[b_ax] = c, a, b
         return v
+
     t = [[p(a0, b0), p(a1, b0), p(a1, b1)], [p(a0, b0), p(a1, b1), p(a0, b1)]]
     return t if sign > 0 else [tri[::-1] for tri in t]
 
@@ -273,8 +301,15 @@ def block_mesh(grid, filled):
                     continue
                 c = grid[axis][idx[axis] + (sign > 0)]
                 a_ax, b_ax = (axis + 1) % 3, (axis + 2) % 3
-                tris += _quad(axis, sign, c, grid[a_ax][idx[a_ax]], grid[a_ax][idx[a_ax] + 1],
-                              grid[b_ax][idx[b_ax]], grid[b_ax][idx[b_ax] + 1])
+                tris += _quad(
+                    axis,
+                    sign,
+                    c,
+                    grid[a_ax][idx[a_ax]],
+                    grid[a_ax][idx[a_ax] + 1],
+                    grid[b_ax][idx[b_ax]],
+                    grid[b_ax][idx[b_ax] + 1],
+                )
     return np.asarray(tris, dtype=np.float64)
 
 
@@ -285,8 +320,15 @@ def pocket_block(px, py, depth, wall=2.0, floor=1.5):
     zs = [0.0, floor, floor + depth]
     filled = np.ones((3, 3, 2), dtype=bool)
     filled[1, 1, 1] = False
-    spec = {"name": "p", "origin_mm": [wall + px / 2, wall + py / 2, floor + depth], "normal": [0, 0, 1],
-            "u": [1, 0, 0], "depth_mm": depth, "recessed": False, "exits_deg": []}
+    spec = {
+        "name": "p",
+        "origin_mm": [wall + px / 2, wall + py / 2, floor + depth],
+        "normal": [0, 0, 1],
+        "u": [1, 0, 0],
+        "depth_mm": depth,
+        "recessed": False,
+        "exits_deg": [],
+    }
     return block_mesh((xs, ys, zs), filled), spec
 
 
@@ -332,8 +374,13 @@ def test_reader_rejects_a_truncated_binary_stl(tmp_path):
 
 
 @settings(max_examples=40, deadline=None)
-@given(cx=st.floats(2.0, 30.0), cy=st.floats(2.0, 30.0), cz=st.floats(0.5, 5.0),
-       clearance=st.floats(0.05, 0.5), error=st.floats(-0.3, 0.3))
+@given(
+    cx=st.floats(2.0, 30.0),
+    cy=st.floats(2.0, 30.0),
+    cz=st.floats(0.5, 5.0),
+    clearance=st.floats(0.05, 0.5),
+    error=st.floats(-0.3, 0.3),
+)
 def test_pocket_checker_passes_exact_pockets_and_fails_shrunk_or_loose_ones(cx, cy, cz, clearance, error):
     comp = {"shape": "box", "x_mm": cx, "y_mm": cy, "z_mm": cz}
     tris, spec = pocket_block(cx + 2 * (clearance + error), cy + 2 * clearance, cz + 0.3)
@@ -346,7 +393,7 @@ def test_pocket_checker_passes_exact_pockets_and_fails_shrunk_or_loose_ones(cx, 
         assert any("needs" in p for p in rep.problems)
     elif error > 0.05 + 1e-3:
         assert any("looser" in p for p in rep.problems)
-    else:                    # looser than stated but within the slack: accepted
+    else:  # looser than stated but within the slack: accepted
         assert not any("needs" in p for p in rep.problems)
 
 
@@ -362,10 +409,12 @@ def test_pocket_checker_reports_a_covered_mouth_and_a_wrong_depth():
 
 # ---------------------------------------------------------------- wiring
 
+
 def test_wiring_md_tables_equal_what_gen_wiring_generates_from_the_firmware_config():
     md = (HW / "wiring.md").read_text(encoding="utf-8")
-    assert gw.extract(md) == gw.render(gw.load_config(FIRMWARE_DEFAULTS)), \
+    assert gw.extract(md) == gw.render(gw.load_config(FIRMWARE_DEFAULTS)), (
         "hardware/wiring.md is stale: run `make wiring`"
+    )
 
 
 def test_wiring_pin_table_lists_every_pin_of_the_config():
@@ -387,8 +436,9 @@ def _copy_config(tmp_path, edit):
 
 
 def test_gen_wiring_check_fails_on_drift_and_regenerates(tmp_path, capsys):
-    cfg = _copy_config(tmp_path, lambda t: t.replace('"erm_ring": {"gpio": 7, "pad": "D8"}',
-                                                     '"erm_ring": {"gpio": 9, "pad": "D10"}'))
+    cfg = _copy_config(
+        tmp_path, lambda t: t.replace('"erm_ring": {"gpio": 7, "pad": "D8"}', '"erm_ring": {"gpio": 9, "pad": "D10"}')
+    )
     wiring = tmp_path / "wiring.md"
     shutil.copy(HW / "wiring.md", wiring)
     assert gw.main(["--config", str(cfg), "--wiring", str(wiring), "--check"]) == 1
@@ -396,16 +446,19 @@ def test_gen_wiring_check_fails_on_drift_and_regenerates(tmp_path, capsys):
     assert gw.main(["--config", str(cfg), "--wiring", str(wiring)]) == 0
     assert gw.main(["--config", str(cfg), "--wiring", str(wiring), "--check"]) == 0
     assert "| erm_ring | D10 | 9 |" in wiring.read_text()
-    assert wiring.read_text().startswith("# Wiring")      # hand-written text is kept
+    assert wiring.read_text().startswith("# Wiring")  # hand-written text is kept
 
 
-@pytest.mark.parametrize("old,new,message", [
-    ('"hall": {"gpio": 1, "pad": "D0/A0"}', '"hall": {"gpio": 2, "pad": "D0/A0"}', "pad D0 is GPIO1"),
-    ('"erm_ring": {"gpio": 7, "pad": "D8"}', '"erm_ring": {"gpio": 8, "pad": "D9"}', "already used"),
-    ('{"name": "ring", "bus": 0, "addr": 0x54}', '{"name": "ring", "bus": 0, "addr": 0x50}', "0x50 already used"),
-    ('{"name": "ring", "bus": 0, "addr": 0x54}', '{"name": "ring", "bus": 2, "addr": 0x54}', "must be 0 or 1"),
-    ('"erm_little": {"gpio": 8, "pad": "D9"},', '', "pins.erm_little is missing"),
-])
+@pytest.mark.parametrize(
+    "old,new,message",
+    [
+        ('"hall": {"gpio": 1, "pad": "D0/A0"}', '"hall": {"gpio": 2, "pad": "D0/A0"}', "pad D0 is GPIO1"),
+        ('"erm_ring": {"gpio": 7, "pad": "D8"}', '"erm_ring": {"gpio": 8, "pad": "D9"}', "already used"),
+        ('{"name": "ring", "bus": 0, "addr": 0x54}', '{"name": "ring", "bus": 0, "addr": 0x50}', "0x50 already used"),
+        ('{"name": "ring", "bus": 0, "addr": 0x54}', '{"name": "ring", "bus": 2, "addr": 0x54}', "must be 0 or 1"),
+        ('"erm_little": {"gpio": 8, "pad": "D9"},', "", "pins.erm_little is missing"),
+    ],
+)
 def test_gen_wiring_rejects_a_config_that_cannot_be_wired(tmp_path, old, new, message):
     cfg = gw.load_config(_copy_config(tmp_path, lambda t: t.replace(old, new)))
     with pytest.raises(gw.WiringError, match=message):
@@ -413,23 +466,36 @@ def test_gen_wiring_rejects_a_config_that_cannot_be_wired(tmp_path, old, new, me
 
 
 def test_hall_may_move_to_another_adc1_pad(tmp_path):
-    cfg = gw.load_config(_copy_config(tmp_path, lambda t: t.replace(
-        '"hall": {"gpio": 1, "pad": "D0/A0"}', '"hall": {"gpio": 9, "pad": "D10"}')))
+    cfg = gw.load_config(
+        _copy_config(
+            tmp_path, lambda t: t.replace('"hall": {"gpio": 1, "pad": "D0/A0"}', '"hall": {"gpio": 9, "pad": "D10"}')
+        )
+    )
     assert "| hall | D10 | 9 | 49E Hall output (thumb pad) | ADC1 channel 8;" in gw.render(cfg)
 
 
 def test_hall_on_a_pin_without_adc1_is_rejected(tmp_path):
-    cfg = gw.load_config(_copy_config(tmp_path, lambda t: t.replace(
-        '"i2c1_sda": {"gpio": 43, "pad": "D6"},', '').replace(
-        '"hall": {"gpio": 1, "pad": "D0/A0"}', '"hall": {"gpio": 43, "pad": "D6"}')))
+    cfg = gw.load_config(
+        _copy_config(
+            tmp_path,
+            lambda t: t.replace('"i2c1_sda": {"gpio": 43, "pad": "D6"},', "").replace(
+                '"hall": {"gpio": 1, "pad": "D0/A0"}', '"hall": {"gpio": 43, "pad": "D6"}'
+            ),
+        )
+    )
     with pytest.raises(gw.WiringError, match="not an ADC1 input"):
         gw.render(cfg)
 
 
 def test_split_bus_option_puts_imus_on_the_bus_1_pads(tmp_path):
-    cfg = gw.load_config(_copy_config(tmp_path, lambda t: t.replace(
-        '{"name": "ring", "bus": 0, "addr": 0x54}', '{"name": "ring", "bus": 1, "addr": 0x50}').replace(
-        '{"name": "little", "bus": 0, "addr": 0x55}', '{"name": "little", "bus": 1, "addr": 0x51}')))
+    cfg = gw.load_config(
+        _copy_config(
+            tmp_path,
+            lambda t: t.replace(
+                '{"name": "ring", "bus": 0, "addr": 0x54}', '{"name": "ring", "bus": 1, "addr": 0x50}'
+            ).replace('{"name": "little", "bus": 0, "addr": 0x55}', '{"name": "little", "bus": 1, "addr": 0x51}'),
+        )
+    )
     block = gw.render(cfg)
     assert "| ring | 1 | 0x50 | D6 (GPIO43) | D7 (GPIO44) |" in block
     assert "SDA of the 2 JY61P on bus 1" in block and "SDA of the 4 JY61P on bus 0" in block

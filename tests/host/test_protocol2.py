@@ -16,11 +16,14 @@ def test_crc_is_crc16_umts_check_value():
     assert p2.crc16(b"123456789") == 0xFEE8
 
 
-@pytest.mark.parametrize("frame, crc", [
-    ("FF FF FD 00 01 03 00 01", "19 4E"),  # ping id 1
-    ("FF FF FD 00 01 07 00 02 84 00 04 00", "1D 15"),  # read id 1, addr 132, len 4
-    ("FF FF FD 00 FE 11 00 83 74 00 04 00 01 96 00 00 00 02 AA 00 00 00", "82 87"),  # sync write
-])
+@pytest.mark.parametrize(
+    "frame, crc",
+    [
+        ("FF FF FD 00 01 03 00 01", "19 4E"),  # ping id 1
+        ("FF FF FD 00 01 07 00 02 84 00 04 00", "1D 15"),  # read id 1, addr 132, len 4
+        ("FF FF FD 00 FE 11 00 83 74 00 04 00 01 96 00 00 00 02 AA 00 00 00", "82 87"),  # sync write
+    ],
+)
 def test_crc_matches_the_verified_example_frames(frame, crc):
     assert struct.pack("<H", p2.crc16(h(frame))) == h(crc)
 
@@ -31,13 +34,15 @@ def test_ping_instruction_is_byte_exact():
 
 def test_read_instruction_is_byte_exact():
     assert p2.build_instruction(1, p2.INST_READ, p2.read_params(132, 4)) == h(
-        "FF FF FD 00 01 07 00 02 84 00 04 00 1D 15")
+        "FF FF FD 00 01 07 00 02 84 00 04 00 1D 15"
+    )
 
 
 def test_sync_write_instruction_is_byte_exact():
     params = p2.sync_write_params(116, 4, {1: struct.pack("<i", 150), 2: struct.pack("<i", 170)})
     assert p2.build_instruction(p2.BROADCAST_ID, p2.INST_SYNC_WRITE, params) == h(
-        "FF FF FD 00 FE 11 00 83 74 00 04 00 01 96 00 00 00 02 AA 00 00 00 82 87")
+        "FF FF FD 00 FE 11 00 83 74 00 04 00 01 96 00 00 00 02 AA 00 00 00 82 87"
+    )
 
 
 def test_ping_status_of_the_example_parses_to_model_and_firmware():
@@ -60,7 +65,7 @@ def test_stuffing_round_trips_and_leaves_no_header_inside(data):
     # after stuffing, every FF FF FD inside the data is followed by FD
     i = s.find(p2.HEADER)
     while i >= 0:
-        assert s[i + 3:i + 4] == b"\xfd"
+        assert s[i + 3 : i + 4] == b"\xfd"
         i = s.find(p2.HEADER, i + 1)
 
 
@@ -75,19 +80,18 @@ def test_stuffing_and_crc_equal_the_sdk_packet_handler(params, dxl_id):
     pkt = ph.addStuffing(pkt)
     total = (pkt[5] | pkt[6] << 8) + 7
     crc = ph.updateCRC(0, pkt, total - 2)
-    sdk_bytes = bytes(pkt[:total - 2]) + struct.pack("<H", crc)
+    sdk_bytes = bytes(pkt[: total - 2]) + struct.pack("<H", crc)
     assert p2.build_instruction(dxl_id, p2.INST_WRITE, params) == sdk_bytes
 
 
-@given(st.binary(max_size=40), st.integers(0, 252), st.integers(0, 255),
-       st.lists(st.integers(1, 9), max_size=6))
+@given(st.binary(max_size=40), st.integers(0, 252), st.integers(0, 255), st.lists(st.integers(1, 9), max_size=6))
 def test_status_round_trips_through_the_streaming_parser_in_any_chunking(params, dxl_id, err, cuts):
     wire = b"\x00\xff\x17" + p2.build_status(dxl_id, err, params) + p2.build_instruction(dxl_id, p2.INST_PING)
     parser = p2.PacketParser()
     got = []
     i = 0
     for c in cuts:
-        got += parser.feed(wire[i:i + c])
+        got += parser.feed(wire[i : i + c])
         i += c
     got += parser.feed(wire[i:])
     assert [(g.packet_id, g.instruction) for g in got] == [(dxl_id, p2.INST_STATUS), (dxl_id, p2.INST_PING)]

@@ -5,15 +5,26 @@ import math
 from dataclasses import dataclass
 
 import pytest
-from hypothesis import assume, given, strategies as st
+from hypothesis import given, strategies as st
 
 from glovity import storage
 from glovity.config import from_mapping
 from glovity.errors import ConfigError
-from glovity.paths.retarget import (FINGERS, CalibrationCapture, HandInputs, HandProfile, LowPass,
-                                    RetargetCalibration, Retargeter, load_calibration,
-                                    load_profile, map_linear, pinch_weight, retarget,
-                                    save_calibration)
+from glovity.paths.retarget import (
+    FINGERS,
+    CalibrationCapture,
+    HandInputs,
+    HandProfile,
+    LowPass,
+    RetargetCalibration,
+    Retargeter,
+    load_calibration,
+    load_profile,
+    map_linear,
+    pinch_weight,
+    retarget,
+    save_calibration,
+)
 
 PROFILES = [load_profile("rh56_right"), load_profile("rh56_left")]
 
@@ -41,10 +52,15 @@ def calibrations(draw):
     full = draw(st.floats(start + 0.05, 1.0))
     return RetargetCalibration(
         glove_id=draw(st.text(min_size=1, max_size=20)),
-        open_bend_deg=tuple(opens), fist_bend_deg=tuple(fists),
-        thumb_bend_open_deg=tb0, thumb_bend_closed_deg=tb0 + draw(st.floats(10, 90)),
-        thumb_rot_open_deg=tr0, thumb_rot_opposed_deg=tr0 + draw(st.sampled_from([-1, 1])) * draw(st.floats(10, 90)),
-        pinch_start=start, pinch_full=full)
+        open_bend_deg=tuple(opens),
+        fist_bend_deg=tuple(fists),
+        thumb_bend_open_deg=tb0,
+        thumb_bend_closed_deg=tb0 + draw(st.floats(10, 90)),
+        thumb_rot_open_deg=tr0,
+        thumb_rot_opposed_deg=tr0 + draw(st.sampled_from([-1, 1])) * draw(st.floats(10, 90)),
+        pinch_start=start,
+        pinch_full=full,
+    )
 
 
 @st.composite
@@ -60,18 +76,16 @@ def test_outputs_are_always_within_0_and_1000_and_the_dof_range(cal, inp, profil
         assert 0 <= d.range[0] <= v <= d.range[1] <= 1000
 
 
-@given(cal=calibrations(), bends=st.lists(st.floats(-1e6, 1e6), min_size=6, max_size=6),
-       pinch=st.floats(-5, 5))
+@given(cal=calibrations(), bends=st.lists(st.floats(-1e6, 1e6), min_size=6, max_size=6), pinch=st.floats(-5, 5))
 def test_smoothed_integer_outputs_stay_in_range_even_for_wild_sensor_values(cal, bends, pinch):
     r = Retargeter(PROFILES[0], cal)
-    for k, t in enumerate((0.0, 0.01, 0.02)):
+    for _k, t in enumerate((0.0, 0.01, 0.02)):
         out = r.update(State(tuple(bends[:4]), bends[4], bends[5], pinch, t))
         assert all(isinstance(v, int) and 0 <= v <= 1000 for v in out)
 
 
 def test_nan_from_a_broken_sensor_never_closes_the_hand():
-    out = retarget(HandInputs((math.nan,) * 4, math.nan, math.nan, 0.0), RetargetCalibration(),
-                   PROFILES[0])
+    out = retarget(HandInputs((math.nan,) * 4, math.nan, math.nan, 0.0), RetargetCalibration(), PROFILES[0])
     assert out == (1000.0,) * 6
 
 
@@ -102,8 +116,13 @@ def test_pinch_level_1_gives_exactly_the_pinch_pose(cal, inp, profile):
     assert set(profile.pinch_pose) == {"index", "thumb_bend", "thumb_rotation"}
 
 
-@given(cal=calibrations(), inp=inputs(), which=st.sampled_from(["start", "full"]),
-       offset=st.floats(-0.02, 0.02), eps=st.floats(1e-6, 1e-3))
+@given(
+    cal=calibrations(),
+    inp=inputs(),
+    which=st.sampled_from(["start", "full"]),
+    offset=st.floats(-0.02, 0.02),
+    eps=st.floats(1e-6, 1e-3),
+)
 def test_output_is_continuous_across_the_pinch_thresholds(cal, inp, which, offset, eps):
     p = (cal.pinch_start if which == "start" else cal.pinch_full) + offset
     lo = HandInputs(inp.bend_deg, inp.thumb_bend_deg, inp.thumb_rot_deg, p)
@@ -167,9 +186,15 @@ def test_retargeter_converges_to_the_exact_pinch_pose_when_pinch_is_held():
 
 
 def test_hand_profiles_are_data_and_invalid_ones_name_the_field():
-    data = json.loads(json.dumps({
-        "name": "x", "dofs": [{"name": "index", "source": "index", "range": [0, 1000], "direction": -1}],
-        "pinch_pose": {"thumb": 500}}))
+    data = json.loads(
+        json.dumps(
+            {
+                "name": "x",
+                "dofs": [{"name": "index", "source": "index", "range": [0, 1000], "direction": -1}],
+                "pinch_pose": {"thumb": 500},
+            }
+        )
+    )
     with pytest.raises(ConfigError, match="pinch_pose.thumb"):
         from_mapping(HandProfile, data)
     data["pinch_pose"] = {"index": 1200}
@@ -237,5 +262,7 @@ def test_a_thumb_rotation_that_did_not_move_is_refused_unless_skipped():
     cal = cap.result("g", thumb_rotation=False)
     default = RetargetCalibration()
     assert (cal.thumb_rot_open_deg, cal.thumb_rot_opposed_deg) == (
-        default.thumb_rot_open_deg, default.thumb_rot_opposed_deg)
+        default.thumb_rot_open_deg,
+        default.thumb_rot_opposed_deg,
+    )
     assert cal.pinch_full == 1.0

@@ -25,9 +25,19 @@ def ref_int16s(values) -> bytes:
 
 
 # (register, start address, values, bytes per value) straight from the register map table.
-GROUPS_6X2 = [("ANGLE_SET", 1486), ("FORCE_SET", 1498), ("SPEED_SET", 1522), ("ANGLE_ACT", 1546),
-              ("FORCE_ACT", 1582), ("POS_SET", 1474), ("POS_ACT", 1534), ("CURRENT", 1594),
-              ("CURRENT_LIMIT", 1020), ("DEFAULT_SPEED_SET", 1032), ("DEFAULT_FORCE_SET", 1044)]
+GROUPS_6X2 = [
+    ("ANGLE_SET", 1486),
+    ("FORCE_SET", 1498),
+    ("SPEED_SET", 1522),
+    ("ANGLE_ACT", 1546),
+    ("FORCE_ACT", 1582),
+    ("POS_SET", 1474),
+    ("POS_ACT", 1534),
+    ("CURRENT", 1594),
+    ("CURRENT_LIMIT", 1020),
+    ("DEFAULT_SPEED_SET", 1032),
+    ("DEFAULT_FORCE_SET", 1044),
+]
 GROUPS_6X1 = [("ERROR", 1606), ("STATUS", 1612), ("TEMP", 1618)]
 
 
@@ -61,20 +71,20 @@ def test_register_group_addresses_and_sizes_match_the_register_map(name, addr):
 @pytest.mark.parametrize("name,addr", GROUPS_6X2 + GROUPS_6X1)
 def test_read_request_of_every_group_matches_reference_builder(name, addr):
     reg = c.REGISTERS[name]
-    assert c.build_read_register(7, reg) == ref_frame(b"\xEB\x90", 7, 0x11, addr, bytes([reg.nbytes]))
+    assert c.build_read_register(7, reg) == ref_frame(b"\xeb\x90", 7, 0x11, addr, bytes([reg.nbytes]))
 
 
 @pytest.mark.parametrize("name", ["ANGLE_SET", "FORCE_SET", "SPEED_SET"])
 @given(values=st.lists(st.integers(-1, 1000), min_size=6, max_size=6), hand_id=st.integers(1, 254))
 def test_write_request_of_set_groups_matches_reference_builder(name, values, hand_id):
     reg = c.REGISTERS[name]
-    expected = ref_frame(b"\xEB\x90", hand_id, 0x12, reg.addr, ref_int16s(values))
+    expected = ref_frame(b"\xeb\x90", hand_id, 0x12, reg.addr, ref_int16s(values))
     assert c.build_write_register(hand_id, reg, values) == expected
 
 
 @given(values=st.lists(st.integers(-32768, 32767), min_size=6, max_size=6))
 def test_force_act_reply_decodes_as_signed_int16_little_endian(values):
-    reply = ref_frame(b"\x90\xEB", 1, 0x11, 1582, ref_int16s(values))
+    reply = ref_frame(b"\x90\xeb", 1, 0x11, 1582, ref_int16s(values))
     frame = c.parse_frame(reply)
     assert frame.addr == 1582 and frame.cmd == c.CMD_READ
     assert c.decode_values(c.FORCE_ACT, frame.payload) == tuple(values)
@@ -83,7 +93,7 @@ def test_force_act_reply_decodes_as_signed_int16_little_endian(values):
 @pytest.mark.parametrize("name,addr", GROUPS_6X1)
 def test_byte_groups_decode_one_byte_per_dof(name, addr):
     data = bytes([0, 1, 2, 3, 0x11, 255])
-    frame = c.parse_frame(ref_frame(b"\x90\xEB", 1, 0x11, addr, data))
+    frame = c.parse_frame(ref_frame(b"\x90\xeb", 1, 0x11, addr, data))
     assert c.decode_values(c.REGISTERS[name], frame.payload) == (0, 1, 2, 3, 0x11, 255)
 
 
@@ -95,9 +105,9 @@ def test_out_of_range_set_values_are_refused_by_the_encoder():
 
 
 def test_parser_finds_frames_split_anywhere_and_skips_garbage():
-    a = ref_frame(b"\x90\xEB", 1, 0x11, 1546, ref_int16s([1, 2, 3, 4, 5, 6]))
-    b = ref_frame(b"\x90\xEB", 1, 0x12, 1486, b"\x01")
-    stream = b"\x00\x90\x12" + a + b"\xEB" + b
+    a = ref_frame(b"\x90\xeb", 1, 0x11, 1546, ref_int16s([1, 2, 3, 4, 5, 6]))
+    b = ref_frame(b"\x90\xeb", 1, 0x12, 1486, b"\x01")
+    stream = b"\x00\x90\x12" + a + b"\xeb" + b
     for cut in range(len(stream)):
         p = c.FrameParser(c.REPLY_HEADER)
         frames = p.feed(stream[:cut]) + p.feed(stream[cut:])
@@ -106,7 +116,7 @@ def test_parser_finds_frames_split_anywhere_and_skips_garbage():
 
 
 def test_parser_drops_and_counts_bad_checksum_frames_and_recovers():
-    good = ref_frame(b"\x90\xEB", 1, 0x11, 1606, bytes(6))
+    good = ref_frame(b"\x90\xeb", 1, 0x11, 1606, bytes(6))
     bad = good[:-1] + bytes([(good[-1] + 1) % 256])
     p = c.FrameParser(c.REPLY_HEADER)
     frames = p.feed(bad + good)
@@ -119,13 +129,13 @@ def test_parser_never_returns_a_frame_whose_checksum_is_wrong(noise):
     p = c.FrameParser(c.REPLY_HEADER)
     for f in p.feed(noise):
         body = bytes([f.hand_id, len(f.payload) + 3, f.cmd, f.addr & 0xFF, f.addr >> 8]) + f.payload
-        assert ref_frame(b"\x90\xEB", f.hand_id, f.cmd, f.addr, f.payload)[-1] == sum(body) % 256
-        assert ref_frame(b"\x90\xEB", f.hand_id, f.cmd, f.addr, f.payload) in noise
+        assert ref_frame(b"\x90\xeb", f.hand_id, f.cmd, f.addr, f.payload)[-1] == sum(body) % 256
+        assert ref_frame(b"\x90\xeb", f.hand_id, f.cmd, f.addr, f.payload) in noise
 
 
 @pytest.mark.parametrize("ack_payload", [b"\x01", b"", b"\x01\x00", ref_int16s([500] * 6)])
 def test_write_ack_with_any_length_byte_is_parsed_by_its_own_length(ack_payload):
-    ack = ref_frame(b"\x90\xEB", 1, 0x12, 1486, ack_payload)
+    ack = ref_frame(b"\x90\xeb", 1, 0x12, 1486, ack_payload)
     frames = c.FrameParser(c.REPLY_HEADER).feed(ack + ack)
     assert len(frames) == 2 and all(f.payload == ack_payload for f in frames)
 
@@ -133,7 +143,7 @@ def test_write_ack_with_any_length_byte_is_parsed_by_its_own_length(ack_payload)
 def test_fixed_ack_length_overrides_a_wrong_length_byte():
     # A firmware that sends a 9-byte ack but with length byte 0x05 (UNCONFIRMED layout).
     body = bytes([1, 0x05, 0x12, 0xCE, 0x05, 0x01])
-    ack = b"\x90\xEB" + body + bytes([sum(body) % 256])
+    ack = b"\x90\xeb" + body + bytes([sum(body) % 256])
     assert c.FrameParser(c.REPLY_HEADER).feed(ack) == []
     frames = c.FrameParser(c.REPLY_HEADER, fixed_len={0x12: 9}).feed(ack)
     assert len(frames) == 1 and frames[0].payload == b"\x01"
@@ -149,8 +159,8 @@ def test_ack_success_byte_is_checked_only_when_configured():
 
 
 def test_baud_register_address_comes_from_the_caller():
-    assert c.build_read_register(1, c.baud_register(1001)) == ref_frame(b"\xEB\x90", 1, 0x11, 1001, b"\x01")
-    assert c.build_read_register(1, c.baud_register(1002)) == ref_frame(b"\xEB\x90", 1, 0x11, 1002, b"\x01")
+    assert c.build_read_register(1, c.baud_register(1001)) == ref_frame(b"\xeb\x90", 1, 0x11, 1001, b"\x01")
+    assert c.build_read_register(1, c.baud_register(1002)) == ref_frame(b"\xeb\x90", 1, 0x11, 1002, b"\x01")
 
 
 def test_error_bits_and_status_codes_are_described_by_name():

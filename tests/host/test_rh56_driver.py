@@ -8,8 +8,16 @@ from hypothesis import strategies as st
 
 from glovity.config import from_mapping
 from glovity.devices.rh56 import codec as c
-from glovity.devices.rh56.driver import (RH56, FrameClock, HandBus, HandBusConfig, RH56ChecksumError,
-                                         RH56Config, RH56Timeout, RH56WriteRejected)
+from glovity.devices.rh56.driver import (
+    RH56,
+    FrameClock,
+    HandBus,
+    HandBusConfig,
+    RH56ChecksumError,
+    RH56Config,
+    RH56Timeout,
+    RH56WriteRejected,
+)
 from glovity.devices.rh56.twin import RH56Twin, VirtualObject
 from glovity.errors import ConfigError, DeviceNotFound
 
@@ -173,6 +181,7 @@ def test_no_adapter_found_says_what_to_do(monkeypatch):
 
 # -- bus scheduler ---------------------------------------------------------------
 
+
 def test_bus_writes_every_cycle_and_interleaves_force_reads(hand, twin):
     with HandBus(hand, HandBusConfig(ramp_s=0, idle_period_s=0.005)) as bus:
         bus.command([700] * 6)
@@ -240,13 +249,13 @@ def test_hand_monitor_cli_prints_one_json_object_per_poll(capsys):
 
 def test_twin_rh56_cli_prints_port_baud_and_hand_id_then_serves():
     import json
-    import os
     import signal
     import subprocess
     import sys
 
-    proc = subprocess.Popen([sys.executable, "-m", "glovity", "twin", "rh56", "--hand-id", "3"],
-                            stdout=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "glovity", "twin", "rh56", "--hand-id", "3"], stdout=subprocess.PIPE, text=True
+    )
     try:
         info = json.loads(proc.stdout.readline())
         assert info["device"] == "rh56" and info["baud"] == 115200 and info["hand_id"] == 3
@@ -335,10 +344,8 @@ def test_unknown_timing_leaves_room_for_reads_and_a_device_clock_step_back_start
 
 
 @settings(max_examples=200, deadline=None)
-@given(delays=st.lists(st.floats(0.0, 0.008), min_size=10, max_size=300),
-       next_extra=st.floats(0.0, 0.008))
-def test_a_frame_no_faster_than_the_transport_already_seen_never_arrives_before_its_prediction(
-        delays, next_extra):
+@given(delays=st.lists(st.floats(0.0, 0.008), min_size=10, max_size=300), next_extra=st.floats(0.0, 0.008))
+def test_a_frame_no_faster_than_the_transport_already_seen_never_arrives_before_its_prediction(delays, next_extra):
     fc = FrameClock(window=1000)
     for k, d in enumerate(delays):
         fc.note_frame(k * P, 50.0 + k * P + d)
@@ -379,8 +386,7 @@ def test_a_command_to_an_idle_bus_is_written_on_the_callers_thread_before_it_ret
         assert wait_for(lambda: bus.stats["hand_tx_frames"] > reads)
 
 
-def test_a_command_written_on_the_callers_thread_while_a_fault_holds_keeps_the_safe_command(
-        hand, twin):
+def test_a_command_written_on_the_callers_thread_while_a_fault_holds_keeps_the_safe_command(hand, twin):
     with HandBus(hand, HandBusConfig(ramp_s=0, idle_period_s=0.01)) as bus:
         bus.command([600] * 6)
         assert wait_for(lambda: twin.angle_set() == (600,) * 6)

@@ -7,8 +7,16 @@ from hypothesis import given, strategies as st
 from glovity import storage
 from glovity.devices.ft300.driver import FT300, FT300Config
 from glovity.devices.ft300.twin import FT300Twin
-from glovity.paths.tare import (TareError, TareResult, collect_readings, compensate, fit_tare,
-                                gravity_in_sensor, payload_wrench, scripted_orientations)
+from glovity.paths.tare import (
+    TareError,
+    TareResult,
+    collect_readings,
+    compensate,
+    fit_tare,
+    gravity_in_sensor,
+    payload_wrench,
+    scripted_orientations,
+)
 
 finite = dict(allow_nan=False, allow_infinity=False)
 
@@ -23,8 +31,11 @@ def synthetic(bias, mass, com, grav, noise=0.0, seed=0):
     return np.array(out)
 
 
-@given(st.tuples(*[st.floats(-20, 20, **finite)] * 6), st.floats(0.05, 3, **finite),
-       st.tuples(*[st.floats(-0.2, 0.2, **finite)] * 3))
+@given(
+    st.tuples(*[st.floats(-20, 20, **finite)] * 6),
+    st.floats(0.05, 3, **finite),
+    st.tuples(*[st.floats(-0.2, 0.2, **finite)] * 3),
+)
 def test_fit_recovers_bias_mass_and_com_exactly_without_noise(bias, mass, com):
     grav = np.array([gravity_in_sensor(r) for r in scripted_orientations()])
     res = fit_tare(synthetic(np.array(bias), mass, np.array(com), grav), grav)
@@ -72,12 +83,17 @@ def test_tare_from_noisy_twin_readings_through_the_driver():
     """The twin simulates a hand payload plus bias and noise; the fit recovers them and reports the residual."""
     bias = np.array([3.0, -1.5, 8.0, 0.12, -0.05, 0.02])
     mass, com = 0.62, np.array([0.005, -0.01, 0.085])
-    twin = FT300Twin(bias=bias, payload_mass_kg=mass, payload_com_m=com,
-                     noise_force_n=0.15, noise_torque_nm=0.004, seed=7)
+    twin = FT300Twin(
+        bias=bias, payload_mass_kg=mass, payload_com_m=com, noise_force_n=0.15, noise_torque_nm=0.004, seed=7
+    )
     with twin, FT300(FT300Config(port=twin.path)) as ft:
         wrenches, grav = collect_readings(
-            ft, scripted_orientations(), lambda r: twin.set_gravity_in_sensor(gravity_in_sensor(r)),
-            samples_per_pose=15, settle_s=0.05)
+            ft,
+            scripted_orientations(),
+            lambda r: twin.set_gravity_in_sensor(gravity_in_sensor(r)),
+            samples_per_pose=15,
+            settle_s=0.05,
+        )
     res = fit_tare(wrenches, grav)
     assert res.n_samples == len(scripted_orientations())
     assert res.mass_kg == pytest.approx(mass, abs=0.02)
@@ -94,8 +110,22 @@ def test_cli_wrench_tare_with_the_twin_saves_the_fit_per_serial(capsys):
 
     from glovity.cli.main import main
 
-    rc = main(["wrench", "tare", "--twin", "--samples", "5", "--settle-s", "0.03", "--sim-mass-kg", "0.5",
-               "--sim-com-m", "0,0.01,0.1", "--json"])
+    rc = main(
+        [
+            "wrench",
+            "tare",
+            "--twin",
+            "--samples",
+            "5",
+            "--settle-s",
+            "0.03",
+            "--sim-mass-kg",
+            "0.5",
+            "--sim-com-m",
+            "0,0.01,0.1",
+            "--json",
+        ]
+    )
     assert rc == 0
     out = json.loads(capsys.readouterr().out)
     assert out["mass_kg"] == pytest.approx(0.5, abs=0.03)
@@ -110,8 +140,23 @@ def test_cli_wrench_tare_reads_orientations_from_a_file_and_rejects_a_bad_one(tm
 
     good = tmp_path / "poses.json"
     good.write_text('{"orientations_rpy_deg": [[180, 0, 0], [135, 0, 0], [180, 45, 0], [90, 0, 0]]}')
-    assert main(["wrench", "tare", "--twin", "--orientations", str(good), "--samples", "3",
-                 "--settle-s", "0.02", "--no-save"]) == 0
+    assert (
+        main(
+            [
+                "wrench",
+                "tare",
+                "--twin",
+                "--orientations",
+                str(good),
+                "--samples",
+                "3",
+                "--settle-s",
+                "0.02",
+                "--no-save",
+            ]
+        )
+        == 0
+    )
     assert "4 orientations" in capsys.readouterr().out
     bad = tmp_path / "bad.json"
     bad.write_text('{"orientations_rpy_deg": [[180, 0]]}')

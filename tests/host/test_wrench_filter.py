@@ -10,8 +10,9 @@ from glovity.paths.wrench_filter import DynamicWindowFilter, WrenchFilterConfig
 
 RATE_HZ = 100.0
 DT = 1.0 / RATE_HZ
-CFG = WrenchFilterConfig(short_window_s=0.03, long_window_s=0.3,
-                         change_threshold_force_n=1.5, change_threshold_torque_nm=0.15)
+CFG = WrenchFilterConfig(
+    short_window_s=0.03, long_window_s=0.3, change_threshold_force_n=1.5, change_threshold_torque_nm=0.15
+)
 
 
 def run(filt, xs, t0=0.0):
@@ -39,7 +40,7 @@ def test_small_step_is_averaged_over_the_long_window():
     n_long = int(round(CFG.long_window_s * RATE_HZ))
     # halfway through the long window it is about half way, and done after the long window
     assert y[60 + n_long // 2 - 1][0] == pytest.approx(0.5, abs=0.05)
-    assert np.allclose(y[60 + n_long:], step)
+    assert np.allclose(y[60 + n_long :], step)
     assert not np.allclose(y[60 + n_long - 2], step)
 
 
@@ -114,16 +115,17 @@ def reference_filter(cfg, samples):
         if y_prev is None or any(abs(x[a] - y_prev[a]) > thr[a] for a in range(6)):
             t_c = t
         w = min(cfg.long_window_s, max(cfg.short_window_s, t - t_c))
-        inside = [xm for tm, xm in samples[:k + 1] if t - w < tm <= t]
+        inside = [xm for tm, xm in samples[: k + 1] if t - w < tm <= t]
         y = [sum(v[a] for v in inside) / len(inside) for a in range(6)]
         out.append(y)
         y_prev = y
     return out
 
 
-@given(st.lists(st.tuples(st.floats(0.001, 0.05), st.tuples(*[st.floats(-20, 20)] * 6)),
-                min_size=1, max_size=80),
-       st.integers(1, 7))
+@given(
+    st.lists(st.tuples(st.floats(0.001, 0.05), st.tuples(*[st.floats(-20, 20)] * 6)), min_size=1, max_size=80),
+    st.integers(1, 7),
+)
 def test_filter_matches_the_documented_definition(steps, rebase_every):
     t, samples = 0.0, []
     for dt, x in steps:

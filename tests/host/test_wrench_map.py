@@ -4,12 +4,11 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import assume, given, strategies as st
+from hypothesis import given, strategies as st
 
 from glovity.config import from_mapping, to_mapping
 from glovity.errors import ConfigError
-from glovity.paths.wrench_map import (DEFAULT_SIGN, WrenchMapConfig, WrenchMapper, load_map_config,
-                                      rpy_to_matrix)
+from glovity.paths.wrench_map import DEFAULT_SIGN, WrenchMapConfig, WrenchMapper, load_map_config, rpy_to_matrix
 
 finite = dict(allow_nan=False, allow_infinity=False)
 force = st.floats(-80, 80, **finite)
@@ -51,10 +50,16 @@ def reference_theta(cfg: WrenchMapConfig, wrench_ft):
     # FT frame -> hand frame, by the roll-pitch-yaw convention R = Rz(yaw) Ry(pitch) Rx(roll)
     r, p, y = (math.radians(a) for a in cfg.ft_to_hand_rpy_deg)
     R = [
-        [math.cos(y) * math.cos(p), math.cos(y) * math.sin(p) * math.sin(r) - math.sin(y) * math.cos(r),
-         math.cos(y) * math.sin(p) * math.cos(r) + math.sin(y) * math.sin(r)],
-        [math.sin(y) * math.cos(p), math.sin(y) * math.sin(p) * math.sin(r) + math.cos(y) * math.cos(r),
-         math.sin(y) * math.sin(p) * math.cos(r) - math.cos(y) * math.sin(r)],
+        [
+            math.cos(y) * math.cos(p),
+            math.cos(y) * math.sin(p) * math.sin(r) - math.sin(y) * math.cos(r),
+            math.cos(y) * math.sin(p) * math.cos(r) + math.sin(y) * math.sin(r),
+        ],
+        [
+            math.sin(y) * math.cos(p),
+            math.sin(y) * math.sin(p) * math.sin(r) + math.cos(y) * math.cos(r),
+            math.sin(y) * math.sin(p) * math.cos(r) - math.cos(y) * math.sin(r),
+        ],
         [-math.sin(p), math.cos(p) * math.sin(r), math.cos(p) * math.cos(r)],
     ]
     f = [sum(R[a][b] * wrench_ft[b] for b in range(3)) for a in range(3)]
@@ -62,8 +67,12 @@ def reference_theta(cfg: WrenchMapConfig, wrench_ft):
     fx, fy, fz = f
     tx, ty, tz = t
     value = {"fy": fy, "fx": fx, "fz": fz, "tz": tz}
-    kappa = {"fy": cfg.kappa_fy_deg_per_n, "fx": cfg.kappa_fx_deg_per_n,
-             "fz": cfg.kappa_fz_deg_per_n, "tz": cfg.kappa_tz_deg_per_nm}
+    kappa = {
+        "fy": cfg.kappa_fy_deg_per_n,
+        "fx": cfg.kappa_fx_deg_per_n,
+        "fz": cfg.kappa_fz_deg_per_n,
+        "tz": cfg.kappa_tz_deg_per_nm,
+    }
     order = ["fy", "fx", "fz", "tz"]
     total = sum(abs(kappa[k] * value[k]) for k in order)
     if cfg.weighting == "none":
@@ -140,8 +149,9 @@ def test_below_the_force_threshold_the_coefficient_is_one():
 
 
 def test_proportional_weights_are_shares_of_the_scaled_magnitudes():
-    cfg = WrenchMapConfig(kappa_fy_deg_per_n=2.0, kappa_fx_deg_per_n=1.0, kappa_fz_deg_per_n=1.0,
-                          kappa_tz_deg_per_nm=10.0)
+    cfg = WrenchMapConfig(
+        kappa_fy_deg_per_n=2.0, kappa_fx_deg_per_n=1.0, kappa_fz_deg_per_n=1.0, kappa_tz_deg_per_nm=10.0
+    )
     w = WrenchMapper(cfg).weights([3.0, 1.0, 0.0, 0.0, 0.0, -0.1])  # fx=3, fy=1, tz=-0.1
     # scaled: fy 2, fx 3, fz 0, tz 1 -> total 6
     assert w == pytest.approx([2 / 6, 3 / 6, 0, 1 / 6])
@@ -171,22 +181,26 @@ def test_rotation_moves_ft_x_force_to_the_hand_axis_it_maps_to():
     assert rpy_to_matrix((0, 0, 90)) @ [1, 0, 0] == pytest.approx([0, 1, 0], abs=1e-12)
 
 
-@pytest.mark.parametrize("field,value,match", [
-    ("weighting", "linear", "weighting"),
-    ("theta_init_deg", [100, 180, 180, 180], "theta_init_deg"),
-    ("sign_matrix", [[1, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]], "sign_matrix"),
-    ("ratio_force_threshold_n", 0.0, "ratio_force_threshold_n"),
-    ("ft_to_hand_matrix", [[1, 0, 0], [0, 1, 0], [0, 0, -1]], "ft_to_hand_matrix"),
-    ("kappa_fx_deg_per_n", "x", "kappa_fx_deg_per_n"),
-])
+@pytest.mark.parametrize(
+    "field,value,match",
+    [
+        ("weighting", "linear", "weighting"),
+        ("theta_init_deg", [100, 180, 180, 180], "theta_init_deg"),
+        ("sign_matrix", [[1, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]], "sign_matrix"),
+        ("ratio_force_threshold_n", 0.0, "ratio_force_threshold_n"),
+        ("ft_to_hand_matrix", [[1, 0, 0], [0, 1, 0], [0, 0, -1]], "ft_to_hand_matrix"),
+        ("kappa_fx_deg_per_n", "x", "kappa_fx_deg_per_n"),
+    ],
+)
 def test_config_errors_name_the_field(field, value, match):
     with pytest.raises(ConfigError, match=match):
         from_mapping(WrenchMapConfig, {field: value})
 
 
 def test_explicit_rotation_matrix_wins_over_rpy():
-    cfg = from_mapping(WrenchMapConfig, {"ft_to_hand_rpy_deg": [0, 0, 90],
-                                         "ft_to_hand_matrix": [[1, 0, 0], [0, -1, 0], [0, 0, -1]]})
+    cfg = from_mapping(
+        WrenchMapConfig, {"ft_to_hand_rpy_deg": [0, 0, 90], "ft_to_hand_matrix": [[1, 0, 0], [0, -1, 0], [0, 0, -1]]}
+    )
     assert WrenchMapper(cfg).to_hand([0, 1, 1, 0, 0, 0]) == pytest.approx([0, -1, -1, 0, 0, 0])
 
 

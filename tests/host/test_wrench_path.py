@@ -33,15 +33,28 @@ class Rig:
         self.ftt.start()
         self.fat.start()
         self.ft = FT300(FT300Config(port=self.ftt.path))
-        self.fa = Forearm(ForearmConfig(port=self.fat.path, ramp_s=ramp_s, slew_deg_per_s=slew_deg_per_s,
-                                        neutral_settle_s=0.2, rx_timeout_floor_ms=250.0),
-                          calibration=default_calibration(IDS, "test"))
+        self.fa = Forearm(
+            ForearmConfig(
+                port=self.fat.path,
+                ramp_s=ramp_s,
+                slew_deg_per_s=slew_deg_per_s,
+                neutral_settle_s=0.2,
+                rx_timeout_floor_ms=250.0,
+            ),
+            calibration=default_calibration(IDS, "test"),
+        )
         self.ft.connect()
         self.fa.connect()
         cfg = load_map_config()
         self.mapper = WrenchMapper(cfg.with_servo_limits(self.fa.neutral_deg, self.fa.min_deg, self.fa.max_deg))
-        self.path = WrenchPath(self.ft, self.fa, self.mapper, DynamicWindowFilter(cfg.filter), tare=tare,
-                               config=WrenchPathConfig(stale_after_s=0.05))
+        self.path = WrenchPath(
+            self.ft,
+            self.fa,
+            self.mapper,
+            DynamicWindowFilter(cfg.filter),
+            tare=tare,
+            config=WrenchPathConfig(stale_after_s=0.05),
+        )
         self.target = self.mapper.map(CONTACT)
 
     def _record(self, t, applied):
@@ -173,8 +186,9 @@ def test_tare_removes_the_sensor_bias_before_the_mapping():
 
     bias = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.0])
     bias[1] = 6.0  # a large fy bias the sensor reports on top of the contact
-    tare = TareResult(bias=bias, mass_kg=0.0, com_m=np.zeros(3), residual_rms_force_n=0.0,
-                      residual_rms_torque_nm=0.0, n_samples=10)
+    tare = TareResult(
+        bias=bias, mass_kg=0.0, com_m=np.zeros(3), residual_rms_force_n=0.0, residual_rms_torque_nm=0.0, n_samples=10
+    )
     for with_tare in (True, False):
         rig = Rig(ramp_s=0.0, bias=bias, tare=tare if with_tare else None)
         try:
@@ -201,16 +215,22 @@ def test_wrench_run_on_separate_twins_leaves_neutral_and_torque_off_when_termina
     py = [sys.executable, "-m", "glovity"]
     procs = []
     try:
-        ftp = subprocess.Popen(py + ["twin", "ft300", "--wrench", "6,0,0,0,0,0"], stdout=subprocess.PIPE,
-                               text=True, env=env)
+        ftp = subprocess.Popen(
+            py + ["twin", "ft300", "--wrench", "6,0,0,0,0,0"], stdout=subprocess.PIPE, text=True, env=env
+        )
         procs.append(ftp)
-        fap = subprocess.Popen(py + ["twin", "forearm", "--return-delay-time", "0"], stdout=subprocess.PIPE,
-                               text=True, env=env)
+        fap = subprocess.Popen(
+            py + ["twin", "forearm", "--return-delay-time", "0"], stdout=subprocess.PIPE, text=True, env=env
+        )
         procs.append(fap)
         ft_port = json.loads(ftp.stdout.readline())["port"]
         fa_port = json.loads(fap.stdout.readline())["port"]
-        run = subprocess.Popen(py + ["wrench", "run", "--ft-port", ft_port, "--forearm-port", fa_port,
-                                     "--json", "--print-hz", "20"], stdout=subprocess.PIPE, text=True, env=env)
+        run = subprocess.Popen(
+            py + ["wrench", "run", "--ft-port", ft_port, "--forearm-port", fa_port, "--json", "--print-hz", "20"],
+            stdout=subprocess.PIPE,
+            text=True,
+            env=env,
+        )
         procs.append(run)
         moved = False
         deadline = time.monotonic() + 10.0
@@ -264,8 +284,9 @@ def test_run_config_file_splits_mapping_forearm_and_path_sections_and_errors_nam
     from glovity.errors import ConfigError
 
     good = tmp_path / "run.toml"
-    good.write_text('kappa_fx_deg_per_n = 2.0\n[forearm]\nbaud = 4000000\nslew_deg_per_s = 90.0\n'
-                    '[path]\nstale_after_s = 0.04\n')
+    good.write_text(
+        "kappa_fx_deg_per_n = 2.0\n[forearm]\nbaud = 4000000\nslew_deg_per_s = 90.0\n[path]\nstale_after_s = 0.04\n"
+    )
     map_cfg, fa, path_cfg = load_run_config(str(good))
     assert map_cfg.kappa_fx_deg_per_n == 2.0 and path_cfg.stale_after_s == 0.04
     assert from_mapping(ForearmConfig, fa, "forearm").baud == 4_000_000

@@ -15,8 +15,11 @@ DEVICE_MSGS = [m for m in codec.MESSAGES.values() if m.dir == "device_to_host"]
 HOST_MSGS = [m for m in codec.MESSAGES.values() if m.dir == "host_to_device"]
 
 
+ALL_MSGS = tuple(codec.MESSAGES.values())
+
+
 @st.composite
-def messages(draw, pool=tuple(codec.MESSAGES.values())):
+def messages(draw, pool=ALL_MSGS):
     msg = draw(st.sampled_from(pool))
     values = {f.name: draw(st.integers(f.min, f.max)) for f in msg.fields}
     text = ""
@@ -74,9 +77,11 @@ def test_firmware_crc_matches_binascii_crc_hqx(data):
     assert fw.crc16(data, len(data)) == binascii.crc_hqx(data, 0xFFFF)
 
 
-@given(st.lists(messages(tuple(DEVICE_MSGS)), min_size=1, max_size=12),
-       st.lists(st.binary(max_size=80), min_size=13, max_size=13),
-       st.lists(st.integers(1, 64), min_size=1, max_size=8))
+@given(
+    st.lists(messages(tuple(DEVICE_MSGS)), min_size=1, max_size=12),
+    st.lists(st.binary(max_size=80), min_size=13, max_size=13),
+    st.lists(st.integers(1, 64), min_size=1, max_size=8),
+)
 def test_garbage_between_frames_never_costs_an_untouched_frame(msgs, garbage, chunk_sizes):
     # Garbage alone must not decode to anything (a random valid CRC frame is
     # possible in principle, so such draws are skipped rather than miscounted).
@@ -91,7 +96,7 @@ def test_garbage_between_frames_never_costs_an_untouched_frame(msgs, garbage, ch
     i = k = 0
     while i < len(stream):  # arbitrary chunking, as a serial port delivers
         n = chunk_sizes[k % len(chunk_sizes)]
-        out += dec.feed(bytes(stream[i:i + n]))
+        out += dec.feed(bytes(stream[i : i + n]))
         i += n
         k += 1
     assert [(d.name, d.seq, d.as_dict()) for d in out] == [
@@ -115,7 +120,7 @@ def test_flipping_any_bit_never_yields_a_different_accepted_frame(m, data):
 def test_host_stream_decoder_never_raises_on_any_input(data, chunk):
     dec = codec.StreamDecoder()
     for i in range(0, len(data), chunk):
-        for d in dec.feed(data[i:i + chunk]):
+        for d in dec.feed(data[i : i + chunk]):
             assert d.msg.name in codec.MESSAGES
 
 
@@ -139,7 +144,7 @@ def test_firmware_command_parser_never_raises_and_only_accepts_valid_frames(data
     for _ in range(len(data) + 1):
         t = lk.poll()
         if t:
-            frame = bytes(lk.cmd[:lk.cmd_len])
+            frame = bytes(lk.cmd[: lk.cmd_len])
             d = codec.unpack(frame)  # raises if the firmware accepted something invalid
             assert d.msg.dir == "host_to_device"
 

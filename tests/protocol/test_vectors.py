@@ -56,4 +56,8 @@ def test_every_single_bit_flip_of_every_golden_frame_is_rejected_or_harmless():
                 bad[i] ^= 1 << bit
                 out = codec.StreamDecoder().feed(bytes(bad))
                 for d in out:
-                    assert codec.pack(d.name, d.seq, d.as_dict(), d.text or "").hex() == v["frame_hex"], (v["name"], i, bit)
+                    assert codec.pack(d.name, d.seq, d.as_dict(), d.text or "").hex() == v["frame_hex"], (
+                        v["name"],
+                        i,
+                        bit,
+                    )

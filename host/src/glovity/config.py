@@ -103,9 +103,7 @@ def from_mapping(cls: type[T], data: dict, where: str = "") -> T:
     unknown = sorted(set(data) - set(fields))
     if unknown:
         prefix = f"{where}." if where else ""
-        raise ConfigError(
-            f"unknown config field {prefix}{unknown[0]} (valid fields: {', '.join(sorted(fields))})"
-        )
+        raise ConfigError(f"unknown config field {prefix}{unknown[0]} (valid fields: {', '.join(sorted(fields))})")
     kwargs = {}
     for name, value in data.items():
         path = f"{where}.{name}" if where else name

@@ -31,8 +31,11 @@ def _glove_only(args) -> int:
     try:
         with GloveLink(GloveLinkConfig(port=port)) as link:
             info = link.info
-            print(f"connected: glove {info.glove_id}, protocol {info.proto[0]}.{info.proto[1]}, "
-                  f"firmware {'.'.join(map(str, info.firmware))}", file=sys.stderr)
+            print(
+                f"connected: glove {info.glove_id}, protocol {info.proto[0]}.{info.proto[1]}, "
+                f"firmware {'.'.join(map(str, info.firmware))}",
+                file=sys.stderr,
+            )
             stats = monitor(link, args.duration_s, args.json)
     finally:
         twin.stop()
@@ -75,23 +78,36 @@ def _rig(args) -> int:
     g, h, w = st["glove"], st["hand"], st["wrench"]
     print()
     print("summary")
-    print(f"  glove    {g['states']} state frames at {g['rate_hz']} Hz (configured {args.loop_hz}), "
-          f"drops {g['drops']} (crc {g['crc_errors']}), gaps {g['gaps']}")
-    print(f"  hand     {h['writes']} angle writes at {h['write_hz']} Hz, force reads {h['force_read_hz']} Hz, "
-          f"haptics {h['haptics_hz']} Hz; peak fingertip force (g) {max_force}; "
-          f"peak ERM duty {[round(d, 2) for d in max_duty]}")
-    print(f"  wrench   {w['samples']} FT frames mapped at {w['rate_hz']} Hz, latency p50/p99 "
-          f"{w['latency_p50_ms'] and round(w['latency_p50_ms'], 3)}/{w['latency_p99_ms'] and round(w['latency_p99_ms'], 3)} ms, "
-          f"stale events {w['stale_events']}")
+    print(
+        f"  glove    {g['states']} state frames at {g['rate_hz']} Hz (configured {args.loop_hz}), "
+        f"drops {g['drops']} (crc {g['crc_errors']}), gaps {g['gaps']}"
+    )
+    print(
+        f"  hand     {h['writes']} angle writes at {h['write_hz']} Hz, force reads {h['force_read_hz']} Hz, "
+        f"haptics {h['haptics_hz']} Hz; peak fingertip force (g) {max_force}; "
+        f"peak ERM duty {[round(d, 2) for d in max_duty]}"
+    )
+    print(
+        f"  wrench   {w['samples']} FT frames mapped at {w['rate_hz']} Hz, latency p50/p99 "
+        f"{w['latency_p50_ms'] and round(w['latency_p50_ms'], 3)}/{w['latency_p99_ms'] and round(w['latency_p99_ms'], 3)} ms, "
+        f"stale events {w['stale_events']}"
+    )
     print("  hardware left safe: ERMs off, servos at neutral with torque off, twins stopped")
-    ok = g["states"] > 0 and g["drops"] == 0 and (h["writes"] or 0) > 0 and w["samples"] > 0 \
-        and not h["fault"] and not w["fault"]
+    ok = (
+        g["states"] > 0
+        and g["drops"] == 0
+        and (h["writes"] or 0) > 0
+        and w["samples"] > 0
+        and not h["fault"]
+        and not w["fault"]
+    )
     return 0 if ok else 1
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m glovity.demo", description=__doc__,
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        prog="python -m glovity.demo", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("--duration-s", type=float, default=8.0, help="how long to run the live view")
     ap.add_argument("--loop-hz", type=int, default=100, help="glove loop rate (100 default, up to 200)")
     ap.add_argument("--json", action="store_true", help="print JSON lines instead of the live view")

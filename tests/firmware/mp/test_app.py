@@ -52,7 +52,7 @@ def decode_frames(data):
 
 def text_of(frame, fixed_len):
     """Trailing text of a decoded frame (fixed_len = wire.<MSG>_LEN, which includes the CRC)."""
-    return bytes(frame[fixed_len - 2:len(frame) - 2]).decode()
+    return bytes(frame[fixed_len - 2 : len(frame) - 2]).decode()
 
 
 def make(motion="slow_flexion", tx=None, missing=()):
@@ -172,9 +172,13 @@ def test_haptics_at_full_duty_on_every_motor_stay_within_the_usb_budget():
     tx.take()
     run(rig, 1, 5000)
     states = [f for t, f in decode_frames(tx.take()) if t == wire.MSG_STATE]
-    reported = [wire.get_state_erm_thumb(states[-1]), wire.get_state_erm_index(states[-1]),
-                wire.get_state_erm_middle(states[-1]), wire.get_state_erm_ring(states[-1]),
-                wire.get_state_erm_little(states[-1])]
+    reported = [
+        wire.get_state_erm_thumb(states[-1]),
+        wire.get_state_erm_index(states[-1]),
+        wire.get_state_erm_middle(states[-1]),
+        wire.get_state_erm_ring(states[-1]),
+        wire.get_state_erm_little(states[-1]),
+    ]
     assert reported == [d >> 8 for d in duties] and max(reported) < 255
     rx.feed(host_frame(wire.pack_config_set, b"erm.max_total_duty=5"))
     rx.feed(host_frame(wire.pack_haptics, 255, 255, 255, 255, 255))

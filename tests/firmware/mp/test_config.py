@@ -29,7 +29,7 @@ def test_invalid_values_are_refused_and_config_unchanged():
     c = Config()
     before = c.get_text("fusion")
     assert _code(c.set_text, "fusion.alpha_min=1.5") == BAD_ARGUMENT
-    assert _code(c.set_text, "fusion.alpha_min=\"x\"") == BAD_ARGUMENT
+    assert _code(c.set_text, 'fusion.alpha_min="x"') == BAD_ARGUMENT
     assert _code(c.set_text, "fusion.alpha_min=") == BAD_ARGUMENT
     assert _code(c.set_text, "fusion.zero_samples=1.5") == BAD_ARGUMENT
     assert _code(c.set_text, "fusion.rate_high_dps=1") == BAD_ARGUMENT  # below rate_low_dps

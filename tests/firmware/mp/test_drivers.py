@@ -125,4 +125,3 @@ def test_erm_duties_within_the_budget_are_unchanged_and_gains_count():
     e.set_max_total(0.0)
     e.apply()
     assert [p.duty for p in pwms] == [0] * 5
-

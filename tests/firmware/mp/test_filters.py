@@ -118,7 +118,7 @@ def test_adaptive_filter_learns_a_gyro_bias_at_rest():
 def test_isqrt_is_the_integer_square_root_and_allocates_nothing():
     from glovefw.fusion import isqrt
 
-    for n in list(range(0, 300)) + [2 ** 20 - 1, 2 ** 20, 536870911, 999999999, 2 ** 30 - 1]:
+    for n in list(range(0, 300)) + [2**20 - 1, 2**20, 536870911, 999999999, 2**30 - 1]:
         r = isqrt(n)
         assert r * r <= n < (r + 1) * (r + 1), (n, r)
     assert isqrt(-5) == 0

@@ -9,11 +9,21 @@ from glovefw_sim.fakes import BufferTx as Capture
 from glovefw_sim.fakes import NullTx as Sink
 
 _PACKERS = {
-    "STATE": wire.pack_state, "STATUS": wire.pack_status, "LOG": wire.pack_log,
-    "VERSION": wire.pack_version, "ACK": wire.pack_ack, "CONFIG_VALUE": wire.pack_config_value,
-    "PING": wire.pack_ping, "HAPTICS": wire.pack_haptics, "CONFIG_GET": wire.pack_config_get,
-    "CONFIG_SET": wire.pack_config_set, "CONFIG_SAVE": wire.pack_config_save, "ZERO": wire.pack_zero,
-    "CALIBRATE": wire.pack_calibrate, "SELFTEST": wire.pack_selftest, "REPL": wire.pack_repl,
+    "STATE": wire.pack_state,
+    "STATUS": wire.pack_status,
+    "LOG": wire.pack_log,
+    "VERSION": wire.pack_version,
+    "ACK": wire.pack_ack,
+    "CONFIG_VALUE": wire.pack_config_value,
+    "PING": wire.pack_ping,
+    "HAPTICS": wire.pack_haptics,
+    "CONFIG_GET": wire.pack_config_get,
+    "CONFIG_SET": wire.pack_config_set,
+    "CONFIG_SAVE": wire.pack_config_save,
+    "ZERO": wire.pack_zero,
+    "CALIBRATE": wire.pack_calibrate,
+    "SELFTEST": wire.pack_selftest,
+    "REPL": wire.pack_repl,
 }
 
 
@@ -51,7 +61,7 @@ def _pack(v):
     c = L.crc16(buf, n)
     buf[n] = c & 0xFF
     buf[n + 1] = c >> 8
-    return bytes(buf[:n + 2])
+    return bytes(buf[: n + 2])
 
 
 def test_crc16_check_value_is_ccitt_false():
@@ -85,8 +95,26 @@ def test_link_send_state_matches_golden_vector():
     lk = L.Link(cap, BytesRx())
     lk._seq = v["seq"]
     a = v["args"]
-    lk.send_state(a[0], a[1], a[2], a[3], a[4], a[5], a[6], a[7], a[8], a[9], a[10], a[11], a[12],
-                  a[13], a[14], a[15], a[16], a[17])
+    lk.send_state(
+        a[0],
+        a[1],
+        a[2],
+        a[3],
+        a[4],
+        a[5],
+        a[6],
+        a[7],
+        a[8],
+        a[9],
+        a[10],
+        a[11],
+        a[12],
+        a[13],
+        a[14],
+        a[15],
+        a[16],
+        a[17],
+    )
     assert hexlify(bytes(cap.data)).decode() == v["wire_hex"]
 
 
@@ -104,7 +132,7 @@ def test_host_commands_parse_from_golden_wire_bytes():
             if t:
                 break
         assert t == unhexlify(v["frame_hex"])[1], v["name"]
-        assert hexlify(bytes(lk.cmd[:lk.cmd_len])).decode() == v["frame_hex"], v["name"]
+        assert hexlify(bytes(lk.cmd[: lk.cmd_len])).decode() == v["frame_hex"], v["name"]
         assert lk.cmd_seq == v["seq"] & 0xFFFF
         assert lk.rx_bad == 1  # the garbage chunk was counted, not acted on
 
@@ -129,7 +157,7 @@ def test_corrupted_command_is_never_accepted():
             t2 = lk.poll()
             if t or t2:
                 # Any accepted frame must be byte-identical to the original.
-                assert hexlify(bytes(lk.cmd[:lk.cmd_len])).decode() == v["frame_hex"], (i, bit)
+                assert hexlify(bytes(lk.cmd[: lk.cmd_len])).decode() == v["frame_hex"], (i, bit)
 
 
 def test_cobs_roundtrip_lengths_0_to_300():

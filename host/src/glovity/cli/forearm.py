@@ -16,14 +16,14 @@ def _ints(text: str) -> list[int]:
     try:
         return [int(v) for v in text.split(",")]
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}")
+        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from None
 
 
 def _floats3(text: str) -> list[float]:
     try:
         vals = [float(v) for v in text.split(",")]
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected roll,pitch,yaw in degrees, got {text!r}")
+        raise argparse.ArgumentTypeError(f"expected roll,pitch,yaw in degrees, got {text!r}") from None
     if len(vals) != 3:
         raise argparse.ArgumentTypeError(f"expected 3 numbers (roll,pitch,yaw), got {len(vals)}")
     return vals
@@ -48,7 +48,9 @@ Without hardware: glovity wrench run --twin --duration-s 10
 
 def register(cli) -> None:
     p = cli.add(
-        "wrench", "run", help="FT300 -> mapping -> forearm servos, with a live view of wrench and angles",
+        "wrench",
+        "run",
+        help="FT300 -> mapping -> forearm servos, with a live view of wrench and angles",
         description="Render the measured wrench on the forearm: every valid FT300 frame is tare-compensated,\n"
         "filtered (dynamic time window), mapped to four servo angles (the paper's Eq. 1-2) and sent to\n"
         "the four XL330 servos in one sync write. Shows the wrench, target/commanded/present angles,\n"
@@ -58,20 +60,29 @@ def register(cli) -> None:
     p.add_argument("--ft-port", help="serial port of the FT300 (default: find by USB VID:PID)")
     p.add_argument("--forearm-port", help="serial port of the U2D2 (default: find by USB VID:PID)")
     p.add_argument("--config", help="mapping config (+ optional forearm/path sections), JSON or TOML")
-    p.add_argument("--twin", action="store_true",
-                   help="run the FT300 and forearm twins in-process with a scripted contact wrench (no hardware)")
+    p.add_argument(
+        "--twin",
+        action="store_true",
+        help="run the FT300 and forearm twins in-process with a scripted contact wrench (no hardware)",
+    )
     p.add_argument("--baud", type=int, default=None, help="forearm baud (default 1000000; up to 4000000)")
     p.add_argument("--tare-file", help="FT300 tare JSON (default: the one saved for the sensor's serial)")
     p.add_argument("--no-tare", action="store_true", help="use the raw wrench (no bias/payload compensation)")
-    p.add_argument("--orientation-rpy-deg", type=_floats3, default=list(SENSOR_DOWN_RPY),
-                   help="sensor orientation in the arm base frame for payload compensation (default 180,0,0)")
+    p.add_argument(
+        "--orientation-rpy-deg",
+        type=_floats3,
+        default=list(SENSOR_DOWN_RPY),
+        help="sensor orientation in the arm base frame for payload compensation (default 180,0,0)",
+    )
     p.add_argument("--duration-s", type=float, default=None, help="stop after this many seconds (default: Ctrl-C)")
     p.add_argument("--print-hz", type=float, default=10.0, help="display/JSON rate (default 10)")
     p.add_argument("--json", action="store_true", help="one JSON object per line instead of the table")
     p.set_defaults(func=_run)
 
     p = cli.add(
-        "wrench", "calibrate", help="set each forearm servo's neutral and safe limits by hand; saved per device",
+        "wrench",
+        "calibrate",
+        help="set each forearm servo's neutral and safe limits by hand; saved per device",
         description="Torque goes off; the wearer moves the servos by hand and presses Enter to capture:\n"
         "  1. all four servos at NEUTRAL (pads just touching the forearm),\n"
         "  2. each servo at one end of its comfortable range,\n"
@@ -87,47 +98,86 @@ def register(cli) -> None:
     p.add_argument("--baud", type=int, default=1_000_000, help="bus baud (default 1000000)")
     p.add_argument("--servo-ids", type=_ints, default=[1, 2, 3, 4], help="servo ids (default 1,2,3,4)")
     p.add_argument("--device-id", help="save under this id (default: the adapter's USB serial number)")
-    p.add_argument("--non-interactive", action="store_true",
-                   help="no prompts: neutral = present positions, limits = neutral +- --half-range-deg")
+    p.add_argument(
+        "--non-interactive",
+        action="store_true",
+        help="no prompts: neutral = present positions, limits = neutral +- --half-range-deg",
+    )
     p.add_argument("--half-range-deg", type=float, default=30.0, help="--non-interactive range (default 30)")
-    p.add_argument("--rx-timeout-ms", type=float, default=None,
-                   help="floor of the servo reply timeout in ms (default: the SDK's ~34 ms; raise on a loaded host)")
+    p.add_argument(
+        "--rx-timeout-ms",
+        type=float,
+        default=None,
+        help="floor of the servo reply timeout in ms (default: the SDK's ~34 ms; raise on a loaded host)",
+    )
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.set_defaults(func=_calibrate)
 
     p = cli.add(
-        "twin", "forearm", help="serve an emulated forearm (4x XL330, Protocol 2.0) on a pseudo-terminal",
+        "twin",
+        "forearm",
+        help="serve an emulated forearm (4x XL330, Protocol 2.0) on a pseudo-terminal",
         description="Start the forearm twin on a pty and print one JSON line with its port, baud, servo ids\n"
         "and model number (1200); serve until Ctrl-C/SIGTERM. dynamixel-sdk (and `glovity wrench run\n"
         "--forearm-port <port>`) talk to it as to a U2D2 with four XL330-M288 servos.",
     )
     p.add_argument("--baud", type=int, default=1_000_000, help="baud the servos are set to (default 1000000)")
     p.add_argument("--servo-ids", type=_ints, default=[1, 2, 3, 4], help="servo ids (default 1,2,3,4)")
-    p.add_argument("--return-delay-time", type=int, default=250,
-                   help="Return Delay Time register, 2 us units (default 250, the factory value)")
+    p.add_argument(
+        "--return-delay-time",
+        type=int,
+        default=250,
+        help="Return Delay Time register, 2 us units (default 250, the factory value)",
+    )
     p.set_defaults(func=_twin)
 
     p = cli.add(
-        "wrench", "setup-servo",
+        "wrench",
+        "setup-servo",
         help="first-time setup of one XL330 servo: give it its forearm id and the bus baud",
-        description=SETUP_DESCRIPTION, epilog=SETUP_EPILOG,
+        description=SETUP_DESCRIPTION,
+        epilog=SETUP_EPILOG,
     )
-    p.add_argument("--id", type=int, dest="servo_id", default=None,
-                   help="id to give the servo (the forearm uses 1, 2, 3, 4); required unless --scan")
-    p.add_argument("--baud", type=int, default=1_000_000,
-                   help="baud to set, bps (default 1000000, the forearm default; 2000000/3000000/4000000 allowed)")
+    p.add_argument(
+        "--id",
+        type=int,
+        dest="servo_id",
+        default=None,
+        help="id to give the servo (the forearm uses 1, 2, 3, 4); required unless --scan",
+    )
+    p.add_argument(
+        "--baud",
+        type=int,
+        default=1_000_000,
+        help="baud to set, bps (default 1000000, the forearm default; 2000000/3000000/4000000 allowed)",
+    )
     p.add_argument("--port", help="serial port of the U2D2 (default: find by USB VID:PID)")
-    p.add_argument("--scan", action="store_true",
-                   help="only list every servo found at every baud (id, model, firmware, baud); writes nothing")
+    p.add_argument(
+        "--scan",
+        action="store_true",
+        help="only list every servo found at every baud (id, model, firmware, baud); writes nothing",
+    )
     p.add_argument("--dry-run", action="store_true", help="scan and print the plan; write nothing")
-    p.add_argument("--scan-ids", type=_id_set, default=None,
-                   help="ping only these ids, e.g. 1-4 or 1,3 (about 34 ms per silent id and baud); "
-                        "default: a broadcast ping, which finds any id (about 10 s for the 7 bauds)")
-    p.add_argument("--scan-bauds", type=_ints, default=None,
-                   help="bauds to scan, comma-separated (default all XL330 bauds: 9600,57600,115200,"
-                        "1000000,2000000,3000000,4000000)")
-    p.add_argument("--rx-timeout-ms", type=float, default=None,
-                   help="floor of the servo reply timeout in ms (default: the SDK's ~34 ms; raise on a loaded host)")
+    p.add_argument(
+        "--scan-ids",
+        type=_id_set,
+        default=None,
+        help="ping only these ids, e.g. 1-4 or 1,3 (about 34 ms per silent id and baud); "
+        "default: a broadcast ping, which finds any id (about 10 s for the 7 bauds)",
+    )
+    p.add_argument(
+        "--scan-bauds",
+        type=_ints,
+        default=None,
+        help="bauds to scan, comma-separated (default all XL330 bauds: 9600,57600,115200,"
+        "1000000,2000000,3000000,4000000)",
+    )
+    p.add_argument(
+        "--rx-timeout-ms",
+        type=float,
+        default=None,
+        help="floor of the servo reply timeout in ms (default: the SDK's ~34 ms; raise on a loaded host)",
+    )
     p.add_argument("--json", action="store_true", help="print the result as one JSON object")
     p.set_defaults(func=_setup_servo)
 
@@ -167,13 +217,14 @@ def _id_set(text: str) -> list[int]:
             else:
                 ids.append(int(part))
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected ids like 1-4 or 1,3,7, got {text!r}")
+        raise argparse.ArgumentTypeError(f"expected ids like 1-4 or 1,3,7, got {text!r}") from None
     if not ids or not all(0 <= i <= 252 for i in ids):
         raise argparse.ArgumentTypeError(f"ids must be 0..252, got {text!r}")
     return ids
 
 
 # -- setup-servo --------------------------------------------------------------------
+
 
 def _setup_servo(args) -> int:
     from glovity.devices.forearm import setup as fs
@@ -184,8 +235,7 @@ def _setup_servo(args) -> int:
     if not args.scan:
         fs.validate_target(args.servo_id, args.baud)
     bauds = tuple(args.scan_bauds) if args.scan_bauds else fs.SCAN_BAUDS
-    with fs.ServoSetup(args.port, scan_ids=args.scan_ids, bauds=bauds,
-                       rx_timeout_floor_ms=args.rx_timeout_ms) as su:
+    with fs.ServoSetup(args.port, scan_ids=args.scan_ids, bauds=bauds, rx_timeout_floor_ms=args.rx_timeout_ms) as su:
         if not args.json:
             how = "a broadcast ping" if args.scan_ids is None else "pings of ids " + fs.describe_ids(args.scan_ids)
             print(f"scanning {su.port} with {how} at {', '.join(str(b) for b in bauds)} bps ...", flush=True)
@@ -194,8 +244,16 @@ def _setup_servo(args) -> int:
             print(f"warning: {w}", file=sys.stderr)
         if args.scan:
             if args.json:
-                print(json.dumps({"port": su.port, "bauds": list(bauds), "duration_s": round(scan.duration_s, 3),
-                                  "servos": [s.as_dict() for s in scan.servos]}))
+                print(
+                    json.dumps(
+                        {
+                            "port": su.port,
+                            "bauds": list(bauds),
+                            "duration_s": round(scan.duration_s, 3),
+                            "servos": [s.as_dict() for s in scan.servos],
+                        }
+                    )
+                )
             else:
                 _print_scan(scan)
             return 0
@@ -211,8 +269,10 @@ def _setup_servo(args) -> int:
         print(f"  {k}. {step}" + ("" if res.dry_run else "  [done]"))
     if not res.dry_run and res.verified is not None:
         v = res.verified
-        print(f"servo {v.servo_id} answers at {v.baud} bps (model {v.model_number}). Label it '{v.servo_id}', "
-              "unplug it and connect the next servo.")
+        print(
+            f"servo {v.servo_id} answers at {v.baud} bps (model {v.model_number}). Label it '{v.servo_id}', "
+            "unplug it and connect the next servo."
+        )
     return 0
 
 
@@ -230,15 +290,18 @@ def _print_scan(scan) -> None:
 
 # -- twin -------------------------------------------------------------------------
 
+
 def _twin(args) -> int:
     from glovity.devices.forearm.twin import ForearmTwin
     from glovity.devices.twinport import serve_forever
 
-    return serve_forever(ForearmTwin(servo_ids=args.servo_ids, baud=args.baud,
-                                     return_delay_time=args.return_delay_time))
+    return serve_forever(
+        ForearmTwin(servo_ids=args.servo_ids, baud=args.baud, return_delay_time=args.return_delay_time)
+    )
 
 
 # -- run --------------------------------------------------------------------------
+
 
 def scripted_contact(t_s: float) -> list[float]:
     """A contact that presses along each base mode in turn (2 s each, 8 s cycle): fx, fy, fz, tz."""
@@ -289,8 +352,10 @@ def combined_limits(map_cfg, forearm):
     hi = np.minimum(forearm.max_deg, np.array(map_cfg.safe_max_deg, dtype=float))
     for i, (a, b) in enumerate(zip(lo, hi)):
         if not a < b:
-            raise ConfigError(f"servo {forearm.config.servo_ids[i]}: the calibrated range and the mapping's "
-                              f"safe range do not overlap ({a:.1f} >= {b:.1f} deg); recalibrate or fix the config")
+            raise ConfigError(
+                f"servo {forearm.config.servo_ids[i]}: the calibrated range and the mapping's "
+                f"safe range do not overlap ({a:.1f} >= {b:.1f} deg); recalibrate or fix the config"
+            )
     neutral = np.clip(forearm.neutral_deg, lo, hi)
     return neutral, lo, hi
 
@@ -362,12 +427,15 @@ def _run(args) -> int:
         neutral, lo, hi = combined_limits(map_cfg, fa)
         mapper = WrenchMapper(map_cfg.with_servo_limits(neutral, lo, hi))
         g = gravity_in_sensor(rotation_from_rpy_deg(args.orientation_rpy_deg))
-        path = WrenchPath(ft, fa, mapper, DynamicWindowFilter(map_cfg.filter), tare=tare,
-                          gravity_fn=lambda: g, config=path_cfg)
+        path = WrenchPath(
+            ft, fa, mapper, DynamicWindowFilter(map_cfg.filter), tare=tare, gravity_fn=lambda: g, config=path_cfg
+        )
         stack.enter_context(path)
-        header = (f"glovity wrench run{'  [twins]' if args.twin else ''}: FT300 {ft.serial_number} on {ft.port}; "
-                  f"forearm on {fa.port} at {fa.config.baud} bps, mode {fa.config.operating_mode}; "
-                  f"tare: {'on' if tare is not None else 'off'}")
+        header = (
+            f"glovity wrench run{'  [twins]' if args.twin else ''}: FT300 {ft.serial_number} on {ft.port}; "
+            f"forearm on {fa.port} at {fa.config.baud} bps, mode {fa.config.operating_mode}; "
+            f"tare: {'on' if tare is not None else 'off'}"
+        )
         for w in fa.warnings:
             print(f"warning: {w}", file=sys.stderr)
         t0 = time.monotonic()
@@ -379,11 +447,13 @@ def _run(args) -> int:
             status = fa.last_status
             fts = ft.stats
             row = {
-                "t_s": round(time.monotonic() - t0, 3), **st,
+                "t_s": round(time.monotonic() - t0, 3),
+                **st,
                 "present_deg": None if status is None else [round(float(x), 2) for x in status.position_deg],
                 "current_ma": None if status is None else [round(float(x), 1) for x in status.current_ma],
                 "temperature_c": None if status is None else [float(x) for x in status.temperature_c],
-                "ft_rate_hz": round(fts["rate_hz"], 2), "ft_crc_errors": fts["crc_errors"],
+                "ft_rate_hz": round(fts["rate_hz"], 2),
+                "ft_crc_errors": fts["crc_errors"],
                 "ft_restarts": fts["restarts"],
             }
             if args.json:
@@ -421,6 +491,7 @@ def _print_table(header: str, r: dict) -> None:
 
 # -- calibrate --------------------------------------------------------------------
 
+
 def _capture(fa, prompt: str, interactive: bool):
     if interactive:
         input(prompt + " Press Enter to capture. ")
@@ -445,8 +516,9 @@ def _calibrate(args) -> int:
     from glovity.errors import ConfigError
 
     ids = list(args.servo_ids)
-    cfg = ForearmConfig(port=args.port, baud=args.baud, servo_ids=ids, operating_mode="position",
-                        rx_timeout_floor_ms=args.rx_timeout_ms)
+    cfg = ForearmConfig(
+        port=args.port, baud=args.baud, servo_ids=ids, operating_mode="position", rx_timeout_floor_ms=args.rx_timeout_ms
+    )
     # Limits wide open while calibrating: the old calibration must not constrain the new one.
     wide = calib.ForearmCalibration("calibrating", [calib.ServoCalibration(i, 180.0, 0.0, 360.0) for i in ids])
     interactive = not args.non_interactive
@@ -469,8 +541,10 @@ def _calibrate(args) -> int:
     servos = []
     for sid, n, a, b in zip(ids, neutral, lo, hi):
         if not a + 1.0 <= n <= b - 1.0:
-            raise ConfigError(f"servo {sid}: neutral {n:.1f} deg is not inside its captured range "
-                              f"[{a:.1f}, {b:.1f}] deg (need 1 deg on each side); run the calibration again")
+            raise ConfigError(
+                f"servo {sid}: neutral {n:.1f} deg is not inside its captured range "
+                f"[{a:.1f}, {b:.1f}] deg (need 1 deg on each side); run the calibration again"
+            )
         servos.append(calib.ServoCalibration(sid, round(float(n), 2), round(float(a), 2), round(float(b), 2)))
     cal = calib.ForearmCalibration(device_id, servos)
     path = calib.save(cal)

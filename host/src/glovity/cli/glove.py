@@ -14,8 +14,11 @@ ERMS = ("thumb", "index", "middle", "ring", "little")
 
 def add_port_args(p) -> None:
     p.add_argument("--port", help="glove serial port or pyserial URL (default: find by USB VID:PID 303a:4001)")
-    p.add_argument("--twin", action="store_true",
-                   help="start the glove twin (real firmware on emulated sensors) in-process and use it")
+    p.add_argument(
+        "--twin",
+        action="store_true",
+        help="start the glove twin (real firmware on emulated sensors) in-process and use it",
+    )
 
 
 @contextmanager
@@ -42,12 +45,15 @@ def open_link(args, **cfg):
 
 def render_table(state, stats) -> str:
     lines = []
-    lines.append(f"glove on {stats['port']}   rate {stats['rate_hz']:7.1f} Hz   frames {stats['frames']}   "
-                 f"drops {stats['drops']} (crc {stats['crc_errors']})   gaps {stats['gaps']}   "
-                 f"reconnects {stats['reconnects']}")
+    lines.append(
+        f"glove on {stats['port']}   rate {stats['rate_hz']:7.1f} Hz   frames {stats['frames']}   "
+        f"drops {stats['drops']} (crc {stats['crc_errors']})   gaps {stats['gaps']}   "
+        f"reconnects {stats['reconnects']}"
+    )
     lat = stats.get("latency_ms_p99")
-    lines.append(f"arrival jitter p50/p99 {stats.get('latency_ms_p50')}/{lat} ms   "
-                 f"{'STALE' if stats['stale'] else 'live'}")
+    lines.append(
+        f"arrival jitter p50/p99 {stats.get('latency_ms_p50')}/{lat} ms   {'STALE' if stats['stale'] else 'live'}"
+    )
     if state is None:
         lines.append("(no state yet)")
         return "\n".join(lines)
@@ -60,8 +66,10 @@ def render_table(state, stats) -> str:
     lines.append(f"pinch {state.pinch:5.3f} [{bar:<20}]   hall {state.hall_uv / 1000:8.1f} mV")
     lines.append("imu   " + "  ".join(f"{n}:{'ok' if ok else 'FAIL'}" for n, ok in zip(IMUS, state.imu_ok)))
     lines.append("erm   " + "  ".join(f"{n}:{d:4.2f}" for n, d in zip(ERMS, state.erm_duty)))
-    lines.append(f"loop {state.loop_us} us   overruns {state.overruns}   flags 0x{state.flags:02x}   "
-                 f"device t {state.t_device_s:10.3f} s")
+    lines.append(
+        f"loop {state.loop_us} us   overruns {state.overruns}   flags 0x{state.flags:02x}   "
+        f"device t {state.t_device_s:10.3f} s"
+    )
     return "\n".join(lines)
 
 
@@ -129,34 +137,52 @@ def _cmd_repl(args) -> int:
 
 
 def register(cli) -> None:
-    p = cli.add("glove", "monitor", help="live decoded glove state",
-                description="Show the glove's live state: finger bends, thumb, Hall pinch, IMU health,\n"
-                "ERM duties and link statistics (rate, dropped frames, CRC errors, sequence gaps).\n"
-                "A refreshing table for people, or one JSON object per state frame with --json.")
+    p = cli.add(
+        "glove",
+        "monitor",
+        help="live decoded glove state",
+        description="Show the glove's live state: finger bends, thumb, Hall pinch, IMU health,\n"
+        "ERM duties and link statistics (rate, dropped frames, CRC errors, sequence gaps).\n"
+        "A refreshing table for people, or one JSON object per state frame with --json.",
+    )
     add_port_args(p)
     p.add_argument("--json", action="store_true", help="one JSON object per line instead of the table")
-    p.add_argument("--duration-s", type=float, default=None, help="stop after this many seconds (default: until Ctrl-C)")
+    p.add_argument(
+        "--duration-s", type=float, default=None, help="stop after this many seconds (default: until Ctrl-C)"
+    )
     p.set_defaults(func=_cmd_monitor)
 
-    p = cli.add("glove", "selftest", help="run the glove's self-test and print the report",
-                description="Ask the firmware to run its self-test (IMU presence and sanity, Hall range,\n"
-                "ERM channels) and print the STATUS report. Exit code 1 if anything failed.")
+    p = cli.add(
+        "glove",
+        "selftest",
+        help="run the glove's self-test and print the report",
+        description="Ask the firmware to run its self-test (IMU presence and sanity, Hall range,\n"
+        "ERM channels) and print the STATUS report. Exit code 1 if anything failed.",
+    )
     add_port_args(p)
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_cmd_selftest)
 
-    p = cli.add("glove", "config", help="get or set one firmware config value",
-                description="Read a firmware config value by dotted key, or set it with a JSON value.\n"
-                "Example: glovity glove config erm.watchdog_ms 250 --save")
+    p = cli.add(
+        "glove",
+        "config",
+        help="get or set one firmware config value",
+        description="Read a firmware config value by dotted key, or set it with a JSON value.\n"
+        "Example: glovity glove config erm.watchdog_ms 250 --save",
+    )
     add_port_args(p)
     p.add_argument("key", help="dotted key, e.g. pinch.h_low_uv")
     p.add_argument("value", nargs="?", help="JSON value to set (omit to read)")
     p.add_argument("--save", action="store_true", help="persist to the glove's flash (/config.json)")
     p.set_defaults(func=_cmd_config)
 
-    p = cli.add("glove", "repl", help="stop the firmware loop and give the REPL back",
-                description="Sends the REPL command: ERMs off, the firmware leaves its loop and the\n"
-                "MicroPython REPL is free. (`make deploy` does not need this: mpremote's Ctrl-C\n"
-                "interrupts a streaming glove, because no host frame ever contains 0x03.)")
+    p = cli.add(
+        "glove",
+        "repl",
+        help="stop the firmware loop and give the REPL back",
+        description="Sends the REPL command: ERMs off, the firmware leaves its loop and the\n"
+        "MicroPython REPL is free. (`make deploy` does not need this: mpremote's Ctrl-C\n"
+        "interrupts a streaming glove, because no host frame ever contains 0x03.)",
+    )
     add_port_args(p)
     p.set_defaults(func=_cmd_repl)

@@ -95,8 +95,11 @@ def _readdress(args) -> int:
     sys.stdout.write(r.stdout)
     sys.stderr.write(r.stderr)
     if r.returncode != 0 or "readdress: OK" not in r.stdout:
-        print("glovity: re-addressing FAILED. Only the one IMU must be on the bus, at --from; power-cycle it "
-              "and retry. Then restart the firmware: mpremote connect PORT reset", file=sys.stderr)
+        print(
+            "glovity: re-addressing FAILED. Only the one IMU must be on the bus, at --from; power-cycle it "
+            "and retry. Then restart the firmware: mpremote connect PORT reset",
+            file=sys.stderr,
+        )
         return 1
     print("done: power-cycle the IMU, then restart the glove (mpremote connect PORT reset)")
     return 0
@@ -140,31 +143,45 @@ def _calibrate_hall(args) -> int:
     finally:
         if twin is not None:
             twin.stop()
-    print(json.dumps({"open_uv": open_uv, "pinched_uv": pinched_uv, "h_low_uv": lo, "h_high_uv": hi,
-                      "saved": bool(args.save)}))
+    print(
+        json.dumps(
+            {"open_uv": open_uv, "pinched_uv": pinched_uv, "h_low_uv": lo, "h_high_uv": hi, "saved": bool(args.save)}
+        )
+    )
     if not args.save:
         print("thresholds applied until the glove restarts; rerun with --save to keep them", file=sys.stderr)
     return 0
 
 
 def register(cli) -> None:
-    p = cli.add("twin", "glove", help="serve the glove twin (real firmware loop on emulated sensors) on a pty",
-                description="Runs the glove firmware's real main loop (firmware/glovefw) on CPython against "
-                            "emulated JY61P IMUs, Hall sensor and ERMs driven by a scripted hand motion. "
-                            "Prints one JSON line {\"device\": \"glove\", \"port\": ...}, then serves until "
-                            "Ctrl-C. Open the port with GloveLink or `glovity glove monitor --port PORT`.")
+    p = cli.add(
+        "twin",
+        "glove",
+        help="serve the glove twin (real firmware loop on emulated sensors) on a pty",
+        description="Runs the glove firmware's real main loop (firmware/glovefw) on CPython against "
+        "emulated JY61P IMUs, Hall sensor and ERMs driven by a scripted hand motion. "
+        'Prints one JSON line {"device": "glove", "port": ...}, then serves until '
+        "Ctrl-C. Open the port with GloveLink or `glovity glove monitor --port PORT`.",
+    )
     p.add_argument("--motion", default="demo", choices=MOTIONS, help="scripted hand motion (default demo)")
     p.add_argument("--loop-hz", type=int, default=100, help="firmware loop rate, 10..200 (default 100)")
-    p.add_argument("--trace", help="replay a recorded motion instead: CSV t_s,index,middle,ring,little,"
-                                   "thumb_bend,thumb_rot,pinch_mm[,roll,pitch,yaw] (deg, mm), looped")
+    p.add_argument(
+        "--trace",
+        help="replay a recorded motion instead: CSV t_s,index,middle,ring,little,"
+        "thumb_bend,thumb_rot,pinch_mm[,roll,pitch,yaw] (deg, mm), looped",
+    )
     p.add_argument("--seed", type=int, default=1, help="sensor noise/bias seed")
     p.set_defaults(func=_twin)
 
-    p = cli.add("glove", "readdress-imu", help="give one JY61P a new I2C address (once per IMU, before assembly)",
-                description="All JY61P ship at 0x50. With ONLY the IMU to change on the glove's I2C bus, runs "
-                            "the WIT sequence (KEY=0xB588 unlock, IICADDR=new, SAVE) on the glove through "
-                            "`mpremote exec` (mpremote interrupts the streaming firmware by itself). "
-                            "Default plan: hand 0x50, thumb 0x51, index 0x52, middle 0x53, ring 0x54, little 0x55.")
+    p = cli.add(
+        "glove",
+        "readdress-imu",
+        help="give one JY61P a new I2C address (once per IMU, before assembly)",
+        description="All JY61P ship at 0x50. With ONLY the IMU to change on the glove's I2C bus, runs "
+        "the WIT sequence (KEY=0xB588 unlock, IICADDR=new, SAVE) on the glove through "
+        "`mpremote exec` (mpremote interrupts the streaming firmware by itself). "
+        "Default plan: hand 0x50, thumb 0x51, index 0x52, middle 0x53, ring 0x54, little 0x55.",
+    )
     p.add_argument("--from", dest="from_addr", default="0x50", help="current address (default 0x50)")
     p.add_argument("--to", dest="to_addr", required=True, help="new address, e.g. 0x51")
     p.add_argument("--bus", type=int, default=0, choices=(0, 1), help="I2C controller (default 0)")
@@ -172,11 +189,15 @@ def register(cli) -> None:
     p.add_argument("--dry-run", action="store_true", help="print the mpremote command instead of running it")
     p.set_defaults(func=_readdress)
 
-    p = cli.add("glove", "calibrate-hall", help="calibrate the Hall pinch thresholds for this user",
-                description="Captures the Hall reading with the hand open and with thumb and index pressed "
-                            "together (the glove averages hall.cal_samples loops each), then the firmware "
-                            "derives h_low = open + cal_low_frac*(pinched-open) and h_high = open + "
-                            "cal_high_frac*(pinched-open). --save stores them on the glove (/config.json).")
+    p = cli.add(
+        "glove",
+        "calibrate-hall",
+        help="calibrate the Hall pinch thresholds for this user",
+        description="Captures the Hall reading with the hand open and with thumb and index pressed "
+        "together (the glove averages hall.cal_samples loops each), then the firmware "
+        "derives h_low = open + cal_low_frac*(pinched-open) and h_high = open + "
+        "cal_high_frac*(pinched-open). --save stores them on the glove (/config.json).",
+    )
     p.add_argument("--port", help="glove serial port (default: find by USB VID:PID 303a:4001)")
     p.add_argument("--twin", action="store_true", help="calibrate an in-process glove twin (scripted pinch)")
     p.add_argument("--yes", action="store_true", help="do not wait for Enter between the steps")

@@ -7,7 +7,7 @@ import importlib
 import logging
 import pkgutil
 import sys
-from typing import Callable
+from collections.abc import Callable
 
 from glovity import __version__
 from glovity.errors import GlovityError
@@ -31,15 +31,18 @@ class CommandTree:
         self._verbs: dict[str, argparse._SubParsersAction] = {}
         self._noun_parsers: dict[str, argparse.ArgumentParser] = {}
 
-    def add(self, noun: str, verb: str, help: str, description: str | None = None,
-            epilog: str | None = None) -> argparse.ArgumentParser:
+    def add(
+        self, noun: str, verb: str, help: str, description: str | None = None, epilog: str | None = None
+    ) -> argparse.ArgumentParser:
         if noun not in self._verbs:
-            np = self._nouns.add_parser(noun, help=NOUN_HELP.get(noun, ""),
-                                        description=NOUN_HELP.get(noun, ""))
+            np = self._nouns.add_parser(noun, help=NOUN_HELP.get(noun, ""), description=NOUN_HELP.get(noun, ""))
             self._noun_parsers[noun] = np
             self._verbs[noun] = np.add_subparsers(dest="verb", metavar="<verb>")
         p = self._verbs[noun].add_parser(
-            verb, help=help, description=description or help, epilog=epilog,
+            verb,
+            help=help,
+            description=description or help,
+            epilog=epilog,
             formatter_class=argparse.RawDescriptionHelpFormatter,
         )
         return p
@@ -56,8 +59,7 @@ def build_parser() -> argparse.ArgumentParser:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("--version", action="version", version=f"glovity {__version__}")
-    parser.add_argument("-v", "--verbose", action="count", default=0,
-                        help="more log output (-v info, -vv debug)")
+    parser.add_argument("-v", "--verbose", action="count", default=0, help="more log output (-v info, -vv debug)")
     tree = CommandTree(parser)
     import glovity.cli as pkg
 

@@ -49,12 +49,9 @@ def find_port(ids: list[UsbId] | UsbId, device: str, hint: str = "") -> str:
         seen = ", ".join(f"{p.device} ({p.vid:04x}:{p.pid:04x})" if p.vid else p.device for p in ports) or "none"
         raise DeviceNotFound(
             f"no {device} found: no USB serial port with VID:PID {wanted} (ports seen: {seen}). "
-            f"Plug it in and check `ls /dev/ttyACM* /dev/ttyUSB*`, or pass --port PATH"
-            + (f". {hint}" if hint else "")
+            f"Plug it in and check `ls /dev/ttyACM* /dev/ttyUSB*`, or pass --port PATH" + (f". {hint}" if hint else "")
         )
     if len(found) > 1:
         listing = ", ".join(f"{p.device} (serial {p.serial_number})" for p in found)
-        raise DeviceNotFound(
-            f"more than one {device} matches VID:PID {wanted}: {listing}; pass --port PATH to choose"
-        )
+        raise DeviceNotFound(f"more than one {device} matches VID:PID {wanted}: {listing}; pass --port PATH to choose")
     return found[0].device

@@ -72,8 +72,7 @@ class HandPathConfig:
 class HandPath:
     """Wires a GloveLink (or anything with its interface) to a HandBus."""
 
-    def __init__(self, glove, bus: HandBus, retargeter: Retargeter,
-                 config: HandPathConfig | None = None):
+    def __init__(self, glove, bus: HandBus, retargeter: Retargeter, config: HandPathConfig | None = None):
         self.glove = glove
         self.bus = bus
         self.retargeter = retargeter
@@ -122,7 +121,7 @@ class HandPath:
         self._send(OFF)
         self.bus.stop()
 
-    def __enter__(self) -> "HandPath":
+    def __enter__(self) -> HandPath:
         try:
             self.start()
         except BaseException:

@@ -13,7 +13,7 @@ ERM order (glove): thumb, index, middle, ring, little.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Sequence
+from collections.abc import Sequence
 
 from glovity.errors import ConfigError
 
@@ -32,11 +32,9 @@ class HapticsConfig:
         if self.dead_zone_g < 0:
             raise ConfigError(f"dead_zone_g: must be >= 0, got {self.dead_zone_g}")
         if self.saturation_g <= self.dead_zone_g:
-            raise ConfigError(f"saturation_g: {self.saturation_g} must exceed dead_zone_g "
-                              f"{self.dead_zone_g}")
+            raise ConfigError(f"saturation_g: {self.saturation_g} must exceed dead_zone_g {self.dead_zone_g}")
         if not 0.0 <= self.min_duty <= self.max_duty <= 1.0:
-            raise ConfigError(f"min_duty/max_duty: need 0 <= min <= max <= 1, got "
-                              f"{self.min_duty}, {self.max_duty}")
+            raise ConfigError(f"min_duty/max_duty: need 0 <= min <= max <= 1, got {self.min_duty}, {self.max_duty}")
 
 
 def force_to_duty(force_g: float, cfg: HapticsConfig) -> float:

@@ -33,7 +33,8 @@ import math
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
-from typing import Literal, Sequence
+from typing import Literal
+from collections.abc import Sequence
 
 from glovity import storage
 from glovity.config import from_mapping, to_mapping
@@ -48,6 +49,7 @@ MIN_SPAN_DEG = 5.0
 # ---------------------------------------------------------------------------
 # Hand profiles (data)
 # ---------------------------------------------------------------------------
+
 
 @dataclass
 class DofProfile:
@@ -81,8 +83,7 @@ class HandProfile:
         for i, d in enumerate(self.dofs):
             lo, hi = d.range
             if lo < self.value_min or hi > self.value_max:
-                raise ConfigError(f"dofs[{i}].range: {d.range} outside the device's "
-                                  f"{self.value_min}..{self.value_max}")
+                raise ConfigError(f"dofs[{i}].range: {d.range} outside the device's {self.value_min}..{self.value_max}")
         by_name = {d.name: d for d in self.dofs}
         for k, v in self.pinch_pose.items():
             if k not in by_name:
@@ -112,8 +113,10 @@ def load_profile(name_or_path: str) -> HandProfile:
     else:
         res = resources.files("glovity") / "data" / "hands" / f"{name_or_path}.json"
         if not res.is_file():
-            raise ConfigError(f"no hand profile {name_or_path!r}; bundled profiles: "
-                              f"{', '.join(available_profiles())}, or pass a .json path")
+            raise ConfigError(
+                f"no hand profile {name_or_path!r}; bundled profiles: "
+                f"{', '.join(available_profiles())}, or pass a .json path"
+            )
         text, where = res.read_text(), f"hand profile {name_or_path}"
     try:
         data = json.loads(text)
@@ -128,6 +131,7 @@ def load_profile(name_or_path: str) -> HandProfile:
 # ---------------------------------------------------------------------------
 # Per-user calibration
 # ---------------------------------------------------------------------------
+
 
 @dataclass
 class RetargetCalibration:
@@ -145,15 +149,18 @@ class RetargetCalibration:
     def validate(self) -> None:
         for i, (o, f) in enumerate(zip(self.open_bend_deg, self.fist_bend_deg)):
             if abs(f - o) < MIN_SPAN_DEG:
-                raise ConfigError(f"fist_bend_deg[{i}] ({FINGERS[i]}): {f} is within "
-                                  f"{MIN_SPAN_DEG} deg of the open hand {o}; recalibrate")
+                raise ConfigError(
+                    f"fist_bend_deg[{i}] ({FINGERS[i]}): {f} is within "
+                    f"{MIN_SPAN_DEG} deg of the open hand {o}; recalibrate"
+                )
         if abs(self.thumb_bend_closed_deg - self.thumb_bend_open_deg) < MIN_SPAN_DEG:
             raise ConfigError("thumb_bend_closed_deg: within 5 deg of thumb_bend_open_deg")
         if abs(self.thumb_rot_opposed_deg - self.thumb_rot_open_deg) < MIN_SPAN_DEG:
             raise ConfigError("thumb_rot_opposed_deg: within 5 deg of thumb_rot_open_deg")
         if not 0.0 <= self.pinch_start < self.pinch_full <= 1.0:
-            raise ConfigError(f"pinch_start/pinch_full: need 0 <= start < full <= 1, got "
-                              f"{self.pinch_start}, {self.pinch_full}")
+            raise ConfigError(
+                f"pinch_start/pinch_full: need 0 <= start < full <= 1, got {self.pinch_start}, {self.pinch_full}"
+            )
 
     def __post_init__(self) -> None:
         self.open_bend_deg = tuple(float(x) for x in self.open_bend_deg)
@@ -185,18 +192,19 @@ def load_calibration(glove_id: str) -> RetargetCalibration | None:
     try:
         data = storage.load_json(path)
     except ValueError as exc:
-        raise ConfigError(f"calibration file {path} is not valid JSON ({exc}); "
-                          f"run `glovity glove calibrate` again") from exc
+        raise ConfigError(
+            f"calibration file {path} is not valid JSON ({exc}); run `glovity glove calibrate` again"
+        ) from exc
     try:
         return from_mapping(RetargetCalibration, data)
     except ConfigError as exc:
-        raise ConfigError(f"calibration file {path}: {exc}; run `glovity glove calibrate` "
-                          f"again") from exc
+        raise ConfigError(f"calibration file {path}: {exc}; run `glovity glove calibrate` again") from exc
 
 
 # ---------------------------------------------------------------------------
 # Mapping
 # ---------------------------------------------------------------------------
+
 
 @dataclass(frozen=True)
 class HandInputs:
@@ -206,10 +214,9 @@ class HandInputs:
     pinch: float  # 0..1
 
     @staticmethod
-    def from_state(state) -> "HandInputs":
+    def from_state(state) -> HandInputs:
         """From a glovity.devices.glove.link.GloveState (or anything with those fields)."""
-        return HandInputs(tuple(state.bend_deg), state.thumb_bend_deg, state.thumb_rot_deg,
-                          state.pinch)
+        return HandInputs(tuple(state.bend_deg), state.thumb_bend_deg, state.thumb_rot_deg, state.pinch)
 
     def source(self, name: str) -> float:
         if name in FINGERS:
@@ -288,8 +295,7 @@ class LowPass:
 class Retargeter:
     """GloveState -> smoothed, rounded, clamped device values in the profile's DOF order."""
 
-    def __init__(self, profile: HandProfile, calibration: RetargetCalibration | None = None,
-                 cutoff_hz: float = 10.0):
+    def __init__(self, profile: HandProfile, calibration: RetargetCalibration | None = None, cutoff_hz: float = 10.0):
         self.profile = profile
         self.calibration = calibration or RetargetCalibration()
         self.filter = LowPass(cutoff_hz)
@@ -353,30 +359,35 @@ class CalibrationCapture:
         """
         for name, _ in CALIBRATION_STEPS:
             if self._acc[name].n == 0:
-                raise ConfigError(f"calibration step {name!r} captured no glove frames; "
-                                  f"check the glove is streaming and repeat")
+                raise ConfigError(
+                    f"calibration step {name!r} captured no glove frames; check the glove is streaming and repeat"
+                )
         m = {name: self._acc[name].mean() for name, _ in CALIBRATION_STEPS}
         open_, fist = m["open"], m["fist"]
         for i, f in enumerate(FINGERS):
             if abs(fist[i] - open_[i]) < MIN_SPAN_DEG:
-                raise ConfigError(f"fist step: {f} bend {fist[i]:.1f} deg is within "
-                                  f"{MIN_SPAN_DEG:.0f} deg of the open hand ({open_[i]:.1f}); "
-                                  f"curl the fingers fully and repeat")
+                raise ConfigError(
+                    f"fist step: {f} bend {fist[i]:.1f} deg is within "
+                    f"{MIN_SPAN_DEG:.0f} deg of the open hand ({open_[i]:.1f}); "
+                    f"curl the fingers fully and repeat"
+                )
         if abs(m["thumb_flexed"][4] - open_[4]) < MIN_SPAN_DEG:
-            raise ConfigError("thumb_flexed step: the thumb bend barely changed; bend the thumb "
-                              "fully and repeat")
+            raise ConfigError("thumb_flexed step: the thumb bend barely changed; bend the thumb fully and repeat")
         default = RetargetCalibration()
         rot_open, rot_opposed = open_[5], m["thumb_opposed"][5]
         if not thumb_rotation:
             rot_open, rot_opposed = default.thumb_rot_open_deg, default.thumb_rot_opposed_deg
         elif abs(rot_opposed - rot_open) < MIN_SPAN_DEG:
-            raise ConfigError("thumb_opposed step: the thumb rotation barely changed; swing the "
-                              "thumb across the palm and repeat")
+            raise ConfigError(
+                "thumb_opposed step: the thumb rotation barely changed; swing the thumb across the palm and repeat"
+            )
         p_open, p_touch = open_[6], m["pinch"][6]
         if p_touch - p_open < 0.1:
-            raise ConfigError(f"pinch step: the Hall pinch level rose only from {p_open:.2f} to "
-                              f"{p_touch:.2f}; check the magnet and the Hall sensor "
-                              f"(`glovity glove monitor`) and repeat")
+            raise ConfigError(
+                f"pinch step: the Hall pinch level rose only from {p_open:.2f} to "
+                f"{p_touch:.2f}; check the magnet and the Hall sensor "
+                f"(`glovity glove monitor`) and repeat"
+            )
         full = min(1.0, p_touch)
         start = p_open + 0.25 * (full - p_open)
         return RetargetCalibration(

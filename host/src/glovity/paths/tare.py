@@ -62,12 +62,14 @@ class TareResult:
         }
 
     @classmethod
-    def from_dict(cls, d: dict) -> "TareResult":
+    def from_dict(cls, d: dict) -> TareResult:
         try:
             bias = np.asarray(d["bias"], dtype=float).reshape(6)
             com = np.asarray(d["com_m"], dtype=float).reshape(3)
             return cls(
-                bias=bias, mass_kg=float(d["mass_kg"]), com_m=com,
+                bias=bias,
+                mass_kg=float(d["mass_kg"]),
+                com_m=com,
                 residual_rms_force_n=float(d.get("residual_rms_force_n", float("nan"))),
                 residual_rms_torque_nm=float(d.get("residual_rms_torque_nm", float("nan"))),
                 n_samples=int(d.get("n_samples", 0)),
@@ -79,7 +81,7 @@ class TareResult:
             raise TareError(f"tare file is invalid ({exc}); run `glovity wrench tare` again") from exc
 
     @classmethod
-    def zero(cls) -> "TareResult":
+    def zero(cls) -> TareResult:
         """No bias, no payload: compensate() returns the raw wrench."""
         return cls(np.zeros(6), 0.0, np.zeros(3), 0.0, 0.0, 0)
 
@@ -127,10 +129,10 @@ def fit_tare(wrenches, gravity_in_sensor, gravity_mps2: float = STANDARD_GRAVITY
     a_f = np.zeros((3 * n, 4))
     a_t = np.zeros((3 * n, 6))
     for k in range(n):
-        a_f[3 * k:3 * k + 3, :3] = np.eye(3)
-        a_f[3 * k:3 * k + 3, 3] = g[k]
-        a_t[3 * k:3 * k + 3, :3] = np.eye(3)
-        a_t[3 * k:3 * k + 3, 3:] = -skew(g[k])
+        a_f[3 * k : 3 * k + 3, :3] = np.eye(3)
+        a_f[3 * k : 3 * k + 3, 3] = g[k]
+        a_t[3 * k : 3 * k + 3, :3] = np.eye(3)
+        a_t[3 * k : 3 * k + 3, 3:] = -skew(g[k])
     y_f = w[:, :3].reshape(-1)
     y_t = w[:, 3:].reshape(-1)
     for name, a in (("force", a_f), ("torque", a_t)):
@@ -151,8 +153,8 @@ def fit_tare(wrenches, gravity_in_sensor, gravity_mps2: float = STANDARD_GRAVITY
         bias=np.concatenate((x_f[:3], x_t[:3])),
         mass_kg=mass,
         com_m=np.asarray(com, dtype=float),
-        residual_rms_force_n=float(math.sqrt(np.mean(res_f ** 2))),
-        residual_rms_torque_nm=float(math.sqrt(np.mean(res_t ** 2))),
+        residual_rms_force_n=float(math.sqrt(np.mean(res_f**2))),
+        residual_rms_torque_nm=float(math.sqrt(np.mean(res_t**2))),
         n_samples=n,
         gravity_mps2=gravity_mps2,
     )
@@ -176,6 +178,7 @@ def compensate(raw, gravity_in_sensor, tare: TareResult) -> np.ndarray:
 
 
 # -- the routine ---------------------------------------------------------------
+
 
 def rotation_from_rpy_deg(rpy_deg) -> np.ndarray:
     """R = Rz(yaw) Ry(pitch) Rx(roll), angles in degrees (the same convention as the wrench map)."""
@@ -205,8 +208,9 @@ def scripted_orientations() -> list[np.ndarray]:
     return [rotation_from_rpy_deg(rpy) for rpy in SCRIPTED_RPY_DEG]
 
 
-def collect_readings(ft, poses, move_to, samples_per_pose: int = 20, settle_s: float = 0.2,
-                     sample_timeout_s: float = 0.5):
+def collect_readings(
+    ft, poses, move_to, samples_per_pose: int = 20, settle_s: float = 0.2, sample_timeout_s: float = 0.5
+):
     """Average `samples_per_pose` FT samples at each pose.
 
     `ft` is an FT300 (anything with wait_sample(timeout_s) -> sample with .wrench).
@@ -229,8 +233,10 @@ def collect_readings(ft, poses, move_to, samples_per_pose: int = 20, settle_s: f
         while len(got) < samples_per_pose:
             s = ft.wait_sample(sample_timeout_s)
             if s is None:
-                raise StaleStream(f"FT300: no sample for {sample_timeout_s} s during the tare; "
-                                  "check the sensor stream (glovity ft monitor)")
+                raise StaleStream(
+                    f"FT300: no sample for {sample_timeout_s} s during the tare; "
+                    "check the sensor stream (glovity ft monitor)"
+                )
             got.append(s.wrench)
         means.append(np.mean(got, axis=0))
         gravs.append(gravity_in_sensor(r))

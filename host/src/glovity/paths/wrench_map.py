@@ -76,8 +76,9 @@ class WrenchMapConfig:
 
     def kappa(self) -> np.ndarray:
         """kappa_j in COMPONENTS order."""
-        return np.array([self.kappa_fy_deg_per_n, self.kappa_fx_deg_per_n,
-                         self.kappa_fz_deg_per_n, self.kappa_tz_deg_per_nm])
+        return np.array(
+            [self.kappa_fy_deg_per_n, self.kappa_fx_deg_per_n, self.kappa_fz_deg_per_n, self.kappa_tz_deg_per_nm]
+        )
 
     def rotation(self) -> np.ndarray:
         """R_hand_ft: a vector in the FT frame times this gives the hand frame."""
@@ -85,7 +86,7 @@ class WrenchMapConfig:
             return np.array(self.ft_to_hand_matrix, dtype=float)
         return rpy_to_matrix(self.ft_to_hand_rpy_deg)
 
-    def with_servo_limits(self, theta_init_deg, safe_min_deg, safe_max_deg) -> "WrenchMapConfig":
+    def with_servo_limits(self, theta_init_deg, safe_min_deg, safe_max_deg) -> WrenchMapConfig:
         """Copy with neutral and safe range replaced (e.g. from the forearm calibration)."""
         cfg = dataclasses.replace(
             self,
@@ -97,16 +98,24 @@ class WrenchMapConfig:
         return cfg
 
     def validate(self) -> None:
-        for name in ("kappa_fy_deg_per_n", "kappa_fx_deg_per_n", "kappa_fz_deg_per_n",
-                     "kappa_tz_deg_per_nm", "kappa_r_per_m", "delta_m", "c_min"):
+        for name in (
+            "kappa_fy_deg_per_n",
+            "kappa_fx_deg_per_n",
+            "kappa_fz_deg_per_n",
+            "kappa_tz_deg_per_nm",
+            "kappa_r_per_m",
+            "delta_m",
+            "c_min",
+        ):
             v = getattr(self, name)
             if not math.isfinite(v):
                 raise ConfigError(f"{name}: must be finite, got {v}")
         if self.c_min < 0:
             raise ConfigError(f"c_min: must be >= 0, got {self.c_min}")
         if not self.ratio_force_threshold_n > 0:
-            raise ConfigError(f"ratio_force_threshold_n: must be > 0 (the ratio needs a force), "
-                              f"got {self.ratio_force_threshold_n}")
+            raise ConfigError(
+                f"ratio_force_threshold_n: must be > 0 (the ratio needs a force), got {self.ratio_force_threshold_n}"
+            )
         if self.weighting not in ("proportional", "none"):
             raise ConfigError(f"weighting: must be 'proportional' or 'none', got {self.weighting!r}")
         _check_matrix("sign_matrix", self.sign_matrix, N_SERVOS, len(COMPONENTS), bound=1.0)
@@ -118,11 +127,13 @@ class WrenchMapConfig:
         for i in range(N_SERVOS):
             lo, hi, init = self.safe_min_deg[i], self.safe_max_deg[i], self.theta_init_deg[i]
             if not 0.0 <= lo < hi <= 360.0:
-                raise ConfigError(f"safe_min_deg/safe_max_deg: servo {i + 1} range [{lo}, {hi}] "
-                                  f"must satisfy 0 <= min < max <= 360")
+                raise ConfigError(
+                    f"safe_min_deg/safe_max_deg: servo {i + 1} range [{lo}, {hi}] must satisfy 0 <= min < max <= 360"
+                )
             if not lo <= init <= hi:
-                raise ConfigError(f"theta_init_deg: servo {i + 1} neutral {init} is outside its safe "
-                                  f"range [{lo}, {hi}]")
+                raise ConfigError(
+                    f"theta_init_deg: servo {i + 1} neutral {init} is outside its safe range [{lo}, {hi}]"
+                )
         if len(self.ft_to_hand_rpy_deg) != 3:
             raise ConfigError("ft_to_hand_rpy_deg: expected [roll, pitch, yaw] in degrees")
         if self.ft_to_hand_matrix is not None:
@@ -192,12 +203,14 @@ class WrenchMapper:
             raise ValueError(f"a wrench has 6 components, got {len(w)}")
         r = self._r
         f0, f1, f2, t0, t1, t2 = w
-        return [r[0][0] * f0 + r[0][1] * f1 + r[0][2] * f2,
-                r[1][0] * f0 + r[1][1] * f1 + r[1][2] * f2,
-                r[2][0] * f0 + r[2][1] * f1 + r[2][2] * f2,
-                r[0][0] * t0 + r[0][1] * t1 + r[0][2] * t2,
-                r[1][0] * t0 + r[1][1] * t1 + r[1][2] * t2,
-                r[2][0] * t0 + r[2][1] * t1 + r[2][2] * t2]
+        return [
+            r[0][0] * f0 + r[0][1] * f1 + r[0][2] * f2,
+            r[1][0] * f0 + r[1][1] * f1 + r[1][2] * f2,
+            r[2][0] * f0 + r[2][1] * f1 + r[2][2] * f2,
+            r[0][0] * t0 + r[0][1] * t1 + r[0][2] * t2,
+            r[1][0] * t0 + r[1][1] * t1 + r[1][2] * t2,
+            r[2][0] * t0 + r[2][1] * t1 + r[2][2] * t2,
+        ]
 
     def _coefficients(self, w) -> list[list[float]]:
         fx, fy, _fz, tx, ty, _tz = w

@@ -29,7 +29,7 @@ import threading
 import time
 from collections import deque
 from dataclasses import dataclass
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 
@@ -52,8 +52,9 @@ class WrenchPathConfig:
         if not self.stale_after_s > 0 or not self.watchdog_period_s > 0 or not self.frame_period_s > 0:
             raise ConfigError("stale_after_s, watchdog_period_s and frame_period_s must be > 0")
         if self.watchdog_period_s > self.stale_after_s:
-            raise ConfigError(f"watchdog_period_s ({self.watchdog_period_s}) must not exceed stale_after_s "
-                              f"({self.stale_after_s})")
+            raise ConfigError(
+                f"watchdog_period_s ({self.watchdog_period_s}) must not exceed stale_after_s ({self.stale_after_s})"
+            )
         if self.latency_window < 10:
             raise ConfigError("latency_window: must be >= 10")
 
@@ -61,10 +62,17 @@ class WrenchPathConfig:
 class WrenchPath:
     """Wires one FT300 to one Forearm. Devices are injected (connected by the caller); start()/stop()."""
 
-    def __init__(self, ft, forearm, mapper, wrench_filter=None, tare=None,
-                 gravity_fn: Callable[[], np.ndarray] | None = None,
-                 config: WrenchPathConfig | None = None,
-                 clock: Callable[[], float] = time.monotonic) -> None:
+    def __init__(
+        self,
+        ft,
+        forearm,
+        mapper,
+        wrench_filter=None,
+        tare=None,
+        gravity_fn: Callable[[], np.ndarray] | None = None,
+        config: WrenchPathConfig | None = None,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
         self.config = config or WrenchPathConfig()
         self.config.validate()
         self.ft = ft
@@ -100,7 +108,7 @@ class WrenchPath:
         self.on_cycle: Callable[[dict], None] | None = None  # optional observer (CLI, bench)
 
     # -- lifecycle ------------------------------------------------------------
-    def __enter__(self) -> "WrenchPath":
+    def __enter__(self) -> WrenchPath:
         self.start()
         return self
 
@@ -226,8 +234,9 @@ class WrenchPath:
                 self.fault = exc
                 log.error("wrench path: cannot command neutral on a stale stream: %s", exc)
                 return True
-            log.warning("wrench path: no valid FT frame for %.0f ms; servos to neutral",
-                        1000 * (now - self._last_sample_t))
+            log.warning(
+                "wrench path: no valid FT frame for %.0f ms; servos to neutral", 1000 * (now - self._last_sample_t)
+            )
             return True
 
     def _watchdog_loop(self) -> None:

@@ -12,7 +12,8 @@ from __future__ import annotations
 import binascii
 import struct
 from dataclasses import dataclass
-from typing import Any, Iterator
+from typing import Any
+from collections.abc import Iterator
 
 from cobs import cobs
 
@@ -163,6 +164,7 @@ def physical(d: Decoded) -> dict[str, Any]:
 
 # -- framing --------------------------------------------------------------
 
+
 def frame_device(frame: bytes) -> bytes:
     """Device -> host wire bytes: 0x00 + COBS + 0x00."""
     return b"\x00" + cobs.encode(frame) + b"\x00"
@@ -290,7 +292,22 @@ def unwrap_ticks(prev_unwrapped: int | None, raw: int, period: int = WRAP_US) ->
 
 
 __all__ = [
-    "PROTO_MAJOR", "PROTO_MINOR", "MESSAGES", "BY_ID", "Decoded", "FrameError", "StreamDecoder",
-    "pack", "unpack", "physical", "crc16", "frame_device", "frame_host", "encode_command",
-    "escape", "unescape", "unwrap_ticks", "CONSTANTS",
+    "PROTO_MAJOR",
+    "PROTO_MINOR",
+    "MESSAGES",
+    "BY_ID",
+    "Decoded",
+    "FrameError",
+    "StreamDecoder",
+    "pack",
+    "unpack",
+    "physical",
+    "crc16",
+    "frame_device",
+    "frame_host",
+    "encode_command",
+    "escape",
+    "unescape",
+    "unwrap_ticks",
+    "CONSTANTS",
 ]

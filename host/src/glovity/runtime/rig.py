@@ -48,8 +48,9 @@ class TwinProcess:
 def start_twin_process(device: str, args: list[str] | None = None, timeout_s: float = 20.0) -> TwinProcess:
     """Run `glovity twin DEVICE ARGS...` and wait for its JSON line."""
     cmd = [sys.executable, "-m", "glovity", "twin", device, *(args or [])]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            env=dict(os.environ, PYTHONUNBUFFERED="1"))
+    proc = subprocess.Popen(
+        cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=dict(os.environ, PYTHONUNBUFFERED="1")
+    )
     deadline = time.monotonic() + timeout_s
     line = ""
     while time.monotonic() < deadline:
@@ -77,7 +78,7 @@ class Rig:
         self.twins: dict[str, TwinProcess] = {}
         self.glove = self.hand_path = self.wrench_path = self.ft = self.forearm = None
 
-    def start(self) -> "Rig":
+    def start(self) -> Rig:
         from glovity.cli.forearm import combined_limits, scripted_contact
         from glovity.devices.forearm.bus import Forearm, ForearmConfig
         from glovity.devices.ft300 import FT300, FT300Config
@@ -92,9 +93,11 @@ class Rig:
 
         s = self._stack
         try:
-            for dev, args in (("glove", ["--motion", self.glove_motion, "--loop-hz", str(self.loop_hz)]),
-                              ("rh56", ["--object", self.hand_object]),
-                              ("forearm", ["--return-delay-time", "0"])):
+            for dev, args in (
+                ("glove", ["--motion", self.glove_motion, "--loop-hz", str(self.loop_hz)]),
+                ("rh56", ["--object", self.hand_object]),
+                ("forearm", ["--return-delay-time", "0"]),
+            ):
                 tp = start_twin_process(dev, args)
                 self.twins[dev] = tp
                 s.callback(tp.stop)
@@ -107,19 +110,24 @@ class Rig:
             hand.connect()
             pcfg = HandPathConfig()
             cal = load_calibration(self.glove.glove_id) or RetargetCalibration(glove_id=self.glove.glove_id)
-            self.hand_path = HandPath(self.glove, HandBus(hand, pcfg.bus),
-                                      Retargeter(load_profile(pcfg.profile), cal, pcfg.cutoff_hz), pcfg)
+            self.hand_path = HandPath(
+                self.glove, HandBus(hand, pcfg.bus), Retargeter(load_profile(pcfg.profile), cal, pcfg.cutoff_hz), pcfg
+            )
             s.enter_context(self.hand_path)
             # Wrench path: FT300 -> filter -> Eq. 1-2 -> forearm servos.
             ftt = s.enter_context(FT300Twin(wrench_fn=scripted_contact, noise_force_n=0.05))
             self.ft = s.enter_context(FT300(FT300Config(port=ftt.path)))
-            self.forearm = s.enter_context(Forearm(ForearmConfig(
-                port=self.twins["forearm"].port, device_id="twin", rx_timeout_floor_ms=250.0)))
+            self.forearm = s.enter_context(
+                Forearm(ForearmConfig(port=self.twins["forearm"].port, device_id="twin", rx_timeout_floor_ms=250.0))
+            )
             map_cfg = load_map_config()
             neutral, lo, hi = combined_limits(map_cfg, self.forearm)
-            self.wrench_path = WrenchPath(self.ft, self.forearm,
-                                          WrenchMapper(map_cfg.with_servo_limits(neutral, lo, hi)),
-                                          DynamicWindowFilter(map_cfg.filter))
+            self.wrench_path = WrenchPath(
+                self.ft,
+                self.forearm,
+                WrenchMapper(map_cfg.with_servo_limits(neutral, lo, hi)),
+                DynamicWindowFilter(map_cfg.filter),
+            )
             s.enter_context(self.wrench_path)
         except BaseException:
             self.stop()
@@ -130,7 +138,7 @@ class Rig:
         """Paths stop first (ERMs off, servos neutral and torque off), then drivers, then twins."""
         self._stack.close()
 
-    def __enter__(self) -> "Rig":
+    def __enter__(self) -> Rig:
         return self.start()
 
     def __exit__(self, *exc) -> None:
@@ -144,13 +152,37 @@ class Rig:
         return {
             "glove": {k: g[k] for k in ("port", "rate_hz", "states", "drops", "crc_errors", "gaps", "stale")},
             "glove_state": None if state is None else state.as_dict(),
-            "hand": {"port": self.twins["rh56"].port, "command": h["command"], "angles": h["angles"],
-                     "forces_g": h["forces_g"], "erm_duty": h["erm_duty"], "haptics_hz": h["haptics_hz"],
-                     "write_hz": h.get("bus_write_hz"), "force_read_hz": h.get("bus_force_read_hz"),
-                     "writes": h.get("bus_writes"), "fault": h["fault"], "hand_lost": h["hand_lost"]},
-            "wrench": {"ft_port": self.ft.port, "forearm_port": self.forearm.port, **{
-                k: w[k] for k in ("samples", "rate_hz", "latency_p50_ms", "latency_p99_ms", "stale",
-                                  "stale_events", "wrench", "command_deg", "fault")}},
+            "hand": {
+                "port": self.twins["rh56"].port,
+                "command": h["command"],
+                "angles": h["angles"],
+                "forces_g": h["forces_g"],
+                "erm_duty": h["erm_duty"],
+                "haptics_hz": h["haptics_hz"],
+                "write_hz": h.get("bus_write_hz"),
+                "force_read_hz": h.get("bus_force_read_hz"),
+                "writes": h.get("bus_writes"),
+                "fault": h["fault"],
+                "hand_lost": h["hand_lost"],
+            },
+            "wrench": {
+                "ft_port": self.ft.port,
+                "forearm_port": self.forearm.port,
+                **{
+                    k: w[k]
+                    for k in (
+                        "samples",
+                        "rate_hz",
+                        "latency_p50_ms",
+                        "latency_p99_ms",
+                        "stale",
+                        "stale_events",
+                        "wrench",
+                        "command_deg",
+                        "fault",
+                    )
+                },
+            },
         }
 
 
@@ -165,25 +197,33 @@ def _v(x, fmt="{:7.1f}"):
 def render(st: dict, t_s: float) -> str:
     g, h, w, s = st["glove"], st["hand"], st["wrench"], st["glove_state"]
     lines = [f"Glovity rig on twins   t = {t_s:5.1f} s   (Ctrl-C to stop: ERMs off, servos neutral, torque off)", ""]
-    lines.append(f"GLOVE   {g['port']}  {g['rate_hz']:6.1f} Hz  frames {g['states']}  drops {g['drops']}  "
-                 f"gaps {g['gaps']}  {'STALE' if g['stale'] else 'live'}")
+    lines.append(
+        f"GLOVE   {g['port']}  {g['rate_hz']:6.1f} Hz  frames {g['states']}  drops {g['drops']}  "
+        f"gaps {g['gaps']}  {'STALE' if g['stale'] else 'live'}"
+    )
     if s:
         b = s["bend_deg"]
-        lines.append(f"        bend index {b['index']:6.1f}  middle {b['middle']:6.1f}  ring {b['ring']:6.1f}  "
-                     f"little {b['little']:6.1f}  thumb {s['thumb_bend_deg']:6.1f}/{s['thumb_rot_deg']:6.1f} deg  "
-                     f"pinch {s['pinch']:4.2f}")
+        lines.append(
+            f"        bend index {b['index']:6.1f}  middle {b['middle']:6.1f}  ring {b['ring']:6.1f}  "
+            f"little {b['little']:6.1f}  thumb {s['thumb_bend_deg']:6.1f}/{s['thumb_rot_deg']:6.1f} deg  "
+            f"pinch {s['pinch']:4.2f}"
+        )
         lines.append("        ERM duty on the glove " + _v(list(s["erm_duty"].values()), "{:4.2f}"))
     lines.append("")
-    lines.append(f"HAND    {h['port']}  writes {_v(h['write_hz'])} Hz  force reads {_v(h['force_read_hz'])} Hz  "
-                 f"haptics {_v(h['haptics_hz'])} Hz  {'FAULT ' + str(h['fault']) if h['fault'] else ''}")
+    lines.append(
+        f"HAND    {h['port']}  writes {_v(h['write_hz'])} Hz  force reads {_v(h['force_read_hz'])} Hz  "
+        f"haptics {_v(h['haptics_hz'])} Hz  {'FAULT ' + str(h['fault']) if h['fault'] else ''}"
+    )
     lines.append("        DOF          little  ring middle index t.bend t.rot")
     lines.append("        command      " + _v(h["command"], "{:6}"))
     lines.append("        actual       " + _v(h["angles"], "{:6}"))
     lines.append("        force g      " + _v(h["forces_g"], "{:6}"))
     lines.append("")
     lat = "-" if w["latency_p50_ms"] is None else f"{w['latency_p50_ms']:.2f}/{w['latency_p99_ms']:.2f} ms"
-    lines.append(f"WRENCH  FT {w['ft_port']} -> forearm {w['forearm_port']}  {w['rate_hz']:6.1f} Hz  "
-                 f"latency p50/p99 {lat}  {'STALE' if w['stale'] else 'live'}")
+    lines.append(
+        f"WRENCH  FT {w['ft_port']} -> forearm {w['forearm_port']}  {w['rate_hz']:6.1f} Hz  "
+        f"latency p50/p99 {lat}  {'STALE' if w['stale'] else 'live'}"
+    )
     lines.append("        wrench N,N*m " + _v(w["wrench"], "{:7.2f}"))
     lines.append("        servos deg   " + _v(w["command_deg"], "{:7.1f}"))
     return "\n".join(lines)

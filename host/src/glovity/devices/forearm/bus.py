@@ -23,7 +23,8 @@ import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Literal
+from typing import Literal
+from collections.abc import Callable
 
 import numpy as np
 
@@ -72,8 +73,10 @@ class ForearmConfig:
 
     def validate(self) -> None:
         if self.baud not in xl330.BAUD_TO_CODE or self.baud not in SDK_BAUDS:
-            raise ConfigError(f"baud: {self.baud} is not an XL330 baud rate "
-                              f"(valid: {', '.join(str(b) for b in sorted(xl330.BAUD_TO_CODE))})")
+            raise ConfigError(
+                f"baud: {self.baud} is not an XL330 baud rate "
+                f"(valid: {', '.join(str(b) for b in sorted(xl330.BAUD_TO_CODE))})"
+            )
         if len(self.servo_ids) != 4 or len(set(self.servo_ids)) != 4:
             raise ConfigError(f"servo_ids: need four distinct ids, got {self.servo_ids}")
         if not all(0 <= i <= p2.MAX_ID for i in self.servo_ids):
@@ -123,9 +126,11 @@ def check_latency_timer(port: str, max_ms: int = 1) -> str | None:
         return None
     if value <= max_ms:
         return None
-    return (f"forearm: USB latency timer of {port} is {value} ms (> {max_ms} ms): every servo reply can wait "
-            f"that long. Fix: echo 1 | sudo tee {path}  (permanent: a udev rule "
-            f'ACTION=="add", SUBSYSTEM=="usb-serial", DRIVER=="ftdi_sio", ATTR{{latency_timer}}="1")')
+    return (
+        f"forearm: USB latency timer of {port} is {value} ms (> {max_ms} ms): every servo reply can wait "
+        f"that long. Fix: echo 1 | sudo tee {path}  (permanent: a udev rule "
+        f'ACTION=="add", SUBSYSTEM=="usb-serial", DRIVER=="ftdi_sio", ATTR{{latency_timer}}="1")'
+    )
 
 
 def _limit_pulse(angle_deg: float) -> int:
@@ -140,14 +145,15 @@ def open_port_handler(sdk, port: str | None, floor_ms: float | None, what: str):
     if port is None:
         from glovity.devices import usb
 
-        port = usb.find_port([usb.FTDI], "forearm U2D2",
-                             hint="The forearm servos hang on a ROBOTIS U2D2 (FTDI)")
+        port = usb.find_port([usb.FTDI], "forearm U2D2", hint="The forearm servos hang on a ROBOTIS U2D2 (FTDI)")
     ph = _port_handler(sdk, port, floor_ms)
     try:
         opened = ph.openPort()
     except Exception as exc:  # serial.SerialException and OSError
-        raise DeviceNotFound(f"{what}: cannot open {port}: {exc}. Check the U2D2 cable, the path (--port) and "
-                             "that you are in the dialout group (sudo usermod -aG dialout $USER)") from exc
+        raise DeviceNotFound(
+            f"{what}: cannot open {port}: {exc}. Check the U2D2 cable, the path (--port) and "
+            "that you are in the dialout group (sudo usermod -aG dialout $USER)"
+        ) from exc
     if not opened:
         raise DeviceNotFound(f"{what}: cannot open {port}; check the path (--port) and permissions")
     return port, ph
@@ -172,9 +178,12 @@ def _port_handler(sdk, port: str, floor_ms: float | None):
 class Forearm:
     """The forearm device. No I/O until `connect()`; use as a context manager."""
 
-    def __init__(self, config: ForearmConfig | None = None,
-                 calibration: calib.ForearmCalibration | None = None,
-                 clock: Callable[[], float] = time.monotonic) -> None:
+    def __init__(
+        self,
+        config: ForearmConfig | None = None,
+        calibration: calib.ForearmCalibration | None = None,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
         self.config = config or ForearmConfig()
         self.config.validate()
         self._calibration = calibration
@@ -208,7 +217,7 @@ class Forearm:
         self.rejected_commands = 0
 
     # -- lifecycle ----------------------------------------------------------
-    def __enter__(self) -> "Forearm":
+    def __enter__(self) -> Forearm:
         self.connect()
         return self
 
@@ -222,7 +231,7 @@ class Forearm:
     def _where(self) -> str:
         return f"forearm on {self.port} at {self.config.baud} bps"
 
-    def connect(self, enable_torque: bool = True) -> "Forearm":
+    def connect(self, enable_torque: bool = True) -> Forearm:
         """Open, check and configure the servos; with enable_torque=False they stay limp
         (calibration: the wearer moves them by hand and read_status() reports where)."""
         if self.connected:
@@ -257,10 +266,13 @@ class Forearm:
                     "that the servos are powered (the U2D2 does not power them), the daisy chain, and that "
                     f"id and baud match (this driver expects ids {ids} at {cfg.baud} bps; list what is on the bus with "
                     f"`glovity wrench setup-servo --scan --port {self.port}`, set a new servo up with "
-                    "`glovity wrench setup-servo --id N`)")
+                    "`glovity wrench setup-servo --id N`)"
+                )
             if model != xl330.MODEL_NUMBER:
-                raise DeviceError(f"{self._where()}: servo id {sid} is model {model}, expected XL330-M288 "
-                                  f"(model {xl330.MODEL_NUMBER})")
+                raise DeviceError(
+                    f"{self._where()}: servo id {sid} is model {model}, expected XL330-M288 "
+                    f"(model {xl330.MODEL_NUMBER})"
+                )
         # Refuse to start on a servo that is already in shutdown.
         for sid in ids:
             bits = self._read(sid, xl330.ADDR_HARDWARE_ERROR_STATUS, 1)
@@ -302,10 +314,12 @@ class Forearm:
             # written in every mode: Goal Current is what mode 5 presses with
             self._write(sid, xl330.ADDR_GOAL_CURRENT, 2, goal)
         if slow:
-            msg = (f"{self._where()}: Return Delay Time of servo(s) "
-                   + ", ".join(f"id {sid} = {rdt * 2} us (register 9 = {rdt})" for sid, rdt in slow)
-                   + "; each status reply waits that long. Fix: set \"return_delay_time_us\": 0 in the forearm "
-                   "config (the driver then writes register 9 = 0 with torque off at connect)")
+            msg = (
+                f"{self._where()}: Return Delay Time of servo(s) "
+                + ", ".join(f"id {sid} = {rdt * 2} us (register 9 = {rdt})" for sid, rdt in slow)
+                + '; each status reply waits that long. Fix: set "return_delay_time_us": 0 in the forearm '
+                "config (the driver then writes register 9 = 0 with torque off at connect)"
+            )
             self.warnings.append(msg)
             log.warning(msg)
         # Group objects, built once.
@@ -322,8 +336,10 @@ class Forearm:
             if status is not None:
                 break
         if status is None:
-            raise DeviceError(f"{self._where()}: the status sync read got no reply; check Status Return Level "
-                              "(register 68 must be >= 1)")
+            raise DeviceError(
+                f"{self._where()}: the status sync read got no reply; check Status Return Level "
+                "(register 68 must be >= 1)"
+            )
         present = status.position_deg
         off_turn = [(sid, p) for sid, p in zip(ids, present) if not 0.0 <= p <= 360.0]
         if off_turn:
@@ -331,7 +347,8 @@ class Forearm:
             raise DeviceError(
                 f"{self._where()}: servo id {sid} reports {p:.1f} deg, outside one turn (0..360): its multi-turn "
                 "count is offset (extended or current-based position mode). Ramping from there would turn it "
-                "by whole revolutions; power-cycle the servos (or reboot them) so the count restarts, then retry")
+                "by whole revolutions; power-cycle the servos (or reboot them) so the count restarts, then retry"
+            )
         if not enable_torque:
             return
         # Torque on holds the present position; the first command ramps from there.
@@ -346,8 +363,10 @@ class Forearm:
     # -- bus helpers ----------------------------------------------------------
     def _check(self, sid: int, what: str, res: int, err: int) -> None:
         if res != self._sdk.COMM_SUCCESS:
-            raise DeviceError(f"{self._where()}: {what} of servo id {sid} failed: {self._pk.getTxRxResult(res)}. "
-                              "Check wiring, power and baud")
+            raise DeviceError(
+                f"{self._where()}: {what} of servo id {sid} failed: {self._pk.getTxRxResult(res)}. "
+                "Check wiring, power and baud"
+            )
         if err & p2.ERR_ALERT:
             bits = self._read(sid, xl330.ADDR_HARDWARE_ERROR_STATUS, 1, check_alert=False)
             raise self._hw_error(sid, bits, when=what)
@@ -374,7 +393,10 @@ class Forearm:
         return ForearmHardwareError(
             f"{self._where()}: servo id {sid} hardware error ({when}): {names} (Hardware Error Status "
             f"0x{bits:02x}). Torque is off. Fix the cause (5 V supply, load, temperature), then power-cycle "
-            "the servos (only a reboot or power cycle clears a shutdown) before starting again", sid, bits)
+            "the servos (only a reboot or power cycle clears a shutdown) before starting again",
+            sid,
+            bits,
+        )
 
     def _send(self, angles_deg: np.ndarray) -> None:
         gsw = self._gsw
@@ -385,8 +407,7 @@ class Forearm:
             res = gsw.txPacket()
             self.last_write_t = self._clock()
         if res != self._sdk.COMM_SUCCESS:
-            raise DeviceError(f"{self._where()}: sync write of goal positions failed: "
-                              f"{self._pk.getTxRxResult(res)}")
+            raise DeviceError(f"{self._where()}: sync write of goal positions failed: {self._pk.getTxRxResult(res)}")
         self.sync_writes += 1
 
     # -- commands -------------------------------------------------------------
@@ -464,9 +485,11 @@ class Forearm:
             res = group.txRxPacket()
             if res == ok and self._use_fast:
                 self._use_fast = False
-                msg = (f"{self._where()}: Fast Sync Read (0x8A) failed {self._fast_failures} times in a row "
-                       "but plain Sync Read works; using Sync Read from now on (set fast_sync_read: false "
-                       "to skip the attempt)")
+                msg = (
+                    f"{self._where()}: Fast Sync Read (0x8A) failed {self._fast_failures} times in a row "
+                    "but plain Sync Read works; using Sync Read from now on (set fast_sync_read: false "
+                    "to skip the attempt)"
+                )
                 self.warnings.append(msg)
                 log.warning(msg)
         if res != ok:
@@ -497,8 +520,13 @@ class Forearm:
             pos = [xl330.to_signed(g.getData(i, xl330.ADDR_PRESENT_POSITION, 4), 4) for i in ids]
             cur = [xl330.to_signed(g.getData(i, xl330.ADDR_PRESENT_CURRENT, 2), 2) for i in ids]
             temp = [g.getData(i, xl330.ADDR_PRESENT_TEMPERATURE, 1) for i in ids]
-            st = ForearmStatus(self._clock(), np.array(pos, float) * xl330.DEG_PER_PULSE,
-                               np.array(cur, float) * self.config.current_unit_ma, np.array(temp, float), errs)
+            st = ForearmStatus(
+                self._clock(),
+                np.array(pos, float) * xl330.DEG_PER_PULSE,
+                np.array(cur, float) * self.config.current_unit_ma,
+                np.array(temp, float),
+                errs,
+            )
             self.last_status = st
             return st
 

@@ -32,11 +32,13 @@ class ServoCalibration:
 
     def validate(self) -> None:
         if not 0.0 <= self.min_deg < self.max_deg <= 360.0:
-            raise ConfigError(f"servo {self.servo_id}: need 0 <= min_deg < max_deg <= 360, "
-                              f"got min {self.min_deg} max {self.max_deg}")
+            raise ConfigError(
+                f"servo {self.servo_id}: need 0 <= min_deg < max_deg <= 360, got min {self.min_deg} max {self.max_deg}"
+            )
         if not self.min_deg <= self.neutral_deg <= self.max_deg:
-            raise ConfigError(f"servo {self.servo_id}: neutral_deg {self.neutral_deg} is outside "
-                              f"[{self.min_deg}, {self.max_deg}]")
+            raise ConfigError(
+                f"servo {self.servo_id}: neutral_deg {self.neutral_deg} is outside [{self.min_deg}, {self.max_deg}]"
+            )
 
 
 @dataclass
@@ -54,9 +56,14 @@ class ForearmCalibration:
         by_id = {s.servo_id: s for s in self.servos}
         missing = [i for i in servo_ids if i not in by_id]
         if missing:
-            log.warning("forearm calibration %s has no entry for servo(s) %s; using the default "
-                        "%.0f +- %.0f deg. Run `glovity wrench calibrate`.", self.device_id, missing,
-                        DEFAULT_NEUTRAL_DEG, DEFAULT_HALF_RANGE_DEG)
+            log.warning(
+                "forearm calibration %s has no entry for servo(s) %s; using the default "
+                "%.0f +- %.0f deg. Run `glovity wrench calibrate`.",
+                self.device_id,
+                missing,
+                DEFAULT_NEUTRAL_DEG,
+                DEFAULT_HALF_RANGE_DEG,
+            )
         return [by_id.get(i) or ServoCalibration(i) for i in servo_ids]
 
 
@@ -88,11 +95,18 @@ def load(device_id: str, servo_ids: list[int] | None = None) -> ForearmCalibrati
     """The saved calibration of `device_id`, or the default range (with a warning) if none is saved."""
     path = storage.calibration_path("forearm", device_id)
     if not path.exists():
-        log.warning("no forearm calibration for device %s (%s); using the default %.0f +- %.0f deg. "
-                    "Run `glovity wrench calibrate`.", device_id, path, DEFAULT_NEUTRAL_DEG, DEFAULT_HALF_RANGE_DEG)
+        log.warning(
+            "no forearm calibration for device %s (%s); using the default %.0f +- %.0f deg. "
+            "Run `glovity wrench calibrate`.",
+            device_id,
+            path,
+            DEFAULT_NEUTRAL_DEG,
+            DEFAULT_HALF_RANGE_DEG,
+        )
         return default_calibration(list(servo_ids or [1, 2, 3, 4]), device_id)
     try:
         return from_mapping(ForearmCalibration, storage.load_json(path))
     except (ValueError, ConfigError) as exc:
-        raise ConfigError(f"forearm calibration {path} is invalid: {exc}. Delete it and run "
-                          "`glovity wrench calibrate` again") from exc
+        raise ConfigError(
+            f"forearm calibration {path} is invalid: {exc}. Delete it and run `glovity wrench calibrate` again"
+        ) from exc

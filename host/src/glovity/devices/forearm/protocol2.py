@@ -40,11 +40,21 @@ INST_BULK_WRITE = 0x93
 INST_FAST_BULK_READ = 0x9A
 
 INSTRUCTION_NAMES = {
-    INST_PING: "ping", INST_READ: "read", INST_WRITE: "write", INST_REG_WRITE: "reg write",
-    INST_ACTION: "action", INST_FACTORY_RESET: "factory reset", INST_REBOOT: "reboot",
-    INST_CLEAR: "clear", INST_STATUS: "status", INST_SYNC_READ: "sync read",
-    INST_SYNC_WRITE: "sync write", INST_FAST_SYNC_READ: "fast sync read",
-    INST_BULK_READ: "bulk read", INST_BULK_WRITE: "bulk write", INST_FAST_BULK_READ: "fast bulk read",
+    INST_PING: "ping",
+    INST_READ: "read",
+    INST_WRITE: "write",
+    INST_REG_WRITE: "reg write",
+    INST_ACTION: "action",
+    INST_FACTORY_RESET: "factory reset",
+    INST_REBOOT: "reboot",
+    INST_CLEAR: "clear",
+    INST_STATUS: "status",
+    INST_SYNC_READ: "sync read",
+    INST_SYNC_WRITE: "sync write",
+    INST_FAST_SYNC_READ: "fast sync read",
+    INST_BULK_READ: "bulk read",
+    INST_BULK_WRITE: "bulk write",
+    INST_FAST_BULK_READ: "fast bulk read",
 }
 
 # Status error byte (devices.md 1.4): bit 7 Alert, bits 6..0 error number.
@@ -72,7 +82,9 @@ ERROR_NAMES = {
 def error_text(error: int) -> str:
     """Human text of a status error byte, e.g. 'Access Error + Alert'."""
     base = ERROR_NAMES.get(error & 0x7F, f"error 0x{error & 0x7F:02x}")
-    return base + (" + Alert" if error & ERR_ALERT else "") if error & 0x7F else ("Alert" if error & ERR_ALERT else "ok")
+    return (
+        base + (" + Alert" if error & ERR_ALERT else "") if error & 0x7F else ("Alert" if error & ERR_ALERT else "ok")
+    )
 
 
 def _make_table() -> list[int]:
@@ -188,7 +200,7 @@ def parse_fast_sync_read_params(params: bytes, data_length: int) -> list[tuple[i
     blocks = []
     i = 0
     while i + 2 + data_length <= len(params):
-        blocks.append((params[i], params[i + 1], bytes(params[i + 2:i + 2 + data_length])))
+        blocks.append((params[i], params[i + 1], bytes(params[i + 2 : i + 2 + data_length])))
         i += step
     return blocks
 
@@ -302,6 +314,7 @@ def parse_packet(data: bytes) -> Packet:
 
 # -- instruction params ----------------------------------------------------
 
+
 def read_params(address: int, length: int) -> bytes:
     return struct.pack("<HH", address, length)
 
@@ -334,7 +347,7 @@ def parse_sync_write_params(params: bytes) -> tuple[int, int, list[tuple[int, by
     step = length + 1
     if length == 0 or len(rest) % step:
         raise ValueError(f"sync write params: {len(rest)} bytes is not a multiple of {step}")
-    return address, length, [(rest[i], bytes(rest[i + 1:i + step])) for i in range(0, len(rest), step)]
+    return address, length, [(rest[i], bytes(rest[i + 1 : i + step])) for i in range(0, len(rest), step)]
 
 
 def parse_sync_read_params(params: bytes) -> tuple[int, int, list[int]]:

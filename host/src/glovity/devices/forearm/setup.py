@@ -31,7 +31,7 @@ from __future__ import annotations
 import logging
 import time
 from dataclasses import dataclass, field
-from typing import Iterable, Sequence
+from collections.abc import Iterable, Sequence
 
 from glovity.devices.forearm import protocol2 as p2
 from glovity.devices.forearm import xl330
@@ -59,9 +59,14 @@ class FoundServo:
         return MODEL_NAMES.get(self.model_number, f"model {self.model_number}")
 
     def as_dict(self) -> dict:
-        return {"id": self.servo_id, "model": self.model_number, "model_name": self.model_name,
-                "firmware": self.firmware_version, "baud": self.baud,
-                "baud_code": xl330.BAUD_TO_CODE.get(self.baud)}
+        return {
+            "id": self.servo_id,
+            "model": self.model_number,
+            "model_name": self.model_name,
+            "firmware": self.firmware_version,
+            "baud": self.baud,
+            "baud_code": xl330.BAUD_TO_CODE.get(self.baud),
+        }
 
 
 @dataclass
@@ -96,10 +101,16 @@ class SetupResult:
         return bool(self.written) and not self.dry_run
 
     def as_dict(self) -> dict:
-        return {"port": self.port, "found": self.found.as_dict(), "target_id": self.target_id,
-                "target_baud": self.target_baud, "dry_run": self.dry_run, "steps": self.steps,
-                "written": [{"id": i, "address": a, "value": v} for i, a, v in self.written],
-                "verified": None if self.verified is None else self.verified.as_dict()}
+        return {
+            "port": self.port,
+            "found": self.found.as_dict(),
+            "target_id": self.target_id,
+            "target_baud": self.target_baud,
+            "dry_run": self.dry_run,
+            "steps": self.steps,
+            "written": [{"id": i, "address": a, "value": v} for i, a, v in self.written],
+            "verified": None if self.verified is None else self.verified.as_dict(),
+        }
 
 
 def describe_ids(ids: Sequence[int]) -> str:
@@ -130,8 +141,9 @@ def validate_target(target_id: int, target_baud: int) -> None:
     if not 0 <= target_id <= p2.MAX_ID:
         raise ConfigError(f"id: {target_id} is not a servo id (0..{p2.MAX_ID}; the forearm uses 1..4)")
     if target_baud not in xl330.BAUD_TO_CODE:
-        raise ConfigError(f"baud: {target_baud} is not an XL330 baud rate "
-                          f"(valid: {', '.join(str(b) for b in SCAN_BAUDS)})")
+        raise ConfigError(
+            f"baud: {target_baud} is not an XL330 baud rate (valid: {', '.join(str(b) for b in SCAN_BAUDS)})"
+        )
 
 
 class ServoSetup:
@@ -141,8 +153,13 @@ class ServoSetup:
     `bauds` are the bauds scanned (default all seven XL330 bauds).
     """
 
-    def __init__(self, port: str | None = None, scan_ids: Sequence[int] | None = None,
-                 bauds: Sequence[int] = SCAN_BAUDS, rx_timeout_floor_ms: float | None = None) -> None:
+    def __init__(
+        self,
+        port: str | None = None,
+        scan_ids: Sequence[int] | None = None,
+        bauds: Sequence[int] = SCAN_BAUDS,
+        rx_timeout_floor_ms: float | None = None,
+    ) -> None:
         self.port = port
         self.scan_ids = None if scan_ids is None else tuple(sorted(set(int(i) for i in scan_ids)))
         if self.scan_ids is not None and (not self.scan_ids or not all(0 <= i <= p2.MAX_ID for i in self.scan_ids)):
@@ -158,7 +175,7 @@ class ServoSetup:
         self._baud: int | None = None
 
     # -- lifecycle ----------------------------------------------------------
-    def connect(self) -> "ServoSetup":
+    def connect(self) -> ServoSetup:
         if self._ph is not None:
             return self
         import dynamixel_sdk as sdk
@@ -179,7 +196,7 @@ class ServoSetup:
                 pass
             self._ph = None
 
-    def __enter__(self) -> "ServoSetup":
+    def __enter__(self) -> ServoSetup:
         return self.connect()
 
     def __exit__(self, *exc) -> None:
@@ -194,8 +211,10 @@ class ServoSetup:
         if self._baud == baud:
             return
         if not self._ph.setBaudRate(baud):
-            raise DeviceError(f"servo setup: {self.port} refused baud {baud} (dynamixel-sdk accepts "
-                              f"{', '.join(map(str, SCAN_BAUDS))} among the XL330 bauds)")
+            raise DeviceError(
+                f"servo setup: {self.port} refused baud {baud} (dynamixel-sdk accepts "
+                f"{', '.join(map(str, SCAN_BAUDS))} among the XL330 bauds)"
+            )
         self._baud = baud
 
     def _firmware(self, sid: int) -> int | None:
@@ -214,8 +233,10 @@ class ServoSetup:
             return [f for f in (self._ping(sid) for sid in self.scan_ids) if f is not None]
         data, res = self._pk.broadcastPing(self._ph)
         if res not in (self._sdk.COMM_SUCCESS, self._sdk.COMM_RX_TIMEOUT):
-            msg = (f"{self.port} at {baud} bps: broadcast ping reply was {self._pk.getTxRxResult(res)} "
-                   f"(servos seen: {sorted(data) or 'none'}); replies may have collided: two servos with one id?")
+            msg = (
+                f"{self.port} at {baud} bps: broadcast ping reply was {self._pk.getTxRxResult(res)} "
+                f"(servos seen: {sorted(data) or 'none'}); replies may have collided: two servos with one id?"
+            )
             warnings.append(msg)
             log.warning(msg)
         return [FoundServo(sid, int(mf[0]), int(mf[1]), baud) for sid, mf in sorted(data.items())]
@@ -240,22 +261,28 @@ class ServoSetup:
         """The one XL330-M288 on the bus, or a DeviceError saying what is wrong and what to do."""
         scan = scan or self.scan()
         if not scan.servos:
-            widen = ("" if scan.scan_ids is None else
-                     " If the servo may have another id, scan without --scan-ids (broadcast ping, any id).")
+            widen = (
+                ""
+                if scan.scan_ids is None
+                else " If the servo may have another id, scan without --scan-ids (broadcast ping, any id)."
+            )
             raise DeviceNotFound(
                 f"servo setup: no servo answered on {self._where(scan)}. Fix: connect ONE servo to the U2D2 "
                 "(3-pin TTL cable, either connector), power it (5 V; its LED flashes once at power-on), check "
-                f"that {self.port} is the U2D2, and retry.{widen}")
+                f"that {self.port} is the U2D2, and retry.{widen}"
+            )
         if len(scan.servos) > 1:
             raise DeviceError(
                 f"servo setup on {self.port}: found {describe_servos(scan.servos)}: connect only the servo "
-                "you want to set up (unplug the others from the bus), then retry")
+                "you want to set up (unplug the others from the bus), then retry"
+            )
         s = scan.servos[0]
         if s.model_number != xl330.MODEL_NUMBER:
             raise DeviceError(
                 f"servo setup on {self.port}: servo {s.servo_id} at {s.baud} bps is {s.model_name}, not an "
                 f"XL330-M288 (model number {xl330.MODEL_NUMBER}); this command sets up only the forearm's "
-                "XL330-M288-T servos, whose control table it writes. Connect an XL330-M288-T")
+                "XL330-M288-T servos, whose control table it writes. Connect an XL330-M288-T"
+            )
         return s, scan
 
     # -- setup ------------------------------------------------------------------
@@ -264,19 +291,24 @@ class ServoSetup:
         sid, baud = found.servo_id, found.baud
         if sid == target_id and baud == target_baud:
             return [f"servo {sid} at {baud} bps already has id {target_id} and baud {target_baud}: nothing to write"]
-        steps = [f"open {self.port} at {baud} bps",
-                 f"write Torque Enable (64) = 0 to servo {sid} (EEPROM items are writable only with torque off)"]
+        steps = [
+            f"open {self.port} at {baud} bps",
+            f"write Torque Enable (64) = 0 to servo {sid} (EEPROM items are writable only with torque off)",
+        ]
         if sid != target_id:
             steps.append(f"write ID (7) = {target_id} to servo {sid}; it answers as {target_id} from then on")
         if baud != target_baud:
-            steps.append(f"write Baud Rate (8) = {xl330.BAUD_TO_CODE[target_baud]} ({target_baud} bps) to servo "
-                         f"{target_id}; it answers only at {target_baud} bps from then on")
+            steps.append(
+                f"write Baud Rate (8) = {xl330.BAUD_TO_CODE[target_baud]} ({target_baud} bps) to servo "
+                f"{target_id}; it answers only at {target_baud} bps from then on"
+            )
             steps.append(f"re-open {self.port} at {target_baud} bps")
         steps.append(f"ping servo {target_id} at {target_baud} bps and read back ID and Baud Rate")
         return steps
 
-    def setup(self, target_id: int, target_baud: int = 1_000_000, dry_run: bool = False,
-              scan: ScanResult | None = None) -> SetupResult:
+    def setup(
+        self, target_id: int, target_baud: int = 1_000_000, dry_run: bool = False, scan: ScanResult | None = None
+    ) -> SetupResult:
         """Scan, check, and (unless dry_run) write ID then Baud Rate and verify; see the module docstring."""
         validate_target(target_id, target_baud)
         self._require()
@@ -292,8 +324,9 @@ class ServoSetup:
         result.verified = self._verify(target_id, target_baud, found)
         return result
 
-    def _write1(self, sid: int, address: int, value: int, what: str, result: SetupResult,
-                reply_optional: bool = False) -> bool:
+    def _write1(
+        self, sid: int, address: int, value: int, what: str, result: SetupResult, reply_optional: bool = False
+    ) -> bool:
         """One 1-byte write; False if (and only if) reply_optional and no matching status came back."""
         res, err = self._pk.write1ByteTxRx(self._ph, sid, address, value)
         result.written.append((sid, address, value))
@@ -303,14 +336,20 @@ class ServoSetup:
             raise DeviceError(
                 f"servo setup on {self.port}: {what} (address {address} = {value}) to servo {sid} at {self._baud} bps "
                 f"failed: {self._pk.getTxRxResult(res)}. Check the cable and the 5 V supply, then run "
-                "`glovity wrench setup-servo --scan` to see where the servo is now")
+                "`glovity wrench setup-servo --scan` to see where the servo is now"
+            )
         if err & p2.ERR_ALERT:
-            log.warning("%s: servo %d reports a hardware error (Alert bit); setup goes on, but reboot or "
-                        "power-cycle it before use", self.port, sid)
+            log.warning(
+                "%s: servo %d reports a hardware error (Alert bit); setup goes on, but reboot or "
+                "power-cycle it before use",
+                self.port,
+                sid,
+            )
         if err & 0x7F:
             raise DeviceError(
                 f"servo setup on {self.port}: servo {sid} at {self._baud} bps refused {what} (address {address} = "
-                f"{value}): {p2.error_text(err & 0x7F)}. Fix: power-cycle the servo (torque comes up off) and retry")
+                f"{value}): {p2.error_text(err & 0x7F)}. Fix: power-cycle the servo (torque comes up off) and retry"
+            )
         return True
 
     def _apply(self, found: FoundServo, target_id: int, target_baud: int, result: SetupResult) -> None:
@@ -325,21 +364,26 @@ class ServoSetup:
                     raise DeviceError(
                         f"servo setup on {self.port}: the ID write ({sid} -> {target_id}) at {found.baud} bps got no "
                         f"reply and servo {target_id} does not answer a ping. Run `glovity wrench setup-servo --scan` "
-                        "to see where the servo is now, then retry")
+                        "to see where the servo is now, then retry"
+                    )
                 log.info("%s: ID write acknowledged by a ping of the new id %d", self.port, target_id)
             sid = target_id
         if found.baud != target_baud:
             code = xl330.BAUD_TO_CODE[target_baud]
             # The status comes at the old baud; if it is lost, the verification at the new baud decides.
             if not self._write1(sid, xl330.ADDR_BAUD_RATE, code, "Baud Rate write", result, reply_optional=True):
-                log.warning("%s: no status for the Baud Rate write to servo %d; verifying at %d bps",
-                            self.port, sid, target_baud)
+                log.warning(
+                    "%s: no status for the Baud Rate write to servo %d; verifying at %d bps",
+                    self.port,
+                    sid,
+                    target_baud,
+                )
             self._set_baud(target_baud)
 
     def _verify(self, target_id: int, target_baud: int, found: FoundServo) -> FoundServo:
         self._set_baud(target_baud)
         got = None
-        for attempt in range(VERIFY_ATTEMPTS):
+        for _attempt in range(VERIFY_ATTEMPTS):
             got = self._ping(target_id)
             if got is not None:
                 break
@@ -348,16 +392,23 @@ class ServoSetup:
             raise DeviceError(
                 f"servo setup on {self.port}: after the writes, servo {target_id} does not answer at {target_baud} bps "
                 f"(it was servo {found.servo_id} at {found.baud} bps). Run `glovity wrench setup-servo --scan` to "
-                "find it, then run setup-servo again")
-        checks = {"ID": (xl330.ADDR_ID, target_id), "Baud Rate": (xl330.ADDR_BAUD_RATE, xl330.BAUD_TO_CODE[target_baud])}
+                "find it, then run setup-servo again"
+            )
+        checks = {
+            "ID": (xl330.ADDR_ID, target_id),
+            "Baud Rate": (xl330.ADDR_BAUD_RATE, xl330.BAUD_TO_CODE[target_baud]),
+        }
         for name, (address, want) in checks.items():
             value, res, err = self._pk.read1ByteTxRx(self._ph, target_id, address)
             if res != self._sdk.COMM_SUCCESS or err & 0x7F or value != want:
                 why = self._pk.getTxRxResult(res) if res != self._sdk.COMM_SUCCESS else f"read {value}"
                 raise DeviceError(
                     f"servo setup on {self.port}: servo {target_id} at {target_baud} bps: {name} register "
-                    f"(address {address}) should be {want}, {why}. Run setup-servo again")
+                    f"(address {address}) should be {want}, {why}. Run setup-servo again"
+                )
         if got.model_number != xl330.MODEL_NUMBER:
-            raise DeviceError(f"servo setup on {self.port}: servo {target_id} at {target_baud} bps now reports "
-                              f"{got.model_name}; another servo answers at that id. Connect only one servo")
+            raise DeviceError(
+                f"servo setup on {self.port}: servo {target_id} at {target_baud} bps now reports "
+                f"{got.model_name}; another servo answers at that id. Connect only one servo"
+            )
         return got

@@ -44,7 +44,7 @@ import termios
 import threading
 import time
 from dataclasses import dataclass, field
-from typing import Callable
+from collections.abc import Callable
 
 from glovity.devices.forearm import protocol2 as p2
 from glovity.devices.forearm import xl330
@@ -84,12 +84,14 @@ class ServoSim:
 
     def get(self, name: str) -> int:
         it = xl330.CONTROL_TABLE[name]
-        raw = int.from_bytes(self.table[it.address:it.address + it.size], "little")
+        raw = int.from_bytes(self.table[it.address : it.address + it.size], "little")
         return xl330.to_signed(raw, it.size) if it.signed else raw
 
     def set(self, name: str, value: int) -> None:
         it = xl330.CONTROL_TABLE[name]
-        self.table[it.address:it.address + it.size] = (int(value) & ((1 << (8 * it.size)) - 1)).to_bytes(it.size, "little")
+        self.table[it.address : it.address + it.size] = (int(value) & ((1 << (8 * it.size)) - 1)).to_bytes(
+            it.size, "little"
+        )
 
     @property
     def torque_on(self) -> bool:
@@ -110,9 +112,15 @@ class ForearmTwin(Twin):
 
     device = "forearm"
 
-    def __init__(self, servo_ids=(1, 2, 3, 4), baud: int = 1_000_000, return_delay_time: int = 250,
-                 initial_position_deg: float | list[float] = 180.0, time_constant_s: float = 0.03,
-                 fast_read_intermediate_crc: str = "running") -> None:
+    def __init__(
+        self,
+        servo_ids=(1, 2, 3, 4),
+        baud: int = 1_000_000,
+        return_delay_time: int = 250,
+        initial_position_deg: float | list[float] = 180.0,
+        time_constant_s: float = 0.03,
+        fast_read_intermediate_crc: str = "running",
+    ) -> None:
         super().__init__()
         if baud not in xl330.BAUD_TO_CODE:
             raise ValueError(f"baud {baud} has no XL330 Baud Rate code (valid: {sorted(xl330.BAUD_TO_CODE)})")
@@ -121,7 +129,11 @@ class ForearmTwin(Twin):
         self.fast_read_intermediate_crc = fast_read_intermediate_crc
         self.supports_fast_sync_read = True  # False: firmware without 0x8A (the broadcast gets no reply)
         ids = list(servo_ids)
-        starts = initial_position_deg if isinstance(initial_position_deg, (list, tuple)) else [initial_position_deg] * len(ids)
+        starts = (
+            initial_position_deg
+            if isinstance(initial_position_deg, (list, tuple))
+            else [initial_position_deg] * len(ids)
+        )
         self._lock = threading.RLock()
         self.servos: dict[int, ServoSim] = {}
         for sid, deg in zip(ids, starts):
@@ -156,8 +168,14 @@ class ForearmTwin(Twin):
             info["servo_bauds"] = {str(k): v for k, v in bauds.items()}
         return info
 
-    def add_servo(self, servo_id: int = 1, baud: int = 57_600, return_delay_time: int = 250,
-                  model_number: int = xl330.MODEL_NUMBER, position_deg: float = 180.0) -> ServoSim:
+    def add_servo(
+        self,
+        servo_id: int = 1,
+        baud: int = 57_600,
+        return_delay_time: int = 250,
+        model_number: int = xl330.MODEL_NUMBER,
+        position_deg: float = 180.0,
+    ) -> ServoSim:
         """Plug a servo into the bus; the defaults are a new XL330 out of the box (id 1, 57600 bps)."""
         if baud not in xl330.BAUD_TO_CODE:
             raise ValueError(f"baud {baud} has no XL330 Baud Rate code (valid: {sorted(xl330.BAUD_TO_CODE)})")
@@ -224,8 +242,9 @@ class ForearmTwin(Twin):
             s.position = angle_deg / xl330.DEG_PER_PULSE
             s.set("present_position", int(round(s.position)))
 
-    def set_contact(self, servo_id: int, contact_deg: float | None, direction: int = 1,
-                    stiffness_ma_per_deg: float = 20.0) -> None:
+    def set_contact(
+        self, servo_id: int, contact_deg: float | None, direction: int = 1, stiffness_ma_per_deg: float = 20.0
+    ) -> None:
         with self._lock:
             c = self.servos[servo_id].contact
             c.contact_pulse = None if contact_deg is None else contact_deg / xl330.DEG_PER_PULSE
@@ -264,8 +283,11 @@ class ForearmTwin(Twin):
             c = s.contact
             mode = s.get("operating_mode")
             old = s.position
-            if s.torque_on and mode in (xl330.MODE_POSITION, xl330.MODE_EXTENDED_POSITION,
-                                        xl330.MODE_CURRENT_BASED_POSITION):
+            if s.torque_on and mode in (
+                xl330.MODE_POSITION,
+                xl330.MODE_EXTENDED_POSITION,
+                xl330.MODE_CURRENT_BASED_POSITION,
+            ):
                 target = float(s.get("goal_position"))
                 if mode == xl330.MODE_CURRENT_BASED_POSITION and c.contact_pulse is not None:
                     i_cap = abs(s.get("goal_current")) * xl330.CURRENT_UNIT_MA
@@ -360,7 +382,7 @@ class ForearmTwin(Twin):
                 if length == 0 or address + length > xl330.TABLE_SIZE:
                     self._reply(s, p2.ERR_ACCESS)
                 else:
-                    self._reply(s, 0, bytes(s.table[address:address + length]))
+                    self._reply(s, 0, bytes(s.table[address : address + length]))
         elif inst == p2.INST_WRITE:
             if len(pkt.params) < 3:
                 raise ValueError("write needs an address and data")
@@ -392,7 +414,7 @@ class ForearmTwin(Twin):
                 for sid in ids:
                     s = self.servos.get(sid)
                     if s is not None and self._hears(s) and s.get("status_return_level") >= 1:
-                        self._reply(s, 0, bytes(s.table[address:address + length]))
+                        self._reply(s, 0, bytes(s.table[address : address + length]))
                 return
             # Fast: one combined packet; a missing servo leaves the whole reply out (UNCONFIRMED).
             blocks = []
@@ -400,7 +422,7 @@ class ForearmTwin(Twin):
                 s = self.servos.get(sid)
                 if s is None or not self._hears(s) or self._should_drop(sid):
                     return
-                blocks.append((self._error_byte(s), sid, bytes(s.table[address:address + length])))
+                blocks.append((self._error_byte(s), sid, bytes(s.table[address : address + length])))
             if self._should_drop(None):
                 return
             delay_s = max(s.get("return_delay_time") for s in self.servos.values()) * 2e-6
@@ -417,11 +439,11 @@ class ForearmTwin(Twin):
                 self._reply(s, p2.ERR_INSTRUCTION)
 
     def _reboot(self, s: ServoSim) -> None:
-        eeprom = bytes(s.table[:xl330.EEPROM_END])
+        eeprom = bytes(s.table[: xl330.EEPROM_END])
         for item in xl330.CONTROL_TABLE.values():
             if not item.eeprom:
                 s.set(item.name, item.default)
-        s.table[:xl330.EEPROM_END] = eeprom
+        s.table[: xl330.EEPROM_END] = eeprom
         s.set("goal_position", int(round(s.position)))
         s.set("present_position", int(round(s.position)))
         s.set("goal_current", s.get("current_limit"))
@@ -439,7 +461,7 @@ class ForearmTwin(Twin):
             return p2.ERR_ACCESS  # covers an undefined address
         values = {}
         for it in items:
-            raw = data[it.address - address:it.address - address + it.size]
+            raw = data[it.address - address : it.address - address + it.size]
             values[it.name] = int.from_bytes(raw, "little", signed=it.signed)
             if it.access != "RW":
                 return p2.ERR_ACCESS
@@ -456,8 +478,12 @@ class ForearmTwin(Twin):
             s.set(name, v)
             if name == "id" and v != s.servo_id:
                 if v in self.servos:  # two servos with one id collide on a real bus; the twin keeps one
-                    log.warning("forearm twin: servo %d took id %d, which servo %d had; that one is now off the bus",
-                                s.servo_id, v, v)
+                    log.warning(
+                        "forearm twin: servo %d took id %d, which servo %d had; that one is now off the bus",
+                        s.servo_id,
+                        v,
+                        v,
+                    )
                 self.servos.pop(s.servo_id, None)
                 s.servo_id = v
                 self.servos[v] = s

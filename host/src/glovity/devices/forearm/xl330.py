@@ -126,8 +126,11 @@ MODE_EXTENDED_POSITION = 4
 MODE_CURRENT_BASED_POSITION = 5
 MODE_PWM = 16
 OPERATING_MODES = {
-    MODE_CURRENT: "current", MODE_VELOCITY: "velocity", MODE_POSITION: "position",
-    MODE_EXTENDED_POSITION: "extended_position", MODE_CURRENT_BASED_POSITION: "current_position",
+    MODE_CURRENT: "current",
+    MODE_VELOCITY: "velocity",
+    MODE_POSITION: "position",
+    MODE_EXTENDED_POSITION: "extended_position",
+    MODE_CURRENT_BASED_POSITION: "current_position",
     MODE_PWM: "pwm",
 }
 MODE_BY_NAME = {v: k for k, v in OPERATING_MODES.items()}

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import struct
 from dataclasses import dataclass
-from typing import Iterable, Sequence
+from collections.abc import Iterable, Sequence
 
 SLAVE_ID = 9
 FC_READ_HOLDING = 0x03
@@ -81,6 +81,7 @@ def crc_ok(frame: bytes | bytearray | memoryview) -> bool:
 
 # -- Modbus requests ---------------------------------------------------------
 
+
 def read_holding_request(address: int, count: int, slave_id: int = SLAVE_ID) -> bytes:
     """FC03 request: read `count` holding registers from `address`."""
     if not 0 <= address <= 0xFFFF or not 1 <= count <= 125:
@@ -111,6 +112,7 @@ def jam_signal(length: int = JAM_LEN) -> bytes:
 
 
 # -- Modbus replies ----------------------------------------------------------
+
 
 def read_reply_len(count: int) -> int:
     """Length of a normal FC03 reply carrying `count` registers."""
@@ -144,7 +146,7 @@ def parse_read_reply(data: bytes, count: int, slave_id: int = SLAVE_ID) -> list[
         raise CodecError(f"FC03 reply byte count {data[2]}, expected {2 * count}")
     if not crc_ok(data):
         raise CodecError("FC03 reply CRC mismatch")
-    return list(struct.unpack(f">{count}H", data[3:3 + 2 * count]))
+    return list(struct.unpack(f">{count}H", data[3 : 3 + 2 * count]))
 
 
 def parse_write_reply(data: bytes, address: int, count: int, slave_id: int = SLAVE_ID) -> None:
@@ -178,6 +180,7 @@ def exception_reply(slave_id: int, fc: int, code: int) -> bytes:
 
 
 # -- identity registers ------------------------------------------------------
+
 
 def decode_firmware(regs: Sequence[int]) -> str:
     """Regs 500..502 as ``<c><c><c>-<u8>.<u8>.<u8>`` (the ROS driver's format)."""
@@ -215,6 +218,7 @@ def encode_serial(text: str) -> list[int]:
 
 
 # -- stream frames -----------------------------------------------------------
+
 
 def wrench_to_counts(wrench: Iterable[float]) -> list[int]:
     """Wrench [N, N, N, N*m, N*m, N*m] -> int16 counts, clipped to the int16 range."""

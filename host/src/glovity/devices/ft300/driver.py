@@ -18,7 +18,7 @@ import threading
 import time
 from collections import deque
 from dataclasses import dataclass
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 
@@ -53,13 +53,13 @@ class FT300Config:
             raise ConfigError(f"baud: must be > 0, got {self.baud}")
         if not 1 <= self.slave_id <= 247:
             raise ConfigError(f"slave_id: must be 1..247, got {self.slave_id}")
-        for name in ("stale_after_s", "restart_after_s", "reply_timeout_s", "listen_s", "quiet_s",
-                     "stop_timeout_s"):
+        for name in ("stale_after_s", "restart_after_s", "reply_timeout_s", "listen_s", "quiet_s", "stop_timeout_s"):
             if not getattr(self, name) > 0:
                 raise ConfigError(f"{name}: must be > 0, got {getattr(self, name)}")
         if self.restart_after_s < self.stale_after_s:
-            raise ConfigError(f"restart_after_s ({self.restart_after_s}) must be >= stale_after_s "
-                              f"({self.stale_after_s})")
+            raise ConfigError(
+                f"restart_after_s ({self.restart_after_s}) must be >= stale_after_s ({self.stale_after_s})"
+            )
 
 
 @dataclass
@@ -97,7 +97,7 @@ class FT300:
         self._seq = 0
 
     # -- lifecycle --------------------------------------------------------
-    def __enter__(self) -> "FT300":
+    def __enter__(self) -> FT300:
         self.connect()
         return self
 
@@ -113,8 +113,9 @@ class FT300:
         if self.port is None:
             self.port = find_ft300_port(cfg)
         try:
-            self._ser = serial.serial_for_url(self.port, baudrate=cfg.baud, bytesize=8, parity="N",
-                                              stopbits=1, timeout=0.01, write_timeout=1.0)
+            self._ser = serial.serial_for_url(
+                self.port, baudrate=cfg.baud, bytesize=8, parity="N", stopbits=1, timeout=0.01, write_timeout=1.0
+            )
         except (serial.SerialException, OSError) as exc:
             raise DeviceNotFound(
                 f"{DEVICE}: cannot open {self.port}: {exc}. Check the cable and that you are in the "
@@ -300,10 +301,11 @@ class FT300:
                 return codec.parse_read_reply(reply, count, cfg.slave_id)
             except codec.CodecError as exc:
                 err = exc
-                log.debug("%s on %s: register %d: bad reply %s (%s)", DEVICE, self.port, address,
-                          reply.hex(" "), exc)
-        raise DeviceError(f"{DEVICE} on {self.port}: reading register {address} failed: {err}. "
-                          "Is this an FT300 (Modbus slave 9, 19200 8N1)?")
+                log.debug("%s on %s: register %d: bad reply %s (%s)", DEVICE, self.port, address, reply.hex(" "), exc)
+        raise DeviceError(
+            f"{DEVICE} on {self.port}: reading register {address} failed: {err}. "
+            "Is this an FT300 (Modbus slave 9, 19200 8N1)?"
+        )
 
     def _identify(self) -> None:
         r500 = self._read_regs(codec.REG_FIRMWARE, 1)[0]
@@ -327,8 +329,8 @@ class FT300:
         while time.monotonic() < deadline and len(buf) < codec.WRITE_REPLY_LEN:
             buf += self._ser.read(max(1, self._ser.in_waiting))
         try:
-            codec.parse_write_reply(bytes(buf[:codec.WRITE_REPLY_LEN]), codec.REG_STREAM_SELECT, 1, cfg.slave_id)
-            leftover = bytes(buf[codec.WRITE_REPLY_LEN:])
+            codec.parse_write_reply(bytes(buf[: codec.WRITE_REPLY_LEN]), codec.REG_STREAM_SELECT, 1, cfg.slave_id)
+            leftover = bytes(buf[codec.WRITE_REPLY_LEN :])
         except codec.CodecError:
             leftover = bytes(buf)
             probe = codec.StreamParser()
@@ -337,7 +339,7 @@ class FT300:
                 raise DeviceError(
                     f"{DEVICE} on {self.port}: no echo to the stream start (FC16 register 410) and no "
                     "stream followed; power-cycle the sensor"
-                )
+                ) from None
             leftover = b""
         self._parser.feed(leftover)  # stream bytes that came with the echo
 
@@ -385,8 +387,13 @@ class FT300:
         """Stalled stream: jam (in case it is half alive), then ask for the stream again."""
         self._restarts += 1
         self._last_restart_s = time.monotonic()
-        log.warning("%s on %s: no valid frame for %.0f ms; restarting the stream (restart #%d)", DEVICE,
-                    self.port, 1000 * (self._last_restart_s - self._last_valid_s), self._restarts)
+        log.warning(
+            "%s on %s: no valid frame for %.0f ms; restarting the stream (restart #%d)",
+            DEVICE,
+            self.port,
+            1000 * (self._last_restart_s - self._last_valid_s),
+            self._restarts,
+        )
         try:
             self._write(codec.jam_signal())
             # wait for the line to go quiet, bounded so a dead sensor does not block the reader
@@ -477,6 +484,8 @@ def check_latency_timer(port: str, max_ms: int = 2, sysfs_root: str = SYSFS_USB_
         return None  # a pty, a non-FTDI adapter or no sysfs: nothing to check
     if value <= max_ms:
         return None
-    return (f"{DEVICE} on {port}: USB latency timer is {value} ms, so wrench frames arrive up to {value} ms late "
-            f"and in bursts. Fix: echo 1 | sudo tee {path}  (permanent: a udev rule "
-            'ACTION=="add", SUBSYSTEM=="usb-serial", DRIVER=="ftdi_sio", ATTR{latency_timer}="1")')
+    return (
+        f"{DEVICE} on {port}: USB latency timer is {value} ms, so wrench frames arrive up to {value} ms late "
+        f"and in bursts. Fix: echo 1 | sudo tee {path}  (permanent: a udev rule "
+        'ACTION=="add", SUBSYSTEM=="usb-serial", DRIVER=="ftdi_sio", ATTR{latency_timer}="1")'
+    )

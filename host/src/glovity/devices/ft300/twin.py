@@ -22,7 +22,7 @@ import logging
 import struct
 import threading
 import time
-from typing import Callable, Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
 
@@ -109,9 +109,16 @@ class FT300Twin(Twin):
         self.poison_wrenches: list[tuple[float, ...]] = []  # values carried by corrupted frames
 
     def settings(self) -> dict:
-        return {"baud": 19200, "bytesize": 8, "parity": "N", "stopbits": 1,
-                "slave_id": self.slave_id, "serial": self.serial_number, "firmware": self.firmware,
-                "rate_hz": round(1.0 / self.tick_period_s)}
+        return {
+            "baud": 19200,
+            "bytesize": 8,
+            "parity": "N",
+            "stopbits": 1,
+            "slave_id": self.slave_id,
+            "serial": self.serial_number,
+            "firmware": self.firmware,
+            "rate_hz": round(1.0 / self.tick_period_s),
+        }
 
     # -- physics ------------------------------------------------------------
     def set_gravity_in_sensor(self, g: Sequence[float]) -> None:
@@ -236,7 +243,7 @@ class FT300Twin(Twin):
             self._refresh_live_registers()
             self.send(codec.read_reply(self.slave_id, [self._regs[a] for a in range(addr, addr + count)]))
             return
-        values = list(struct.unpack(f">{count}H", frame[7:7 + 2 * count])) if frame[6] == 2 * count else None
+        values = list(struct.unpack(f">{count}H", frame[7 : 7 + 2 * count])) if frame[6] == 2 * count else None
         if values is None:
             self.send(codec.exception_reply(self.slave_id, fc, 3))
             return
@@ -296,7 +303,7 @@ class FT300Twin(Twin):
         if drop:
             k = min(drop, len(frame) - offset) if offset < len(frame) else 0
             if k > 0:
-                frame = frame[:offset] + frame[offset + k:]
+                frame = frame[:offset] + frame[offset + k :]
                 with self._lock:
                     self._drop_pending -= k
                     self._drop_offset = 0

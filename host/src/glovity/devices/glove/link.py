@@ -14,7 +14,7 @@ import logging
 import threading
 import time
 from dataclasses import dataclass, field
-from typing import Callable, Sequence
+from collections.abc import Callable, Sequence
 
 import serial
 
@@ -35,13 +35,13 @@ _IDX = {n: i for i, n in enumerate(_STATE.field_names)}
 
 @dataclass(frozen=True)
 class GloveState:
-    seq: int                 # unwrapped frame sequence number
-    t_device_s: float        # device timestamp, unwrapped (ticks_us wraps at 2**30)
-    t_host_s: float          # time.monotonic() at arrival of the frame
+    seq: int  # unwrapped frame sequence number
+    t_device_s: float  # device timestamp, unwrapped (ticks_us wraps at 2**30)
+    t_host_s: float  # time.monotonic() at arrival of the frame
     bend_deg: tuple[float, float, float, float]  # index, middle, ring, little
     thumb_bend_deg: float
     thumb_rot_deg: float
-    pinch: float             # 0..1
+    pinch: float  # 0..1
     hall_uv: int
     imu_ok: tuple[bool, ...]  # hand, thumb, index, middle, ring, little
     erm_duty: tuple[float, ...]  # thumb, index, middle, ring, little, 0..1
@@ -51,11 +51,19 @@ class GloveState:
 
     def as_dict(self) -> dict:
         return {
-            "seq": self.seq, "t_device_s": round(self.t_device_s, 6), "t_host_s": round(self.t_host_s, 6),
-            "bend_deg": dict(zip(FINGERS, self.bend_deg)), "thumb_bend_deg": self.thumb_bend_deg,
-            "thumb_rot_deg": self.thumb_rot_deg, "pinch": self.pinch, "hall_uv": self.hall_uv,
-            "imu_ok": dict(zip(IMUS, self.imu_ok)), "erm_duty": dict(zip(ERMS, self.erm_duty)),
-            "loop_us": self.loop_us, "overruns": self.overruns, "flags": self.flags,
+            "seq": self.seq,
+            "t_device_s": round(self.t_device_s, 6),
+            "t_host_s": round(self.t_host_s, 6),
+            "bend_deg": dict(zip(FINGERS, self.bend_deg)),
+            "thumb_bend_deg": self.thumb_bend_deg,
+            "thumb_rot_deg": self.thumb_rot_deg,
+            "pinch": self.pinch,
+            "hall_uv": self.hall_uv,
+            "imu_ok": dict(zip(IMUS, self.imu_ok)),
+            "erm_duty": dict(zip(ERMS, self.erm_duty)),
+            "loop_us": self.loop_us,
+            "overruns": self.overruns,
+            "flags": self.flags,
         }
 
 
@@ -69,13 +77,13 @@ class GloveInfo:
 
 @dataclass
 class GloveLinkConfig:
-    port: str | None = None           # path or pyserial URL; None: find by USB VID:PID
-    baud: int = 115200                # ignored by USB CDC, used by serial adapters
-    handshake: bool = True            # PING/VERSION before streaming is trusted
+    port: str | None = None  # path or pyserial URL; None: find by USB VID:PID
+    baud: int = 115200  # ignored by USB CDC, used by serial adapters
+    handshake: bool = True  # PING/VERSION before streaming is trusted
     handshake_timeout_s: float = 2.0
     reconnect: bool = True
     reconnect_interval_s: float = 0.5
-    stale_after_s: float = 0.1        # no STATE for this long = stale
+    stale_after_s: float = 0.1  # no STATE for this long = stale
     command_timeout_s: float = 1.0
 
     def validate(self) -> None:
@@ -107,15 +115,30 @@ def state_from_decoded(d: codec.Decoded, seq: int, t_device_s: float, t_host_s: 
     v = d.values
     i = _IDX
     return GloveState(
-        seq=seq, t_device_s=t_device_s, t_host_s=t_host_s,
-        bend_deg=(v[i["bend_index"]] / 100.0, v[i["bend_middle"]] / 100.0,
-                  v[i["bend_ring"]] / 100.0, v[i["bend_little"]] / 100.0),
-        thumb_bend_deg=v[i["thumb_bend"]] / 100.0, thumb_rot_deg=v[i["thumb_rot"]] / 100.0,
-        pinch=v[i["pinch"]] / 10000.0, hall_uv=v[i["hall_uv"]],
+        seq=seq,
+        t_device_s=t_device_s,
+        t_host_s=t_host_s,
+        bend_deg=(
+            v[i["bend_index"]] / 100.0,
+            v[i["bend_middle"]] / 100.0,
+            v[i["bend_ring"]] / 100.0,
+            v[i["bend_little"]] / 100.0,
+        ),
+        thumb_bend_deg=v[i["thumb_bend"]] / 100.0,
+        thumb_rot_deg=v[i["thumb_rot"]] / 100.0,
+        pinch=v[i["pinch"]] / 10000.0,
+        hall_uv=v[i["hall_uv"]],
         imu_ok=tuple(bool(v[i["imu_ok"]] >> k & 1) for k in range(6)),
-        erm_duty=(v[i["erm_thumb"]] / 255.0, v[i["erm_index"]] / 255.0, v[i["erm_middle"]] / 255.0,
-                  v[i["erm_ring"]] / 255.0, v[i["erm_little"]] / 255.0),
-        loop_us=v[i["loop_us"]], overruns=v[i["overruns"]], flags=v[i["flags"]],
+        erm_duty=(
+            v[i["erm_thumb"]] / 255.0,
+            v[i["erm_index"]] / 255.0,
+            v[i["erm_middle"]] / 255.0,
+            v[i["erm_ring"]] / 255.0,
+            v[i["erm_little"]] / 255.0,
+        ),
+        loop_us=v[i["loop_us"]],
+        overruns=v[i["overruns"]],
+        flags=v[i["flags"]],
     )
 
 
@@ -165,7 +188,8 @@ class GloveLink:
         if self._thread is not None:
             return
         self._port = self.config.port or usb.find_port(
-            usb.GLOVE, "glove", "Is the glove flashed with MicroPython (make flash) and plugged in?")
+            usb.GLOVE, "glove", "Is the glove flashed with MicroPython (make flash) and plugged in?"
+        )
         self._open()
         self._stop.clear()
         self._thread = threading.Thread(target=self._reader, name="glove-link", daemon=True)
@@ -179,8 +203,7 @@ class GloveLink:
 
     def _open(self) -> None:
         try:
-            ser = serial.serial_for_url(self._port, baudrate=self.config.baud, timeout=0.02,
-                                        do_not_open=True)
+            ser = serial.serial_for_url(self._port, baudrate=self.config.baud, timeout=0.02, do_not_open=True)
             ser.open()
         except (serial.SerialException, OSError, ValueError) as exc:
             raise DeviceNotFound(
@@ -210,7 +233,7 @@ class GloveLink:
         self._ser = None
         self._connected.clear()
 
-    def __enter__(self) -> "GloveLink":
+    def __enter__(self) -> GloveLink:
         self.connect()
         return self
 
@@ -231,8 +254,9 @@ class GloveLink:
             except (serial.SerialException, OSError, TypeError, AttributeError) as exc:
                 if self._stop.is_set():
                     break
-                log.warning("glove port %s lost (%s)%s", self._port, exc,
-                            "; reconnecting" if self.config.reconnect else "")
+                log.warning(
+                    "glove port %s lost (%s)%s", self._port, exc, "; reconnecting" if self.config.reconnect else ""
+                )
                 self._drop_port()
                 if not self.config.reconnect:
                     self._fatal = DeviceError(f"glove port {self._port} lost: {exc}")
@@ -312,7 +336,7 @@ class GloveLink:
             return
         if name == "LOG":
             st.logs += 1
-            level, = d.values
+            (level,) = d.values
             self._logs.append((now, level, d.text))
             log.log(level if level in (10, 20, 30, 40, 50) else 20, "glove: %s", d.text)
             return
@@ -382,11 +406,20 @@ class GloveLink:
         lat = sorted(o - min(offsets) for o in offsets) if offsets else []
         err = dict(self._decoder.errors)
         return {
-            "port": self._port, "connected": self._connected.is_set(), "frames": st.frames,
-            "states": st.states, "rate_hz": round(rate, 2),
-            "drops": self._decoder.dropped, "crc_errors": err["crc"], "decode_errors": err,
-            "gaps": st.gaps, "missing_frames": st.missing_frames, "reconnects": st.reconnects,
-            "rx_bytes": st.rx_bytes, "skipped_bytes": self._decoder.skipped_bytes, "logs": st.logs,
+            "port": self._port,
+            "connected": self._connected.is_set(),
+            "frames": st.frames,
+            "states": st.states,
+            "rate_hz": round(rate, 2),
+            "drops": self._decoder.dropped,
+            "crc_errors": err["crc"],
+            "decode_errors": err,
+            "gaps": st.gaps,
+            "missing_frames": st.missing_frames,
+            "reconnects": st.reconnects,
+            "rx_bytes": st.rx_bytes,
+            "skipped_bytes": self._decoder.skipped_bytes,
+            "logs": st.logs,
             # Arrival latency above the best observed (host and glove clocks are not synchronised).
             "latency_ms_p50": round(1e3 * lat[len(lat) // 2], 3) if lat else None,
             "latency_ms_p99": round(1e3 * lat[min(len(lat) - 1, int(len(lat) * 0.99))], 3) if lat else None,
@@ -458,23 +491,33 @@ class GloveLink:
                     ) from None
         v = d.as_dict()
         if v["proto_major"] != codec.PROTO_MAJOR:
-            self._fatal = self._version_error(
-                f"glove speaks protocol {v['proto_major']}.{v['proto_minor']}")
+            self._fatal = self._version_error(f"glove speaks protocol {v['proto_major']}.{v['proto_minor']}")
             raise self._fatal
-        self._info = GloveInfo(self._port or "", v["glove_id"], (v["proto_major"], v["proto_minor"]),
-                               (v["fw_major"], v["fw_minor"], v["fw_patch"]))
-        log.info("glove %s on %s: protocol %d.%d, firmware %d.%d.%d", self._info.glove_id, self._port,
-                 *self._info.proto, *self._info.firmware)
+        self._info = GloveInfo(
+            self._port or "",
+            v["glove_id"],
+            (v["proto_major"], v["proto_minor"]),
+            (v["fw_major"], v["fw_minor"], v["fw_patch"]),
+        )
+        log.info(
+            "glove %s on %s: protocol %d.%d, firmware %d.%d.%d",
+            self._info.glove_id,
+            self._port,
+            *self._info.proto,
+            *self._info.firmware,
+        )
         return self._info
 
-    def _command(self, name: str, reply: str, values: dict | None = None, text: str = "",
-                 timeout_s: float | None = None) -> codec.Decoded:
+    def _command(
+        self, name: str, reply: str, values: dict | None = None, text: str = "", timeout_s: float | None = None
+    ) -> codec.Decoded:
         seq = self._send(name, values, text)
         d = self._wait_reply((reply, seq), timeout_s or self.config.command_timeout_s, name)
         res = d.as_dict()["result"]
         if res != 0:
-            raise CommandError(f"glove on {self._port} refused {name}{' ' + text if text else ''}: "
-                               f"{RESULTS.get(res, res)}")
+            raise CommandError(
+                f"glove on {self._port} refused {name}{' ' + text if text else ''}: {RESULTS.get(res, res)}"
+            )
         return d
 
     def config_get(self, key: str):

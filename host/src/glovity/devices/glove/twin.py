@@ -20,7 +20,7 @@ import sys
 import tempfile
 import threading
 from pathlib import Path
-from typing import Callable
+from collections.abc import Callable
 
 from glovity.devices.twinport import Twin
 
@@ -34,7 +34,8 @@ def _import_firmware():
     if not (_FIRMWARE_DIR / "glovefw" / "app.py").exists():
         raise ImportError(
             f"the glove twin needs the firmware sources at {_FIRMWARE_DIR}; run it from a Glovity checkout "
-            "(pip install -e host)")
+            "(pip install -e host)"
+        )
     if str(_FIRMWARE_DIR) not in sys.path:
         sys.path.insert(0, str(_FIRMWARE_DIR))
 
@@ -84,8 +85,7 @@ class _Hold:
     never follow a jump. Fields not given go to the model's rest values.
     """
 
-    _FIELDS = ("roll_deg", "pitch_deg", "yaw_deg", "wrist", "bends_deg", "thumb_bend_deg", "thumb_rot_deg",
-               "pinch_mm")
+    _FIELDS = ("roll_deg", "pitch_deg", "yaw_deg", "wrist", "bends_deg", "thumb_bend_deg", "thumb_rot_deg", "pinch_mm")
 
     def __init__(self, start, t0_s: float, ramp_s: float, **pose):
         from glovefw_sim.handmodel import Pose
@@ -124,8 +124,15 @@ class GloveTwin(Twin):
 
     device = "glove"
 
-    def __init__(self, motion: str | Callable = "demo", loop_hz: int = 100, seed: int = 1,
-                 noise=None, missing_imus: tuple[str, ...] = (), config_path: str | None = None):
+    def __init__(
+        self,
+        motion: str | Callable = "demo",
+        loop_hz: int = 100,
+        seed: int = 1,
+        noise=None,
+        missing_imus: tuple[str, ...] = (),
+        config_path: str | None = None,
+    ):
         super().__init__()
         if not 10 <= int(loop_hz) <= 200:
             raise ValueError(f"glove twin loop_hz must be 10..200, got {loop_hz}")
@@ -140,9 +147,11 @@ class GloveTwin(Twin):
         self._fw_thread: threading.Thread | None = None
 
     def settings(self) -> dict:
-        return {"loop_hz": self.loop_hz,
-                "motion": self.motion if isinstance(self.motion, str) else getattr(self.motion, "__name__", "custom"),
-                "firmware": "glovefw (real main loop on emulated sensors)"}
+        return {
+            "loop_hz": self.loop_hz,
+            "motion": self.motion if isinstance(self.motion, str) else getattr(self.motion, "__name__", "custom"),
+            "firmware": "glovefw (real main loop on emulated sensors)",
+        }
 
     # -- lifecycle ------------------------------------------------------------
     def start(self) -> str:
@@ -163,8 +172,15 @@ class GloveTwin(Twin):
         cfg.load()
         cfg.data["loop_hz"] = self.loop_hz
         link = Link(_PtyTx(self.port), _PtyRx(self.port))
-        self.rig = Rig(link, motion=self.motion, seed=self.seed, noise=self.noise, cfg=cfg,
-                       collect=False, missing=self.missing_imus)
+        self.rig = Rig(
+            link,
+            motion=self.motion,
+            seed=self.seed,
+            noise=self.noise,
+            cfg=cfg,
+            collect=False,
+            missing=self.missing_imus,
+        )
         self._stop.clear()
         self._fw_thread = threading.Thread(target=self._firmware, name="twin-glove-firmware", daemon=True)
         self._fw_thread.start()
@@ -211,10 +227,15 @@ class GloveTwin(Twin):
         """True joint angles of the hand model right now (degrees; pinch distance mm)."""
         rig = self._need()
         p = rig.model.pose
-        return {"t_s": rig.t_s, "bend_deg": tuple(p.bends_deg), "thumb_bend_deg": p.thumb_bend_deg,
-                "thumb_rot_deg": p.thumb_rot_deg, "pinch_mm": p.pinch_mm,
-                "hall_uv": rig.model.true_hall_uv,
-                "hand_rpy_deg": (p.roll_deg, p.pitch_deg, p.yaw_deg)}
+        return {
+            "t_s": rig.t_s,
+            "bend_deg": tuple(p.bends_deg),
+            "thumb_bend_deg": p.thumb_bend_deg,
+            "thumb_rot_deg": p.thumb_rot_deg,
+            "pinch_mm": p.pinch_mm,
+            "hall_uv": rig.model.true_hall_uv,
+            "hand_rpy_deg": (p.roll_deg, p.pitch_deg, p.yaw_deg),
+        }
 
     def set_motion(self, motion: str | Callable) -> None:
         """Switch the scripted motion (name or callable f(t_s, pose)) while running."""
@@ -236,8 +257,13 @@ class GloveTwin(Twin):
     def hold_pinch(self, closure: float, ramp_s: float = 0.3) -> None:
         """Scripted pinch: 0 = open hand (magnet 40 mm away), 1 = thumb and index touching."""
         c = min(1.0, max(0.0, float(closure)))
-        self.set_pose(ramp_s, bends_deg=[10.0 + 35.0 * c, 5.0, 5.0, 5.0], thumb_bend_deg=10.0 + 25.0 * c,
-                      thumb_rot_deg=5.0 + 35.0 * c, pinch_mm=40.0 * (1.0 - c))
+        self.set_pose(
+            ramp_s,
+            bends_deg=[10.0 + 35.0 * c, 5.0, 5.0, 5.0],
+            thumb_bend_deg=10.0 + 25.0 * c,
+            thumb_rot_deg=5.0 + 35.0 * c,
+            pinch_mm=40.0 * (1.0 - c),
+        )
 
     def set_imu_fault(self, name: str, fault: str | None) -> None:
         """Inject an IMU fault: "timeout", "nodev" or None (healthy)."""

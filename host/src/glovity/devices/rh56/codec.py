@@ -22,10 +22,10 @@ from __future__ import annotations
 
 import struct
 from dataclasses import dataclass
-from typing import Iterable, Sequence
+from collections.abc import Iterable, Sequence
 
-REQUEST_HEADER = b"\xEB\x90"
-REPLY_HEADER = b"\x90\xEB"
+REQUEST_HEADER = b"\xeb\x90"
+REPLY_HEADER = b"\x90\xeb"
 CMD_READ = 0x11
 CMD_WRITE = 0x12
 
@@ -84,9 +84,28 @@ TEMP = Register("TEMP", 1618, N_DOF, 1)
 
 REGISTERS: dict[str, Register] = {
     r.name: r
-    for r in (HAND_ID, CLEAR_ERROR, SAVE, RESET_PARA, GESTURE_FORCE_CLB, CURRENT_LIMIT,
-              DEFAULT_SPEED_SET, DEFAULT_FORCE_SET, VOLTAGE, POS_SET, ANGLE_SET, FORCE_SET,
-              SPEED_SET, POS_ACT, ANGLE_ACT, FORCE_ACT, CURRENT, ERROR, STATUS, TEMP)
+    for r in (
+        HAND_ID,
+        CLEAR_ERROR,
+        SAVE,
+        RESET_PARA,
+        GESTURE_FORCE_CLB,
+        CURRENT_LIMIT,
+        DEFAULT_SPEED_SET,
+        DEFAULT_FORCE_SET,
+        VOLTAGE,
+        POS_SET,
+        ANGLE_SET,
+        FORCE_SET,
+        SPEED_SET,
+        POS_ACT,
+        ANGLE_ACT,
+        FORCE_ACT,
+        CURRENT,
+        ERROR,
+        STATUS,
+        TEMP,
+    )
 }
 
 
@@ -262,8 +281,7 @@ class FrameParser:
     the UNCONFIRMED write ack), otherwise the frame's length byte is used.
     """
 
-    def __init__(self, header: bytes = REPLY_HEADER, fixed_len: dict[int, int] | None = None,
-                 max_len_byte: int = 0xFF):
+    def __init__(self, header: bytes = REPLY_HEADER, fixed_len: dict[int, int] | None = None, max_len_byte: int = 0xFF):
         self.header = header
         self.fixed_len = dict(fixed_len or {})
         self.max_len_byte = max_len_byte
@@ -307,7 +325,7 @@ class FrameParser:
                 continue
             if len(buf) < total:
                 break
-            body = bytes(buf[2: total - 1])
+            body = bytes(buf[2 : total - 1])
             if checksum(body) != buf[total - 1]:
                 self.bad_checksums += 1
                 # Resync one byte further: the real frame may start inside.

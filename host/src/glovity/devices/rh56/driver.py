@@ -37,7 +37,7 @@ import select
 import threading
 import time
 from dataclasses import dataclass, field
-from typing import Callable, Sequence
+from collections.abc import Callable, Sequence
 
 from glovity.devices.rh56 import codec as c
 from glovity.devices.usb import FTDI, FTDI_FT232R, UsbId, find_port
@@ -66,8 +66,9 @@ class RH56Config:
 
     def validate(self) -> None:
         if self.baud not in c.BAUD_CODES.values():
-            raise ConfigError(f"baud: {self.baud} is not one the RH56 supports "
-                              f"({', '.join(map(str, sorted(c.BAUD_CODES.values())))})")
+            raise ConfigError(
+                f"baud: {self.baud} is not one the RH56 supports ({', '.join(map(str, sorted(c.BAUD_CODES.values())))})"
+            )
         if not 1 <= self.hand_id <= 254:
             raise ConfigError(f"hand_id: {self.hand_id} out of 1..254")
         if not 0.001 <= self.timeout_s <= 5.0:
@@ -139,15 +140,18 @@ class RH56:
         import serial
 
         port = self.config.port or find_port(
-            RH56_ADAPTERS, "Inspire RH56 hand (USB-RS485 adapter)",
-            hint="the RH56 is wired through a USB-RS485 adapter (A/B to the hand's 485 pair)")
+            RH56_ADAPTERS,
+            "Inspire RH56 hand (USB-RS485 adapter)",
+            hint="the RH56 is wired through a USB-RS485 adapter (A/B to the hand's 485 pair)",
+        )
         self._port = port
         try:
             self._ser = serial.Serial(port, self.config.baud, timeout=0, write_timeout=0.5)
         except (serial.SerialException, OSError) as exc:
             raise DeviceNotFound(
                 f"cannot open RH56 port {port}: {exc}. Check the adapter is plugged in, that no "
-                f"other program holds the port and that you are in the 'dialout' group") from exc
+                f"other program holds the port and that you are in the 'dialout' group"
+            ) from exc
         try:
             self._ser.reset_input_buffer()
             errors = self.read_error()  # probe: the hand answers on this id and baud
@@ -155,9 +159,12 @@ class RH56:
             self.close()
             raise
         if any(errors):
-            log.warning("RH56 id %d on %s reports errors at connect: %s", self.config.hand_id, port,
-                        "; ".join(f"{c.DOF_NAMES[i]}: {c.describe_error(e)}"
-                                  for i, e in enumerate(errors) if e))
+            log.warning(
+                "RH56 id %d on %s reports errors at connect: %s",
+                self.config.hand_id,
+                port,
+                "; ".join(f"{c.DOF_NAMES[i]}: {c.describe_error(e)}" for i, e in enumerate(errors) if e),
+            )
 
     def close(self) -> None:
         ser, self._ser = self._ser, None
@@ -167,7 +174,7 @@ class RH56:
             except OSError:  # pragma: no cover - closing a vanished adapter
                 pass
 
-    def __enter__(self) -> "RH56":
+    def __enter__(self) -> RH56:
         self.connect()
         return self
 
@@ -178,8 +185,7 @@ class RH56:
     def _where(self) -> str:
         return f"RH56 hand id {self.config.hand_id} on {self.port} ({self.config.baud} bps)"
 
-    def _transact(self, request: bytes, cmd: int, addr: int, what: str,
-                  wait_reply: bool = True) -> c.Frame | None:
+    def _transact(self, request: bytes, cmd: int, addr: int, what: str, wait_reply: bool = True) -> c.Frame | None:
         if self._ser is None:
             raise RH56Error(f"{self._where()}: not connected; call connect() first")
         attempts = 1 + self.config.retries
@@ -194,8 +200,7 @@ class RH56:
         assert last is not None
         raise last
 
-    def _once(self, request: bytes, cmd: int, addr: int, what: str,
-              wait_reply: bool) -> c.Frame | None:
+    def _once(self, request: bytes, cmd: int, addr: int, what: str, wait_reply: bool) -> c.Frame | None:
         ser = self._ser
         if ser.in_waiting:
             stale = ser.read(ser.in_waiting)
@@ -205,8 +210,9 @@ class RH56:
         try:
             ser.write(request)
         except Exception as exc:  # serial.SerialTimeoutException, OSError
-            raise RH56Timeout(f"{self._where()}: could not send {what}: {exc}. "
-                              f"Check the USB-RS485 adapter is still connected") from exc
+            raise RH56Timeout(
+                f"{self._where()}: could not send {what}: {exc}. Check the USB-RS485 adapter is still connected"
+            ) from exc
         self.last_tx_t_s = time.monotonic()
         self.counters["tx_frames"] += 1
         if not wait_reply:
@@ -232,32 +238,37 @@ class RH56:
             raise RH56ChecksumError(
                 f"{self._where()}: reply to {what} had a bad checksum ({bad} corrupt frame(s)). "
                 f"Check the RS-485 A/B wiring and termination, the cable length and that only one "
-                f"device on the bus uses id {self.config.hand_id}")
+                f"device on the bus uses id {self.config.hand_id}"
+            )
         self.counters["timeouts"] += 1
         raise RH56Timeout(
             f"{self._where()}: no reply to {what} within {self.config.timeout_s * 1000:.0f} ms. "
             f"Check the hand's 24 V supply, the RS-485 A/B wiring, that the hand id is "
             f"{self.config.hand_id} and the baud {self.config.baud} (`glovity hand monitor "
-            f"--port {self.port}`)")
+            f"--port {self.port}`)"
+        )
 
     def read_register(self, reg: c.Register) -> tuple[int, ...]:
-        frame = self._transact(c.build_read_register(self.config.hand_id, reg), c.CMD_READ,
-                               reg.addr, f"read {reg.name}")
+        frame = self._transact(
+            c.build_read_register(self.config.hand_id, reg), c.CMD_READ, reg.addr, f"read {reg.name}"
+        )
         if len(frame.payload) != reg.nbytes:
-            raise RH56Error(f"{self._where()}: reply to read {reg.name} carried "
-                            f"{len(frame.payload)} bytes, expected {reg.nbytes}; is this an RH56 "
-                            f"with the serial (not Modbus) protocol?")
+            raise RH56Error(
+                f"{self._where()}: reply to read {reg.name} carried "
+                f"{len(frame.payload)} bytes, expected {reg.nbytes}; is this an RH56 "
+                f"with the serial (not Modbus) protocol?"
+            )
         return c.decode_values(reg, frame.payload)
 
     def write_register(self, reg: c.Register, values: Sequence[int]) -> None:
         request = c.build_write_register(self.config.hand_id, reg, values)
-        frame = self._transact(request, c.CMD_WRITE, reg.addr, f"write {reg.name}",
-                               wait_reply=self.config.write_ack)
+        frame = self._transact(request, c.CMD_WRITE, reg.addr, f"write {reg.name}", wait_reply=self.config.write_ack)
         if frame is not None and not c.ack_ok(frame, self.config.ack_success_byte):
             raise RH56WriteRejected(
                 f"{self._where()}: the hand rejected write {reg.name} (ack payload "
                 f"{frame.payload.hex(' ')}). Check the values are in range; if the hand works "
-                f"anyway, your firmware's ack differs: set ack_success_byte to null")
+                f"anyway, your firmware's ack differs: set ack_success_byte to null"
+            )
 
     # -- units ------------------------------------------------------------------
     def set_angles(self, angles: Sequence[float | None]) -> tuple[int, ...]:
@@ -284,8 +295,7 @@ class RH56:
             values = [values] * c.N_DOF
         values = list(values)
         if len(values) != c.N_DOF:
-            raise ValueError(f"RH56 {what}: need {c.N_DOF} values "
-                             f"({', '.join(c.DOF_NAMES)}), got {len(values)}")
+            raise ValueError(f"RH56 {what}: need {c.N_DOF} values ({', '.join(c.DOF_NAMES)}), got {len(values)}")
         return tuple(c.ANGLE_KEEP if v is None else _clamp(v, lo, hi) for v in values)
 
     def read_angles(self) -> tuple[int, ...]:
@@ -312,13 +322,14 @@ class RH56:
         return self.read_register(c.baud_register(self.config.baud_register))[0]
 
     def fault_error(self, errors: Sequence[int]) -> RH56Fault:
-        detail = "; ".join(f"{c.DOF_NAMES[i]}: {c.describe_error(e)}"
-                           for i, e in enumerate(errors) if e)
+        detail = "; ".join(f"{c.DOF_NAMES[i]}: {c.describe_error(e)}" for i, e in enumerate(errors) if e)
         return RH56Fault(
             f"{self._where()} reports a fault: {detail}. The hand path holds the last safe "
             f"command. Remove the obstruction or let the hand cool, then clear it "
             f"(`glovity hand monitor --port {self.port} --clear-error`, or restart `glovity hand "
-            f"run`); over-temperature clears itself when the motor cools", tuple(errors))
+            f"run`); over-temperature clears itself when the motor cools",
+            tuple(errors),
+        )
 
 
 # ---------------------------------------------------------------------------
@@ -347,8 +358,9 @@ class FrameClock:
     _GRID_FRAMES = 8  # recent frames the grid point is taken from
     _MAX_GAP_S = 1.0  # a longer silence (or a device clock step back): start over
 
-    def __init__(self, window: int = 200, early_quantile: float = 0.99,
-                 margin_s: float = 0.0003, early_window: int = 500):
+    def __init__(
+        self, window: int = 200, early_quantile: float = 0.99, margin_s: float = 0.0003, early_window: int = 500
+    ):
         self.window = window
         self.early_quantile = early_quantile
         self.margin_s = margin_s
@@ -513,8 +525,7 @@ class _State:
 class HandBus:
     """Runs the RH56 bus on a thread: write every cycle, interleave reads, measure rates."""
 
-    def __init__(self, hand: RH56, config: HandBusConfig | None = None,
-                 latency_samples: int = 200_000):
+    def __init__(self, hand: RH56, config: HandBusConfig | None = None, latency_samples: int = 200_000):
         self.hand = hand
         self.config = config or HandBusConfig()
         self.config.validate()
@@ -542,8 +553,7 @@ class HandBus:
         self._target_during = ""
         # (device_t_s, host_t_s) of every command since the bus thread last looked
         self._frames: list[tuple[float, float]] = []
-        self.clock = FrameClock(self.config.clock_window, self.config.early_quantile,
-                                self.config.read_margin_s)
+        self.clock = FrameClock(self.config.clock_window, self.config.early_quantile, self.config.read_margin_s)
 
     # -- control ------------------------------------------------------------------
     def start(self) -> None:
@@ -570,15 +580,16 @@ class HandBus:
             self._thread.join(timeout=2.0)
             self._thread = None
 
-    def __enter__(self) -> "HandBus":
+    def __enter__(self) -> HandBus:
         self.start()
         return self
 
     def __exit__(self, *exc) -> None:
         self.stop()
 
-    def command(self, angles: Sequence[float], source_t_s: float | None = None,
-                device_t_s: float | None = None) -> None:
+    def command(
+        self, angles: Sequence[float], source_t_s: float | None = None, device_t_s: float | None = None
+    ) -> None:
         """Set the newest target (6 values 0..1000, clamped on write); wakes the bus.
 
         `source_t_s` is the glove frame's host arrival (time.monotonic), `device_t_s`
@@ -597,8 +608,13 @@ class HandBus:
             if self._in_transaction:
                 self._st.counters["commands_during_transaction"] += 1
                 self._st.counters[f"commands_during_{self._in_transaction}"] += 1
-            if not (self.config.write_on_caller and self._parked and not self._claimed
-                    and not self._clear_requested and not self._stop.is_set()):
+            if not (
+                self.config.write_on_caller
+                and self._parked
+                and not self._claimed
+                and not self._clear_requested
+                and not self._stop.is_set()
+            ):
                 self._new = True
                 self._cond.notify()
                 return
@@ -626,8 +642,9 @@ class HandBus:
 
     def feedback(self) -> HandFeedback:
         s = self._st
-        return HandFeedback(s.angles, s.forces_g, s.status, s.error, s.t_forces_s, s.t_ok_s,
-                            s.commanded, s.holding, s.lost, s.fault)
+        return HandFeedback(
+            s.angles, s.forces_g, s.status, s.error, s.t_forces_s, s.t_ok_s, s.commanded, s.holding, s.lost, s.fault
+        )
 
     @property
     def stats(self) -> dict:
@@ -640,8 +657,7 @@ class HandBus:
             "force_read_hz": round(self._force_reads.hz(now), 1),
             "mean_write_hz": round(self._writes.count / elapsed, 1) if elapsed else 0.0,
             "mean_force_read_hz": round(self._force_reads.count / elapsed, 1) if elapsed else 0.0,
-            "frame_period_ms": (round(self.clock.period_s * 1e3, 3)
-                                if self.clock.period_s is not None else None),
+            "frame_period_ms": (round(self.clock.period_s * 1e3, 3) if self.clock.period_s is not None else None),
             "early_margin_ms": round(self.clock.early_s * 1e3, 3),
             **dict(self._st.counters),
             **{f"hand_{k}": v for k, v in self.hand.counters.items()},
@@ -654,8 +670,12 @@ class HandBus:
         last_read_t = 0.0
         while not self._stop.is_set():
             with self._cond:
-                if not self._new and not self._clear_requested and not self._caller_wrote and not (
-                        self.config.fill_idle_reads and self._room_for_a_read()):
+                if (
+                    not self._new
+                    and not self._clear_requested
+                    and not self._caller_wrote
+                    and not (self.config.fill_idle_reads and self._room_for_a_read())
+                ):
                     self._parked = True  # command() may write on its own thread meanwhile
                     self._cond.wait(self.config.idle_period_s)
                     self._parked = False
@@ -675,17 +695,22 @@ class HandBus:
                 self._do(self._clear, "clear")
             if new or caller_wrote or (target is not None and self._idle_write_due()):
                 if new or not caller_wrote:
-                    self._do(lambda: self._write(target, src_t if new else None,
-                                                 cmd_t if new else None, during), "write")
+                    self._do(  # the lambda runs at once, inside this iteration
+                        lambda: self._write(target, src_t if new else None, cmd_t if new else None, during),  # noqa: B023
+                        "write",
+                    )
                 for dev_t, host_t in frames:
                     self.clock.note_frame(dev_t, host_t)
-                if ((new or caller_wrote) and not self._room_for_a_read()
-                        and time.monotonic() - last_read_t < self.config.max_read_gap_s):
+                if (
+                    (new or caller_wrote)
+                    and not self._room_for_a_read()
+                    and time.monotonic() - last_read_t < self.config.max_read_gap_s
+                ):
                     # The next glove frame is due before a read would end: keep the bus free.
                     self._st.counters["reads_deferred"] += 1
                     continue
             t0 = time.monotonic()
-            self._do(lambda: self._read(pattern[i % len(pattern)]), "read")
+            self._do(lambda: self._read(pattern[i % len(pattern)]), "read")  # noqa: B023 (runs at once)
             last_read_t = time.monotonic()
             self._read_s = 0.8 * self._read_s + 0.2 * (last_read_t - t0)
             i += 1
@@ -738,8 +763,9 @@ class HandBus:
         st.error = None
         log.info("RH56 on %s: errors cleared, following commands again", self.hand.port)
 
-    def _write(self, target: tuple[float, ...], src_t: float | None,
-               cmd_t: float | None = None, during: str = "") -> None:
+    def _write(
+        self, target: tuple[float, ...], src_t: float | None, cmd_t: float | None = None, during: str = ""
+    ) -> None:
         st = self._st
         if st.holding:
             if st.commanded is None:

@@ -43,12 +43,12 @@ class VirtualObject:
     stiffness_g_per_unit: float = 8.0
 
     @staticmethod
-    def cylinder(contact: float = 450.0) -> "VirtualObject":
+    def cylinder(contact: float = 450.0) -> VirtualObject:
         """A cylinder held in the whole hand: the four fingers and the thumb bend touch it."""
         return VirtualObject("cylinder", (contact, contact, contact, contact, 600.0, None))
 
     @staticmethod
-    def card(index: float = 520.0, thumb_bend: float = 480.0) -> "VirtualObject":
+    def card(index: float = 520.0, thumb_bend: float = 480.0) -> VirtualObject:
         """A thin card between thumb and index: only those two close on it."""
         return VirtualObject("card", (None, None, None, index, thumb_bend, None))
 
@@ -82,10 +82,17 @@ class RH56Twin(Twin):
     device = "rh56"
     tick_period_s = 0.002
 
-    def __init__(self, hand_id: int = 1, baud: int = 115200, obj: VirtualObject | None = None,
-                 ack_payload: bytes = b"\x01", baud_register: int = 1002,
-                 wire_time: bool = True, processing_s: float = 0.0,
-                 temperature_c: int = 35):
+    def __init__(
+        self,
+        hand_id: int = 1,
+        baud: int = 115200,
+        obj: VirtualObject | None = None,
+        ack_payload: bytes = b"\x01",
+        baud_register: int = 1002,
+        wire_time: bool = True,
+        processing_s: float = 0.0,
+        temperature_c: int = 35,
+    ):
         super().__init__()
         self.hand_id = hand_id
         self.baud = baud
@@ -167,8 +174,9 @@ class RH56Twin(Twin):
                 step = rate * dt
                 delta = target - d.actuator
                 closing = delta < 0
-                force_limited = (closing and contact is not None and d.actuator <= contact
-                                 and d.force_g >= self._force_set[i])
+                force_limited = (
+                    closing and contact is not None and d.actuator <= contact and d.force_g >= self._force_set[i]
+                )
                 if abs(delta) > 1e-9 and not force_limited:
                     moved = max(-step, min(step, delta))
                     new = d.actuator + moved
@@ -260,24 +268,26 @@ class RH56Twin(Twin):
     def _read_bytes(self, addr: int, n: int) -> bytes | None:
         if addr + n > len(self._mem):
             return None
-        view = bytearray(self._mem[addr: addr + n])
+        view = bytearray(self._mem[addr : addr + n])
         # Overlay the live register groups the read overlaps.
         for gaddr, gbytes in self._group_bytes().items():
             lo, hi = max(addr, gaddr), min(addr + n, gaddr + len(gbytes))
             if lo < hi:
-                view[lo - addr: hi - addr] = gbytes[lo - gaddr: hi - gaddr]
+                view[lo - addr : hi - addr] = gbytes[lo - gaddr : hi - gaddr]
         return bytes(view)
 
     def _write_bytes(self, addr: int, data: bytes, now_s: float) -> bool:
-        groups = {c.ANGLE_SET.addr: c.ANGLE_SET, c.FORCE_SET.addr: c.FORCE_SET,
-                  c.SPEED_SET.addr: c.SPEED_SET}
+        groups = {c.ANGLE_SET.addr: c.ANGLE_SET, c.FORCE_SET.addr: c.FORCE_SET, c.SPEED_SET.addr: c.SPEED_SET}
         reg = groups.get(addr)
         if reg is not None:
             if len(data) != reg.nbytes:
                 return False
             values = c.decode_values(reg, data)
-            target = {c.ANGLE_SET.addr: self._angle_set, c.FORCE_SET.addr: self._force_set,
-                      c.SPEED_SET.addr: self._speed}[addr]
+            target = {
+                c.ANGLE_SET.addr: self._angle_set,
+                c.FORCE_SET.addr: self._force_set,
+                c.SPEED_SET.addr: self._speed,
+            }[addr]
             for i, v in enumerate(values):
                 if v == c.ANGLE_KEEP:
                     continue
@@ -295,7 +305,7 @@ class RH56Twin(Twin):
             return True
         if addr + len(data) > len(self._mem) or addr < 1000:
             return False
-        self._mem[addr: addr + len(data)] = data
+        self._mem[addr : addr + len(data)] = data
         if addr == c.HAND_ID.addr:
             self.hand_id = data[0]
         return True
