@@ -14,12 +14,13 @@ FIRMWARE ?=
 PYTEST_ARGS ?=
 DEMO_ARGS ?=
 
-.PHONY: help setup demo test firmware-test firmware-build firmware-check deploy flash repl \
+.PHONY: help setup lint demo test firmware-test firmware-build firmware-check deploy flash repl \
         bench gen stl wiring clean
 
 help:
 	@echo "make demo           the whole rig on its twins: glove -> RH56 + haptics, FT300 -> forearm (no hardware)"
 	@echo "make test           run every test (CPython, MicroPython unix port, WebAssembly port)"
+	@echo "make lint           ruff check and ruff format --check over the whole tree"
 	@echo "make firmware-test  firmware tests only, on the three interpreters"
 	@echo "make firmware-build precompile firmware with mpy-cross -march=xtensawin into build/device"
 	@echo "make deploy [PORT=/dev/ttyACM0]  copy firmware to the glove with mpremote, then reset"
@@ -47,12 +48,20 @@ setup: $(STAMP) $(NPM_STAMP)
 demo: $(STAMP)
 	$(PY) -m glovity.demo $(DEMO_ARGS)
 
-# pytest exits 5 when it collected nothing; that is not a failure of the suite.
-test: $(STAMP) $(NPM_STAMP)
-	$(PY) -m pytest -c tests/pytest.ini tests $(PYTEST_ARGS); rc=$$?; if [ $$rc -eq 5 ]; then echo "no tests collected"; rc=0; fi; exit $$rc
+# Lint and format check over the whole tree (settings in ./pyproject.toml).
+lint: $(STAMP)
+	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
+
+# pytest exits 5 when it collected nothing: a selection that matches no test
+# (PYTEST_ARGS=-k typo) is a failure, not a green run.
+test: lint $(NPM_STAMP)
+	@$(PY) -m pytest -c tests/pytest.ini tests $(PYTEST_ARGS); rc=$$?; \
+	  if [ $$rc -eq 5 ]; then echo "error: pytest collected no tests (check PYTEST_ARGS)" >&2; fi; exit $$rc
 
 firmware-test: $(STAMP) $(NPM_STAMP)
-	$(PY) -m pytest -c tests/pytest.ini tests/firmware $(PYTEST_ARGS); rc=$$?; if [ $$rc -eq 5 ]; then rc=0; fi; exit $$rc
+	@$(PY) -m pytest -c tests/pytest.ini tests/firmware $(PYTEST_ARGS); rc=$$?; \
+	  if [ $$rc -eq 5 ]; then echo "error: pytest collected no tests (check PYTEST_ARGS)" >&2; fi; exit $$rc
 
 firmware-build: $(STAMP)
 	$(PY) firmware/tools/build.py --out build/device
