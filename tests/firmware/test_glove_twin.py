@@ -191,7 +191,7 @@ def test_cli_calibrate_hall_on_the_twin_and_readdress_dry_run(capsys):
 
 
 def test_replayed_trace_drives_the_twin(tmp_path):
-    from glovity.cli.glove_fw import load_trace
+    from glovity.devices.glove.twin import load_trace
 
     path = tmp_path / "trace.csv"
     path.write_text(

@@ -85,7 +85,7 @@ def test_stopping_the_path_leaves_the_glove_erms_off(rig):
 
 
 def test_calibration_captured_from_the_glove_twin_round_trips_through_its_file():
-    from glovity.cli.hand import run_calibration
+    from glovity.cli.glove import run_calibration
     from glovity.paths.retarget import save_calibration
 
     poses = {

@@ -279,7 +279,7 @@ def test_a_hardware_error_while_the_ft_stream_is_stale_is_still_caught(rig):
 
 
 def test_run_config_file_splits_mapping_forearm_and_path_sections_and_errors_name_the_field(tmp_path):
-    from glovity.cli.forearm import load_run_config
+    from glovity.paths.wrench_path import load_run_config
     from glovity.config import from_mapping
     from glovity.errors import ConfigError
 

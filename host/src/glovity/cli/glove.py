@@ -1,14 +1,24 @@
-"""`glovity glove monitor|selftest|config|repl`: talk to the glove through GloveLink."""
+"""`glovity glove ...`: the glove through GloveLink (monitor, selftest, config, repl, calibrate,
+calibrate-hall, haptics-test) and the one-time IMU re-addressing."""
 
 from __future__ import annotations
 
+
 import json
+import shlex
+import subprocess
 import sys
 import time
 from contextlib import contextmanager
+from pathlib import Path
+
 
 FINGERS = ("index", "middle", "ring", "little")
+
+
 IMUS = ("hand", "thumb", "index", "middle", "ring", "little")
+
+
 ERMS = ("thumb", "index", "middle", "ring", "little")
 
 
@@ -136,6 +146,172 @@ def _cmd_repl(args) -> int:
     return 0
 
 
+def run_calibration(link, glove_id: str, hold_s: float, before_step, log=None, thumb_rotation: bool = True):
+    """Capture every calibration step from `link` and return the RetargetCalibration.
+
+    `before_step(step, text)` returns when the user holds the pose (the CLI
+    prompts or waits; tests move the glove twin). Nothing is saved here.
+    """
+    from glovity.paths.retarget import CALIBRATION_STEPS, CalibrationCapture
+
+    log = log or (lambda msg: print(msg, file=sys.stderr, flush=True))
+    cap = CalibrationCapture()
+    for n, (step, text) in enumerate(CALIBRATION_STEPS, 1):
+        log(f"[{n}/{len(CALIBRATION_STEPS)}] {text}")
+        before_step(step, text)
+        frames = []
+        link.add_listener(frames.append)
+        try:
+            time.sleep(hold_s)
+        finally:
+            link.remove_listener(frames.append)
+        for s in frames:
+            cap.add(step, s)
+        log(f"    captured {len(frames)} frames")
+    return cap.result(glove_id, thumb_rotation=thumb_rotation)
+
+
+def _cmd_calibrate(args) -> int:
+    from glovity.config import to_mapping
+    from glovity.paths.retarget import CALIBRATION_STEPS, save_calibration
+
+    def before_step(step, text):
+        if args.no_prompt:
+            time.sleep(args.wait_s)
+        else:
+            input("    press Enter when you hold the pose... ")
+
+    with open_link(args) as link:
+        glove_id = args.glove_id or link.glove_id
+        print(
+            f"calibrating glove {glove_id!r} on {link.port}: {len(CALIBRATION_STEPS)} poses, {args.hold_s:.1f} s each",
+            file=sys.stderr,
+        )
+        cal = run_calibration(link, glove_id, args.hold_s, before_step, thumb_rotation=not args.skip_thumb_rotation)
+    if not args.dry_run:
+        path = save_calibration(cal)
+        print(f"saved to {path}", file=sys.stderr)
+    print(json.dumps(to_mapping(cal)))
+    return 0
+
+
+def _calibrate_hall(args) -> int:
+    import time
+
+    from glovity.devices.glove.link import GloveLink, GloveLinkConfig
+
+    twin = None
+    port = args.port
+    if args.twin:
+        from glovity.devices.glove.twin import GloveTwin
+
+        twin = GloveTwin(motion="rest")  # its scripted hand follows the prompts
+        port = twin.start()
+
+    def step(prompt: str, closure: float) -> None:
+        if args.yes or twin is not None:
+            print(prompt)
+        else:
+            input(prompt + " Press Enter when ready. ")
+        if twin is not None:
+            twin.hold_pinch(closure)
+            time.sleep(0.5)  # the scripted hand moves there in 0.3 s
+
+    try:
+        with GloveLink(GloveLinkConfig(port=port)) as link:
+            step("1/2: open your hand fully (thumb away from the index finger) and hold it still.", 0.0)
+            open_uv = link.calibrate_hall(1)
+            print(f"   open hand reads {open_uv} uV")
+            step("2/2: press the thumb pad firmly against the index fingertip and hold.", 1.0)
+            pinched_uv = link.calibrate_hall(2)
+            print(f"   pinch reads {pinched_uv} uV")
+            link.calibrate_hall(3)
+            lo = link.config_get("hall.h_low_uv")
+            hi = link.config_get("hall.h_high_uv")
+            if args.save:
+                link.config_save()
+    finally:
+        if twin is not None:
+            twin.stop()
+    print(
+        json.dumps(
+            {"open_uv": open_uv, "pinched_uv": pinched_uv, "h_low_uv": lo, "h_high_uv": hi, "saved": bool(args.save)}
+        )
+    )
+    if not args.save:
+        print("thresholds applied until the glove restarts; rerun with --save to keep them", file=sys.stderr)
+    return 0
+
+
+def _cmd_haptics_test(args) -> int:
+    off = (0.0,) * 5
+    with open_link(args) as link:
+        try:
+            for i, name in enumerate(ERMS):
+                duty = [0.0] * 5
+                duty[i] = args.duty
+                print(f"ERM {name}: {args.duty:.2f} for {args.pulse_s:.1f} s", flush=True)
+                t_end = time.monotonic() + args.pulse_s
+                while time.monotonic() < t_end:  # keep refreshing: the glove's watchdog stops idle ERMs
+                    link.send_haptics(duty)
+                    time.sleep(0.02)
+                link.send_haptics(off)
+                time.sleep(args.gap_s)
+        finally:
+            link.send_haptics(off)
+    print("all ERMs off")
+    return 0
+
+
+def _addr(text: str) -> int:
+    v = int(text, 0)
+    if not 0x08 <= v <= 0x77:
+        raise ValueError(f"I2C address {text} outside 0x08..0x77")
+    return v
+
+
+def readdress_command(port: str, old: int, new: int, bus: int) -> list[str]:
+    """The mpremote command line that runs glovefw.readdress on the glove."""
+    mpremote = str(Path(sys.executable).with_name("mpremote"))
+    if not Path(mpremote).exists():
+        mpremote = "mpremote"
+    code = f"import glovefw.readdress as r; r.run(0x{old:02x}, 0x{new:02x}, {bus})"
+    return [mpremote, "connect", port, "exec", code]
+
+
+def _readdress(args) -> int:
+    try:
+        old, new = _addr(args.from_addr), _addr(args.to_addr)
+    except ValueError as exc:
+        print(f"glovity: {exc}", file=sys.stderr)
+        return 2
+    if old == new:
+        print("glovity: --from and --to are the same address", file=sys.stderr)
+        return 2
+    port = args.port
+    if port is None and not args.dry_run:
+        from glovity.devices.usb import GLOVE, find_port
+
+        port = find_port(GLOVE, "glove", "connect the glove by USB or pass --port /dev/ttyACM0")
+    cmd = readdress_command(port or "<port>", old, new, args.bus)
+    if args.dry_run:
+        print(shlex.join(cmd))
+        return 0
+    print(f"re-addressing the JY61P at 0x{old:02x} -> 0x{new:02x} on I2C bus {args.bus} via {port}")
+    r = subprocess.run(cmd, capture_output=True, text=True)
+    sys.stdout.write(r.stdout)
+    sys.stderr.write(r.stderr)
+    if r.returncode != 0 or "readdress: OK" not in r.stdout:
+        print(
+            "glovity: re-addressing FAILED. Only the one IMU must be on the bus, at --from; power-cycle it "
+            "and retry. Then restart the firmware: mpremote connect PORT reset",
+            file=sys.stderr,
+        )
+        return 1
+    print("done: power-cycle the IMU, then restart the glove (mpremote connect PORT reset)")
+    return 0
+
+
 def register(cli) -> None:
     p = cli.add(
         "glove",
@@ -186,3 +362,75 @@ def register(cli) -> None:
     )
     add_port_args(p)
     p.set_defaults(func=_cmd_repl)
+
+    p = cli.add(
+        "glove",
+        "calibrate",
+        help="guided retargeting calibration: open, fist, thumb, pinch",
+        description="Capture five poses (open hand, fist, thumb flexed, thumb opposed, pinch) "
+        "and save the retargeting calibration as JSON keyed by the glove id, under "
+        "$GLOVITY_HOME (default ~/.local/share/glovity)/calibration/glove-retarget/<glove id>.json. "
+        "Prints the calibration as JSON.",
+    )
+    p.add_argument("--port", help="glove port (default: find by USB VID:PID 303a:4001)")
+    p.add_argument("--twin", action="store_true", help="use an in-process glove twin")
+    p.add_argument("--glove-id", help="save under this id instead of the glove's own")
+    p.add_argument("--hold-s", type=float, default=1.0, help="capture time per pose (default 1 s)")
+    p.add_argument(
+        "--no-prompt",
+        action="store_true",
+        help="do not wait for Enter: wait --wait-s before each capture (scripts, tests)",
+    )
+    p.add_argument("--wait-s", type=float, default=2.0, help="with --no-prompt: delay before a capture")
+    p.add_argument("--dry-run", action="store_true", help="print the calibration without saving it")
+    p.add_argument(
+        "--skip-thumb-rotation",
+        action="store_true",
+        help="keep the default thumb rotation span (if the glove's thumb rotation estimate does not follow the thumb)",
+    )
+    p.set_defaults(func=_cmd_calibrate)
+
+    p = cli.add(
+        "glove",
+        "calibrate-hall",
+        help="calibrate the Hall pinch thresholds for this user",
+        description="Captures the Hall reading with the hand open and with thumb and index pressed "
+        "together (the glove averages hall.cal_samples loops each), then the firmware "
+        "derives h_low = open + cal_low_frac*(pinched-open) and h_high = open + "
+        "cal_high_frac*(pinched-open). --save stores them on the glove (/config.json).",
+    )
+    p.add_argument("--port", help="glove serial port (default: find by USB VID:PID 303a:4001)")
+    p.add_argument("--twin", action="store_true", help="calibrate an in-process glove twin (scripted pinch)")
+    p.add_argument("--yes", action="store_true", help="do not wait for Enter between the steps")
+    p.add_argument("--save", action="store_true", help="store the thresholds on the glove (CONFIG_SAVE)")
+    p.set_defaults(func=_calibrate_hall)
+
+    p = cli.add(
+        "glove",
+        "haptics-test",
+        help="pulse each ERM in turn (thumb, index, middle, ring, little)",
+        description="Pulse every ERM motor through GloveLink.send_haptics, one after the other, "
+        "then turn them all off.",
+    )
+    p.add_argument("--port", help="glove port (default: find by USB VID:PID 303a:4001)")
+    p.add_argument("--twin", action="store_true", help="use an in-process glove twin")
+    p.add_argument("--duty", type=float, default=0.8, help="pulse duty 0..1 (default 0.8)")
+    p.add_argument("--pulse-s", type=float, default=0.5, help="pulse length (default 0.5 s)")
+    p.add_argument("--gap-s", type=float, default=0.3, help="pause between ERMs (default 0.3 s)")
+    p.set_defaults(func=_cmd_haptics_test)
+
+    p = cli.add(
+        "glove",
+        "readdress-imu",
+        help="give one JY61P a new I2C address (once per IMU, before assembly)",
+        description="All JY61P ship at 0x50. With ONLY the IMU to change on the glove's I2C bus, runs "
+        "the WIT sequence (KEY=0xB588 unlock, IICADDR=new, SAVE) on the glove through "
+        "`mpremote exec` (mpremote interrupts the streaming firmware by itself). "
+        "Default plan: hand 0x50, thumb 0x51, index 0x52, middle 0x53, ring 0x54, little 0x55.",
+    )
+    p.add_argument("--from", dest="from_addr", default="0x50", help="current address (default 0x50)")
+    p.add_argument("--to", dest="to_addr", required=True, help="new address, e.g. 0x51")
+    p.add_argument("--bus", type=int, default=0, choices=(0, 1), help="I2C controller (default 0)")
+    p.add_argument("--port", help="glove serial port (default: find by USB VID:PID 303a:4001)")
+    p.add_argument("--dry-run", action="store_true", help="print the mpremote command instead of running it")
+    p.set_defaults(func=_readdress)

@@ -1,6 +1,7 @@
-"""`glovity hand run|monitor`, `glovity glove haptics-test|calibrate`, `glovity twin rh56`."""
+"""`glovity hand run|monitor`: glove -> RH56 retargeting with force -> ERM haptics back, and the RH56 monitor."""
 
 from __future__ import annotations
+
 
 import json
 import sys
@@ -8,8 +9,15 @@ import time
 from contextlib import ExitStack
 from types import SimpleNamespace
 
+from glovity.cli.glove import open_link
+
+
 DOFS = ("little", "ring", "middle", "index", "thumb_bend", "thumb_rotation")
+
+
 ERMS = ("thumb", "index", "middle", "ring", "little")
+
+
 OBJECTS = ("none", "cylinder", "card")
 
 
@@ -64,12 +72,8 @@ def render_hand(fb, extra: dict | None = None) -> str:
     return "\n".join(lines)
 
 
-# -- hand run -------------------------------------------------------------------------
-
-
 def _cmd_run(args) -> int:
     from glovity import config as cfgmod
-    from glovity.cli.glove import open_link
     from glovity.devices.rh56.driver import RH56, HandBus
     from glovity.devices.rh56.twin import RH56Twin
     from glovity.paths.hand_path import HandPath, HandPathConfig
@@ -129,9 +133,6 @@ def _cmd_run(args) -> int:
     return 0
 
 
-# -- hand monitor ----------------------------------------------------------------------
-
-
 def _cmd_monitor(args) -> int:
     from glovity.devices.rh56.driver import RH56, HandFeedback, RH56Error
     from glovity.devices.rh56.twin import RH56Twin
@@ -184,95 +185,6 @@ def _cmd_monitor(args) -> int:
     return 0
 
 
-# -- glove haptics-test ----------------------------------------------------------------
-
-
-def _cmd_haptics_test(args) -> int:
-    from glovity.cli.glove import open_link
-
-    off = (0.0,) * 5
-    with open_link(args) as link:
-        try:
-            for i, name in enumerate(ERMS):
-                duty = [0.0] * 5
-                duty[i] = args.duty
-                print(f"ERM {name}: {args.duty:.2f} for {args.pulse_s:.1f} s", flush=True)
-                t_end = time.monotonic() + args.pulse_s
-                while time.monotonic() < t_end:  # keep refreshing: the glove's watchdog stops idle ERMs
-                    link.send_haptics(duty)
-                    time.sleep(0.02)
-                link.send_haptics(off)
-                time.sleep(args.gap_s)
-        finally:
-            link.send_haptics(off)
-    print("all ERMs off")
-    return 0
-
-
-# -- glove calibrate -------------------------------------------------------------------
-
-
-def run_calibration(link, glove_id: str, hold_s: float, before_step, log=None, thumb_rotation: bool = True):
-    """Capture every calibration step from `link` and return the RetargetCalibration.
-
-    `before_step(step, text)` returns when the user holds the pose (the CLI
-    prompts or waits; tests move the glove twin). Nothing is saved here.
-    """
-    from glovity.paths.retarget import CALIBRATION_STEPS, CalibrationCapture
-
-    log = log or (lambda msg: print(msg, file=sys.stderr, flush=True))
-    cap = CalibrationCapture()
-    for n, (step, text) in enumerate(CALIBRATION_STEPS, 1):
-        log(f"[{n}/{len(CALIBRATION_STEPS)}] {text}")
-        before_step(step, text)
-        frames = []
-        link.add_listener(frames.append)
-        try:
-            time.sleep(hold_s)
-        finally:
-            link.remove_listener(frames.append)
-        for s in frames:
-            cap.add(step, s)
-        log(f"    captured {len(frames)} frames")
-    return cap.result(glove_id, thumb_rotation=thumb_rotation)
-
-
-def _cmd_calibrate(args) -> int:
-    from glovity.cli.glove import open_link
-    from glovity.config import to_mapping
-    from glovity.paths.retarget import CALIBRATION_STEPS, save_calibration
-
-    def before_step(step, text):
-        if args.no_prompt:
-            time.sleep(args.wait_s)
-        else:
-            input("    press Enter when you hold the pose... ")
-
-    with open_link(args) as link:
-        glove_id = args.glove_id or link.glove_id
-        print(
-            f"calibrating glove {glove_id!r} on {link.port}: {len(CALIBRATION_STEPS)} poses, {args.hold_s:.1f} s each",
-            file=sys.stderr,
-        )
-        cal = run_calibration(link, glove_id, args.hold_s, before_step, thumb_rotation=not args.skip_thumb_rotation)
-    if not args.dry_run:
-        path = save_calibration(cal)
-        print(f"saved to {path}", file=sys.stderr)
-    print(json.dumps(to_mapping(cal)))
-    return 0
-
-
-# -- twin rh56 -------------------------------------------------------------------------
-
-
-def _cmd_twin(args) -> int:
-    from glovity.devices.rh56.twin import RH56Twin
-    from glovity.devices.twinport import serve_forever
-
-    twin = RH56Twin(hand_id=args.hand_id, obj=_virtual_object(args.object), wire_time=not args.no_wire_time)
-    return serve_forever(twin)
-
-
 def register(cli) -> None:
     p = cli.add(
         "hand",
@@ -314,57 +226,3 @@ def register(cli) -> None:
     p.add_argument("--duration-s", type=float, help="stop after this many seconds")
     p.add_argument("--json", action="store_true", help="one JSON object per poll")
     p.set_defaults(func=_cmd_monitor)
-
-    p = cli.add(
-        "glove",
-        "haptics-test",
-        help="pulse each ERM in turn (thumb, index, middle, ring, little)",
-        description="Pulse every ERM motor through GloveLink.send_haptics, one after the other, "
-        "then turn them all off.",
-    )
-    p.add_argument("--port", help="glove port (default: find by USB VID:PID 303a:4001)")
-    p.add_argument("--twin", action="store_true", help="use an in-process glove twin")
-    p.add_argument("--duty", type=float, default=0.8, help="pulse duty 0..1 (default 0.8)")
-    p.add_argument("--pulse-s", type=float, default=0.5, help="pulse length (default 0.5 s)")
-    p.add_argument("--gap-s", type=float, default=0.3, help="pause between ERMs (default 0.3 s)")
-    p.set_defaults(func=_cmd_haptics_test)
-
-    p = cli.add(
-        "glove",
-        "calibrate",
-        help="guided retargeting calibration: open, fist, thumb, pinch",
-        description="Capture five poses (open hand, fist, thumb flexed, thumb opposed, pinch) "
-        "and save the retargeting calibration as JSON keyed by the glove id, under "
-        "$GLOVITY_HOME (default ~/.local/share/glovity)/calibration/glove-retarget/<glove id>.json. "
-        "Prints the calibration as JSON.",
-    )
-    p.add_argument("--port", help="glove port (default: find by USB VID:PID 303a:4001)")
-    p.add_argument("--twin", action="store_true", help="use an in-process glove twin")
-    p.add_argument("--glove-id", help="save under this id instead of the glove's own")
-    p.add_argument("--hold-s", type=float, default=1.0, help="capture time per pose (default 1 s)")
-    p.add_argument(
-        "--no-prompt",
-        action="store_true",
-        help="do not wait for Enter: wait --wait-s before each capture (scripts, tests)",
-    )
-    p.add_argument("--wait-s", type=float, default=2.0, help="with --no-prompt: delay before a capture")
-    p.add_argument("--dry-run", action="store_true", help="print the calibration without saving it")
-    p.add_argument(
-        "--skip-thumb-rotation",
-        action="store_true",
-        help="keep the default thumb rotation span (if the glove's thumb rotation estimate does not follow the thumb)",
-    )
-    p.set_defaults(func=_cmd_calibrate)
-
-    p = cli.add(
-        "twin",
-        "rh56",
-        help="serve an Inspire RH56 twin (RS-485 custom protocol) on a pty",
-        description="Prints one JSON line with device, port, baud and hand_id, then serves until SIGINT/SIGTERM.",
-    )
-    p.add_argument("--hand-id", type=int, default=1, help="hand id (default 1)")
-    p.add_argument("--object", choices=OBJECTS, default="none", help="virtual object in the hand")
-    p.add_argument(
-        "--no-wire-time", action="store_true", help="reply at once instead of after the 115 200 bps wire time"
-    )
-    p.set_defaults(func=_cmd_twin)

@@ -276,3 +276,21 @@ class WrenchMapper:
     @property
     def neutral_deg(self) -> np.ndarray:
         return np.array(self._init)
+
+
+def combined_limits(map_cfg, forearm):
+    """Neutral from the calibration; safe range = tighter of calibration and mapping config."""
+    import numpy as np
+
+    from glovity.errors import ConfigError
+
+    lo = np.maximum(forearm.min_deg, np.array(map_cfg.safe_min_deg, dtype=float))
+    hi = np.minimum(forearm.max_deg, np.array(map_cfg.safe_max_deg, dtype=float))
+    for i, (a, b) in enumerate(zip(lo, hi)):
+        if not a < b:
+            raise ConfigError(
+                f"servo {forearm.config.servo_ids[i]}: the calibrated range and the mapping's "
+                f"safe range do not overlap ({a:.1f} >= {b:.1f} deg); recalibrate or fix the config"
+            )
+    neutral = np.clip(forearm.neutral_deg, lo, hi)
+    return neutral, lo, hi

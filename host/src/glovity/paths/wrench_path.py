@@ -287,3 +287,25 @@ class WrenchPath:
             "target_deg": vec(self.last_target_deg),
             "command_deg": vec(self.last_command_deg),
         }
+
+
+def load_run_config(path: str | None):
+    """(WrenchMapConfig, forearm section dict, path section dict) from one file."""
+    from glovity.config import from_mapping, load_file
+    from glovity.errors import ConfigError
+    from glovity.paths.wrench_map import WrenchMapConfig, load_map_config
+    from glovity.paths.wrench_path import WrenchPathConfig
+
+    if path is None:
+        return load_map_config(), {}, WrenchPathConfig()
+    data = dict(load_file(path))
+    fa = data.pop("forearm", {})
+    pa = data.pop("path", {})
+    try:
+        map_cfg = from_mapping(WrenchMapConfig, data)
+        path_cfg = from_mapping(WrenchPathConfig, pa, "path")
+    except ConfigError as exc:
+        raise ConfigError(f"{path}: {exc}") from exc
+    if not isinstance(fa, dict):
+        raise ConfigError(f"{path}: forearm: expected a table/object")
+    return map_cfg, fa, path_cfg

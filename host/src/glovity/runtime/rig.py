@@ -79,16 +79,15 @@ class Rig:
         self.glove = self.hand_path = self.wrench_path = self.ft = self.forearm = None
 
     def start(self) -> Rig:
-        from glovity.cli.forearm import combined_limits, scripted_contact
         from glovity.devices.forearm.bus import Forearm, ForearmConfig
         from glovity.devices.ft300 import FT300, FT300Config
-        from glovity.devices.ft300.twin import FT300Twin
+        from glovity.devices.ft300.twin import FT300Twin, scripted_contact
         from glovity.devices.glove.link import GloveLink, GloveLinkConfig
         from glovity.devices.rh56.driver import RH56, HandBus, RH56Config
         from glovity.paths.hand_path import HandPath, HandPathConfig
         from glovity.paths.retarget import RetargetCalibration, Retargeter, load_calibration, load_profile
         from glovity.paths.wrench_filter import DynamicWindowFilter
-        from glovity.paths.wrench_map import load_map_config, WrenchMapper
+        from glovity.paths.wrench_map import WrenchMapper, combined_limits, load_map_config
         from glovity.paths.wrench_path import WrenchPath
 
         s = self._stack

@@ -18,6 +18,8 @@ set_saturation.
 
 from __future__ import annotations
 
+import math
+
 import logging
 import struct
 import threading
@@ -313,3 +315,20 @@ class FT300Twin(Twin):
                     self._drop_offset = max(0, offset - len(frame))
         self.send(frame)
         self.frames_sent += 1
+
+
+def scripted_contact(t_s: float) -> list[float]:
+    """A contact that presses along each base mode in turn (2 s each, 8 s cycle): fx, fy, fz, tz."""
+    phase = t_s % 8.0
+    k = int(phase // 2.0)
+    s = math.sin(math.pi * (phase % 2.0) / 2.0) ** 2  # 0 -> 1 -> 0 over 2 s
+    w = [0.0] * 6
+    if k == 0:
+        w[0], w[4] = 8.0 * s, 0.2 * s
+    elif k == 1:
+        w[1], w[3] = 8.0 * s, -0.2 * s
+    elif k == 2:
+        w[2] = 10.0 * s
+    else:
+        w[5] = 0.8 * s
+    return w

@@ -269,3 +269,32 @@ class GloveTwin(Twin):
         """Inject an IMU fault: "timeout", "nodev" or None (healthy)."""
         names = ("hand", "thumb", "index", "middle", "ring", "little")
         self._need().imus[names.index(name)].fail = fault
+
+
+def load_trace(path: str):
+    """A replayed hand motion from CSV rows: t_s, index, middle, ring, little, thumb_bend, thumb_rot,
+    pinch_mm[, roll, pitch, yaw] (degrees, mm; '#' lines and a header row are skipped)."""
+    import csv
+
+    _import_firmware()
+    from glovefw_sim.handmodel import Trace
+
+    rows = []
+    with open(path, newline="") as f:
+        for n, row in enumerate(csv.reader(f), 1):
+            if not row or row[0].lstrip().startswith("#"):
+                continue
+            try:
+                vals = [float(x) for x in row]
+            except ValueError:
+                if not rows:
+                    continue  # header
+                raise ValueError(f"{path}:{n}: not a number in {row}") from None
+            if len(vals) not in (8, 11):
+                raise ValueError(f"{path}:{n}: expected 8 or 11 columns, got {len(vals)}")
+            rows.append(vals)
+    if not rows:
+        raise ValueError(f"{path}: no trace rows")
+    trace = Trace(rows)
+    trace.__name__ = f"trace:{path}"
+    return trace

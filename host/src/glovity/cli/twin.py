@@ -1,0 +1,142 @@
+"""`glovity twin <device>`: serve an emulated device on a pseudo-terminal; each prints one JSON line
+with its port and the settings a client needs, then serves until SIGINT/SIGTERM."""
+
+from __future__ import annotations
+
+
+import sys
+
+from glovity.cli._args import float_vector, int_list
+from glovity.cli.hand import OBJECTS, _virtual_object
+
+
+MOTIONS = ("demo", "rest", "slow_flexion", "fast_flexion", "hand_rotation", "pinch")
+
+
+def _twin_glove(args) -> int:
+    from glovity.devices.glove.twin import GloveTwin, load_trace
+    from glovity.devices.twinport import serve_forever
+
+    motion = args.motion
+    if args.trace:
+        try:
+            motion = load_trace(args.trace)
+        except (OSError, ValueError) as exc:
+            print(f"glovity: cannot replay {args.trace}: {exc}", file=sys.stderr)
+            return 2
+    return serve_forever(GloveTwin(motion=motion, loop_hz=args.loop_hz, seed=args.seed))
+
+
+def _twin_rh56(args) -> int:
+    from glovity.devices.rh56.twin import RH56Twin
+    from glovity.devices.twinport import serve_forever
+
+    twin = RH56Twin(hand_id=args.hand_id, obj=_virtual_object(args.object), wire_time=not args.no_wire_time)
+    return serve_forever(twin)
+
+
+def _twin_ft300(args) -> int:
+    from glovity.devices.ft300.twin import FT300Twin
+    from glovity.devices.twinport import serve_forever
+
+    w = args.wrench
+    twin = FT300Twin(
+        wrench_fn=(lambda t: w) if w is not None else None,
+        serial=args.serial,
+        bias=args.bias,
+        payload_mass_kg=args.payload_mass_kg,
+        payload_com_m=args.payload_com_m,
+        noise_force_n=args.noise_force_n,
+        noise_torque_nm=args.noise_torque_nm,
+        streaming=args.streaming,
+    )
+    return serve_forever(twin)
+
+
+def _twin_forearm(args) -> int:
+    from glovity.devices.forearm.twin import ForearmTwin
+    from glovity.devices.twinport import serve_forever
+
+    return serve_forever(
+        ForearmTwin(servo_ids=args.servo_ids, baud=args.baud, return_delay_time=args.return_delay_time)
+    )
+
+
+def register(cli) -> None:
+    p = cli.add(
+        "twin",
+        "glove",
+        help="serve the glove twin (real firmware loop on emulated sensors) on a pty",
+        description="Runs the glove firmware's real main loop (firmware/glovefw) on CPython against "
+        "emulated JY61P IMUs, Hall sensor and ERMs driven by a scripted hand motion. "
+        'Prints one JSON line {"device": "glove", "port": ...}, then serves until '
+        "Ctrl-C. Open the port with GloveLink or `glovity glove monitor --port PORT`.",
+    )
+    p.add_argument("--motion", default="demo", choices=MOTIONS, help="scripted hand motion (default demo)")
+    p.add_argument("--loop-hz", type=int, default=100, help="firmware loop rate, 10..200 (default 100)")
+    p.add_argument(
+        "--trace",
+        help="replay a recorded motion instead: CSV t_s,index,middle,ring,little,"
+        "thumb_bend,thumb_rot,pinch_mm[,roll,pitch,yaw] (deg, mm), looped",
+    )
+    p.add_argument("--seed", type=int, default=1, help="sensor noise/bias seed")
+    p.set_defaults(func=_twin_glove)
+
+    p = cli.add(
+        "twin",
+        "rh56",
+        help="serve an Inspire RH56 twin (RS-485 custom protocol) on a pty",
+        description="Prints one JSON line with device, port, baud and hand_id, then serves until SIGINT/SIGTERM.",
+    )
+    p.add_argument("--hand-id", type=int, default=1, help="hand id (default 1)")
+    p.add_argument("--object", choices=OBJECTS, default="none", help="virtual object in the hand")
+    p.add_argument(
+        "--no-wire-time", action="store_true", help="reply at once instead of after the 115 200 bps wire time"
+    )
+    p.set_defaults(func=_twin_rh56)
+
+    p = cli.add(
+        "twin",
+        "ft300",
+        help="serve an emulated Robotiq FT300 (Modbus + 100 Hz stream) on a pseudo-terminal",
+        description="Start an FT300 twin on a pty and print one JSON line with its port, baud (19200),\n"
+        "Modbus slave id (9) and serial number; serve until Ctrl-C/SIGTERM. It answers the ROS\n"
+        "driver's start-up sequence and can simulate a payload (the hand) and noise.",
+    )
+    p.add_argument("--serial", default="TWN-0001", help="serial number the twin reports (ABC-1234 form)")
+    p.add_argument(
+        "--wrench",
+        type=float_vector(6, "--wrench"),
+        default=None,
+        help="constant contact wrench fx,fy,fz,tx,ty,tz (N, N*m)",
+    )
+    p.add_argument("--payload-mass-kg", type=float, default=0.0, help="simulated payload under the sensor")
+    p.add_argument(
+        "--payload-com-m",
+        type=float_vector(3, "--payload-com-m"),
+        default=[0.0, 0.0, 0.0],
+        help="payload centre of mass x,y,z in the sensor frame (m)",
+    )
+    p.add_argument("--bias", type=float_vector(6, "--bias"), default=[0.0] * 6, help="simulated sensor bias")
+    p.add_argument("--noise-force-n", type=float, default=0.0, help="Gaussian noise per force axis (N)")
+    p.add_argument("--noise-torque-nm", type=float, default=0.0, help="Gaussian noise per torque axis (N*m)")
+    p.add_argument("--streaming", action="store_true", help="start already streaming (as after a host crash)")
+    p.set_defaults(func=_twin_ft300)
+
+    p = cli.add(
+        "twin",
+        "forearm",
+        help="serve an emulated forearm (4x XL330, Protocol 2.0) on a pseudo-terminal",
+        description="Start the forearm twin on a pty and print one JSON line with its port, baud, servo ids\n"
+        "and model number (1200); serve until Ctrl-C/SIGTERM. dynamixel-sdk (and `glovity wrench run\n"
+        "--forearm-port <port>`) talk to it as to a U2D2 with four XL330-M288 servos.",
+    )
+    p.add_argument("--baud", type=int, default=1_000_000, help="baud the servos are set to (default 1000000)")
+    p.add_argument("--servo-ids", type=int_list, default=[1, 2, 3, 4], help="servo ids (default 1,2,3,4)")
+    p.add_argument(
+        "--return-delay-time",
+        type=int,
+        default=250,
+        help="Return Delay Time register, 2 us units (default 250, the factory value)",
+    )
+    p.set_defaults(func=_twin_forearm)

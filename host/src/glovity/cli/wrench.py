@@ -1,0 +1,610 @@
+"""`glovity wrench ...`: wrench feedback on the forearm (run, preview, tare, calibrate, setup-servo)."""
+
+from __future__ import annotations
+
+
+import contextlib
+import json
+import sys
+import time
+
+from glovity.cli._args import SENSOR_DOWN_RPY, float_vector, id_set, int_list
+from glovity.cli.ft import _fmt as _fmt6
+from glovity.runtime.signals import sigterm_as_interrupt
+
+
+RUN_EPILOG = """\
+Config file (--config, JSON or TOML): the top-level keys are the mapping's fields (as in
+glovity/data/wrench_default.json, see `glovity wrench preview`); two optional sections:
+  "forearm": ForearmConfig fields (baud, servo_ids, operating_mode, goal_current_ma,
+             slew_deg_per_s, ramp_s, read_period_s, fast_sync_read, return_delay_time_us, ...)
+  "path":    WrenchPathConfig fields (stale_after_s, watchdog_period_s, ...)
+The servo neutral is the forearm calibration's (`glovity wrench calibrate`); the safe range is
+the tighter of the calibration and the mapping's safe_min_deg/safe_max_deg.
+
+Safety: the first command ramps from where the servos are; a stale FT stream (no valid
+frame for stale_after_s, default 50 ms) sends them to neutral until it resumes; on exit,
+error or Ctrl-C they go to neutral and torque goes off.
+
+Without hardware: glovity wrench run --twin --duration-s 10
+"""
+
+
+def _fmt(v, width=8, prec=2) -> str:
+    if v is None:
+        return "-"
+    return " ".join(f"{x:{width}.{prec}f}" for x in v)
+
+
+def _run(args) -> int:
+    from glovity import storage
+    from glovity.config import from_mapping
+    from glovity.devices.forearm.bus import Forearm, ForearmConfig
+    from glovity.devices.ft300 import FT300, FT300Config
+    from glovity.paths.tare import TareResult, gravity_in_sensor, rotation_from_rpy_deg
+    from glovity.paths.wrench_filter import DynamicWindowFilter
+    from glovity.devices.ft300.twin import scripted_contact
+    from glovity.paths.wrench_map import WrenchMapper, combined_limits
+    from glovity.paths.wrench_path import WrenchPath, load_run_config
+
+    map_cfg, fa_section, path_cfg = load_run_config(args.config)
+    fa_section = dict(fa_section)
+    if args.baud is not None:
+        fa_section["baud"] = args.baud
+    with sigterm_as_interrupt(), contextlib.ExitStack() as stack:
+        ft_port, fa_port = args.ft_port, args.forearm_port
+        if args.twin:
+            from glovity.devices.forearm.twin import ForearmTwin
+            from glovity.devices.ft300.twin import FT300Twin
+
+            ftt = stack.enter_context(FT300Twin(wrench_fn=scripted_contact, noise_force_n=0.05))
+            fat = stack.enter_context(ForearmTwin(baud=int(fa_section.get("baud", 1_000_000)), return_delay_time=0))
+            ft_port, fa_port = ftt.path, fat.path
+            fa_section.setdefault("device_id", "twin")
+            # the in-process twin shares the GIL with the SDK's busy-polling reader
+            fa_section.setdefault("rx_timeout_floor_ms", 250.0)
+        fa_section["port"] = fa_port if fa_port is not None else fa_section.get("port")
+        fa_cfg = from_mapping(ForearmConfig, fa_section, "forearm")
+        ft = stack.enter_context(FT300(FT300Config(port=ft_port)))
+        tare = None
+        if not args.no_tare:
+            p = args.tare_file or storage.calibration_path("ft300", ft.serial_number)
+            try:
+                tare = TareResult.from_dict(storage.load_json(p))
+            except FileNotFoundError:
+                if args.tare_file:
+                    raise
+        fa = stack.enter_context(Forearm(fa_cfg))
+        neutral, lo, hi = combined_limits(map_cfg, fa)
+        mapper = WrenchMapper(map_cfg.with_servo_limits(neutral, lo, hi))
+        g = gravity_in_sensor(rotation_from_rpy_deg(args.orientation_rpy_deg))
+        path = WrenchPath(
+            ft, fa, mapper, DynamicWindowFilter(map_cfg.filter), tare=tare, gravity_fn=lambda: g, config=path_cfg
+        )
+        stack.enter_context(path)
+        header = (
+            f"glovity wrench run{'  [twins]' if args.twin else ''}: FT300 {ft.serial_number} on {ft.port}; "
+            f"forearm on {fa.port} at {fa.config.baud} bps, mode {fa.config.operating_mode}; "
+            f"tare: {'on' if tare is not None else 'off'}"
+        )
+        for w in fa.warnings:
+            print(f"warning: {w}", file=sys.stderr)
+        t0 = time.monotonic()
+        t_end = None if args.duration_s is None else t0 + args.duration_s
+        period = 1.0 / max(args.print_hz, 0.1)
+        while t_end is None or time.monotonic() < t_end:
+            time.sleep(period if t_end is None else max(0.0, min(period, t_end - time.monotonic())))
+            st = path.stats()
+            status = fa.last_status
+            fts = ft.stats
+            row = {
+                "t_s": round(time.monotonic() - t0, 3),
+                **st,
+                "present_deg": None if status is None else [round(float(x), 2) for x in status.position_deg],
+                "current_ma": None if status is None else [round(float(x), 1) for x in status.current_ma],
+                "temperature_c": None if status is None else [float(x) for x in status.temperature_c],
+                "ft_rate_hz": round(fts["rate_hz"], 2),
+                "ft_crc_errors": fts["crc_errors"],
+                "ft_restarts": fts["restarts"],
+            }
+            if args.json:
+                print(json.dumps(row), flush=True)
+            else:
+                _print_table(header, row)
+            if path.fault is not None:
+                print(f"glovity: error: {path.fault}", file=sys.stderr)
+                return 1
+    return 0
+
+
+def _print_table(header: str, r: dict) -> None:
+    lat = "-" if r["latency_p50_ms"] is None else f"{r['latency_p50_ms']:.2f} / {r['latency_p99_ms']:.2f} ms"
+    lines = [
+        header,
+        "",
+        "wrench (filtered, N / N*m)      fx       fy       fz       tx       ty       tz",
+        f"                          {_fmt(r['wrench'], 8, 3)}",
+        "",
+        "servo                            1        2        3        4",
+        f"  target   deg            {_fmt(r['target_deg'])}",
+        f"  command  deg            {_fmt(r['command_deg'])}",
+        f"  present  deg            {_fmt(r['present_deg'])}",
+        f"  current  mA             {_fmt(r['current_ma'], 8, 0)}",
+        "",
+        f"rate {r['rate_hz']:6.1f} Hz   latency p50/p99 {lat}   late {r['late_cycles']}   "
+        f"stale {'YES' if r['stale'] else 'no'} (events {r['stale_events']})",
+        f"FT {r['ft_rate_hz']:6.1f} Hz   crc errors {r['ft_crc_errors']}   restarts {r['ft_restarts']}   "
+        f"t {r['t_s']:.1f} s   (Ctrl-C: neutral, torque off, exit)",
+    ]
+    sys.stdout.write("\x1b[H\x1b[2J" + "\n".join(lines) + "\n")
+    sys.stdout.flush()
+
+
+def _read_orientations(path):
+    from glovity import config
+    from glovity.errors import ConfigError
+    from glovity.paths.tare import rotation_from_rpy_deg, scripted_orientations
+
+    if path is None:
+        return scripted_orientations()
+    data = config.load_file(path)
+    rpys = data.get("orientations_rpy_deg") if isinstance(data, dict) else None
+    if (
+        not isinstance(rpys, list)
+        or not rpys
+        or not all(isinstance(r, list) and len(r) == 3 and all(isinstance(v, (int, float)) for v in r) for r in rpys)
+    ):
+        raise ConfigError(f"{path}: orientations_rpy_deg must be a list of [roll, pitch, yaw] in degrees")
+    return [rotation_from_rpy_deg(r) for r in rpys]
+
+
+def _tare(args) -> int:
+    import numpy as np
+
+    from glovity import storage
+    from glovity.devices.ft300.driver import FT300, FT300Config
+    from glovity.paths.tare import collect_readings, fit_tare, gravity_in_sensor
+
+    poses = _read_orientations(args.orientations)
+    twin = None
+    if args.twin:
+        from glovity.devices.ft300.twin import FT300Twin
+
+        twin = FT300Twin(
+            bias=args.sim_bias,
+            payload_mass_kg=args.sim_mass_kg,
+            payload_com_m=args.sim_com_m,
+            noise_force_n=args.sim_noise_force_n,
+            noise_torque_nm=args.sim_noise_force_n / 20,
+        )
+        port = twin.start()
+
+        def move_to(r):
+            twin.set_gravity_in_sensor(gravity_in_sensor(r))
+    else:
+        port = args.port
+        if not sys.stdin.isatty():
+            print(
+                "glovity: error: a real sensor needs the wrist moved to each orientation: run this in a "
+                "terminal (or use --twin to try it without hardware)",
+                file=sys.stderr,
+            )
+            return 2
+
+        def move_to(r):
+            rpy = _rpy_deg(r)
+            input(
+                f"move the sensor to roll {rpy[0]:.0f}, pitch {rpy[1]:.0f}, yaw {rpy[2]:.0f} deg "
+                "(base frame), keep it still, press Enter "
+            )
+
+    try:
+        with FT300(FT300Config(port=port)) as ft:
+            wrenches, grav = collect_readings(ft, poses, move_to, samples_per_pose=args.samples, settle_s=args.settle_s)
+            serial = ft.serial_number
+    finally:
+        if twin is not None:
+            twin.stop()
+    res = fit_tare(wrenches, grav)
+    res.sensor_serial = serial
+    res.meta = {
+        "orientations_rpy_deg": [_rpy_deg(r) for r in poses],
+        "samples_per_pose": args.samples,
+        "source": "twin" if args.twin else "manual",
+        "created_unix_s": time.time(),
+    }
+    path = None
+    if not args.no_save:
+        path = storage.save_json(storage.calibration_path("ft300", serial), res.to_dict())
+    if args.json:
+        print(json.dumps({**res.to_dict(), "saved_to": str(path) if path else None}))
+    else:
+        print(f"FT300 {serial}: tare from {len(poses)} orientations x {args.samples} samples")
+        print(f"  bias        {_fmt6(res.bias)}")
+        print(f"  mass        {res.mass_kg:.4f} kg")
+        print(f"  COM         {_fmt6(res.com_m)} m")
+        print(f"  residual    {res.residual_rms_force_n:.4f} N rms, {res.residual_rms_torque_nm:.5f} N*m rms")
+        if twin is not None:
+            print(
+                f"  (twin truth: bias {_fmt6(args.sim_bias)}, mass {args.sim_mass_kg} kg, COM {_fmt6(args.sim_com_m)} m)"
+            )
+        print(f"  saved to {path}" if path else "  not saved (--no-save)")
+    return 0 if np.isfinite(res.mass_kg) else 1
+
+
+def _rpy_deg(r) -> list[float]:
+    """[roll, pitch, yaw] deg of R = Rz(yaw) Ry(pitch) Rx(roll)."""
+    import math
+
+    pitch = math.asin(max(-1.0, min(1.0, -r[2][0])))
+    roll = math.atan2(r[2][1], r[2][2])
+    yaw = math.atan2(r[1][0], r[0][0])
+    return [round(math.degrees(a), 6) for a in (roll, pitch, yaw)]
+
+
+def _preview(args) -> int:
+    from glovity.paths.wrench_map import COMPONENTS, WrenchMapper, load_map_config
+
+    cfg = load_map_config(args.config)
+    m = WrenchMapper(cfg)
+    hand = m.to_hand(args.wrench)
+    theta = m.map(args.wrench)
+    unclamped = m.neutral_deg + m.offsets_deg(hand)
+    out = {
+        "wrench_ft": list(map(float, args.wrench)),
+        "wrench_hand": [float(v) for v in hand],
+        "weights": dict(zip(COMPONENTS, map(float, m.weights(hand)))),
+        "coefficients": [dict(zip(COMPONENTS, map(float, row))) for row in m.coefficients(hand)],
+        "servo_deg": [float(v) for v in theta],
+        "unclamped_deg": [float(v) for v in unclamped],
+        "clamped": [bool(abs(a - b) > 1e-9) for a, b in zip(theta, unclamped)],
+        "config": args.config or "default",
+    }
+    if args.json:
+        print(json.dumps(out))
+        return 0
+    print(f"config: {out['config']}")
+    print(f"wrench (FT)   {_fmt6(args.wrench)}")
+    print(f"wrench (hand) {_fmt6(hand)}")
+    print("weights       " + "  ".join(f"{k}={v:.3f}" for k, v in out["weights"].items()))
+    for i in range(4):
+        c = out["coefficients"][i]
+        flag = "  (clamped)" if out["clamped"][i] else ""
+        print(
+            f"servo {i + 1}: {theta[i]:8.2f} deg  (neutral {cfg.theta_init_deg[i]:.1f}, "
+            f"c fy={c['fy']:.3f} fx={c['fx']:.3f}){flag}"
+        )
+    return 0
+
+
+def _capture(fa, prompt: str, interactive: bool):
+    if interactive:
+        input(prompt + " Press Enter to capture. ")
+    st = None
+    for _ in range(5):
+        st = fa.read_status(check=True)
+        if st is not None:
+            break
+        time.sleep(0.02)
+    if st is None:
+        from glovity.errors import DeviceError
+
+        raise DeviceError(f"forearm on {fa.port}: no status reply while capturing; check the bus")
+    return st.position_deg.copy()
+
+
+def _calibrate(args) -> int:
+    import numpy as np
+
+    from glovity.devices.forearm import calibration as calib
+    from glovity.devices.forearm.bus import Forearm, ForearmConfig
+    from glovity.errors import ConfigError
+
+    ids = list(args.servo_ids)
+    cfg = ForearmConfig(
+        port=args.port, baud=args.baud, servo_ids=ids, operating_mode="position", rx_timeout_floor_ms=args.rx_timeout_ms
+    )
+    # Limits wide open while calibrating: the old calibration must not constrain the new one.
+    wide = calib.ForearmCalibration("calibrating", [calib.ServoCalibration(i, 180.0, 0.0, 360.0) for i in ids])
+    interactive = not args.non_interactive
+    fa = Forearm(cfg, calibration=wide)
+    fa.connect(enable_torque=False)
+    try:
+        device_id = args.device_id or calib.device_id_for_port(fa.port)
+        if interactive:
+            print(f"Calibrating the forearm on {fa.port} (device {device_id}); torque is OFF on servos {ids}.")
+        neutral = _capture(fa, "Move all servos to NEUTRAL (pads just touching the forearm).", interactive)
+        if interactive:
+            a = _capture(fa, "Move each servo to ONE END of its comfortable range.", interactive)
+            b = _capture(fa, "Move each servo to the OTHER END of its range.", interactive)
+            lo, hi = np.minimum(a, b), np.maximum(a, b)
+        else:
+            lo = np.clip(neutral - args.half_range_deg, 0.0, 360.0)
+            hi = np.clip(neutral + args.half_range_deg, 0.0, 360.0)
+    finally:
+        fa.close()
+    servos = []
+    for sid, n, a, b in zip(ids, neutral, lo, hi):
+        if not a + 1.0 <= n <= b - 1.0:
+            raise ConfigError(
+                f"servo {sid}: neutral {n:.1f} deg is not inside its captured range "
+                f"[{a:.1f}, {b:.1f}] deg (need 1 deg on each side); run the calibration again"
+            )
+        servos.append(calib.ServoCalibration(sid, round(float(n), 2), round(float(a), 2), round(float(b), 2)))
+    cal = calib.ForearmCalibration(device_id, servos)
+    path = calib.save(cal)
+    if args.json:
+        from glovity.config import to_mapping
+
+        print(json.dumps({"path": str(path), **to_mapping(cal)}))
+    else:
+        print(f"saved {path}")
+        print("servo   neutral_deg   min_deg   max_deg")
+        for s in servos:
+            print(f"{s.servo_id:5d}   {s.neutral_deg:11.2f}   {s.min_deg:7.2f}   {s.max_deg:7.2f}")
+    return 0
+
+
+SETUP_DESCRIPTION = """\
+Set a new Dynamixel XL330-M288-T up for the forearm, ONE SERVO AT A TIME. A new servo answers
+as id 1 at 57600 bps; the forearm driver wants ids 1..4 at 1000000 bps (or the baud in its config).
+
+Procedure, for each of the four servos:
+  1. connect ONLY this servo to the U2D2 (unplug the others; the daisy chain shares one bus,
+     and several new servos all answer as id 1) and power it (5 V);
+  2. run  glovity wrench setup-servo --id N   (N = 1, 2, 3, 4; --baud if your config differs);
+  3. label the servo with its id, unplug it, go on with the next one.
+
+The command scans the seven XL330 bauds (9600, 57600, 115200, 1M, 2M, 3M, 4M), refuses if it
+finds no servo, more than one, or a model other than XL330-M288 (1200), turns torque off,
+writes ID (register 7) and then Baud Rate (register 8), re-opens the port at the new baud
+and checks that the servo answers there with its new id. Nothing else in the servo changes."""
+
+
+SETUP_EPILOG = """\
+Examples:
+  glovity wrench setup-servo --scan                    list every servo at every baud
+  glovity wrench setup-servo --id 3 --dry-run          show what would be written
+  glovity wrench setup-servo --id 3 --baud 1000000 --port /dev/ttyUSB0
+
+Without hardware: `glovity twin forearm --servo-ids 1 --baud 57600` (a servo out of the box)
+in one shell, then `glovity wrench setup-servo --id 3 --port <port printed by the twin>`."""
+
+
+def _setup_servo(args) -> int:
+    from glovity.devices.forearm import setup as fs
+    from glovity.errors import ConfigError
+
+    if not args.scan and args.servo_id is None:
+        raise ConfigError("setup-servo: give --id N (the forearm uses 1..4), or --scan to only list the servos")
+    if not args.scan:
+        fs.validate_target(args.servo_id, args.baud)
+    bauds = tuple(args.scan_bauds) if args.scan_bauds else fs.SCAN_BAUDS
+    with fs.ServoSetup(args.port, scan_ids=args.scan_ids, bauds=bauds, rx_timeout_floor_ms=args.rx_timeout_ms) as su:
+        if not args.json:
+            how = "a broadcast ping" if args.scan_ids is None else "pings of ids " + fs.describe_ids(args.scan_ids)
+            print(f"scanning {su.port} with {how} at {', '.join(str(b) for b in bauds)} bps ...", flush=True)
+        scan = su.scan()
+        for w in scan.warnings:
+            print(f"warning: {w}", file=sys.stderr)
+        if args.scan:
+            if args.json:
+                print(
+                    json.dumps(
+                        {
+                            "port": su.port,
+                            "bauds": list(bauds),
+                            "duration_s": round(scan.duration_s, 3),
+                            "servos": [s.as_dict() for s in scan.servos],
+                        }
+                    )
+                )
+            else:
+                _print_scan(scan)
+            return 0
+        res = su.setup(args.servo_id, args.baud, dry_run=args.dry_run, scan=scan)
+    if args.json:
+        print(json.dumps(res.as_dict()))
+        return 0
+    f = res.found
+    print(f"found servo {f.servo_id} ({f.model_name}, firmware {f.firmware_version}) at {f.baud} bps")
+    if res.dry_run:
+        print("dry run: nothing written. The plan:")
+    for k, step in enumerate(res.steps, 1):
+        print(f"  {k}. {step}" + ("" if res.dry_run else "  [done]"))
+    if not res.dry_run and res.verified is not None:
+        v = res.verified
+        print(
+            f"servo {v.servo_id} answers at {v.baud} bps (model {v.model_number}). Label it '{v.servo_id}', "
+            "unplug it and connect the next servo."
+        )
+    return 0
+
+
+def _print_scan(scan) -> None:
+    if not scan.servos:
+        print(f"no servo answered ({scan.how()}, {scan.duration_s:.1f} s)")
+        return
+    print("   id   model              firmware   baud (code)")
+    for s in scan.servos:
+        code = s.as_dict()["baud_code"]
+        fw = "-" if s.firmware_version is None else str(s.firmware_version)
+        print(f"  {s.servo_id:3d}   {s.model_number:5d} {s.model_name:<12s} {fw:>8s}   {s.baud} ({code})")
+    print(f"{len(scan.servos)} servo(s) ({scan.how()}, {scan.duration_s:.1f} s)")
+
+
+def register(cli) -> None:
+    p = cli.add(
+        "wrench",
+        "run",
+        help="FT300 -> mapping -> forearm servos, with a live view of wrench and angles",
+        description="Render the measured wrench on the forearm: every valid FT300 frame is tare-compensated,\n"
+        "filtered (dynamic time window), mapped to four servo angles (the paper's Eq. 1-2) and sent to\n"
+        "the four XL330 servos in one sync write. Shows the wrench, target/commanded/present angles,\n"
+        "servo currents, the rate and the arrival -> sync-write latency (p50/p99).",
+        epilog=RUN_EPILOG,
+    )
+    p.add_argument("--ft-port", help="serial port of the FT300 (default: find by USB VID:PID)")
+    p.add_argument("--forearm-port", help="serial port of the U2D2 (default: find by USB VID:PID)")
+    p.add_argument("--config", help="mapping config (+ optional forearm/path sections), JSON or TOML")
+    p.add_argument(
+        "--twin",
+        action="store_true",
+        help="run the FT300 and forearm twins in-process with a scripted contact wrench (no hardware)",
+    )
+    p.add_argument("--baud", type=int, default=None, help="forearm baud (default 1000000; up to 4000000)")
+    p.add_argument("--tare-file", help="FT300 tare JSON (default: the one saved for the sensor's serial)")
+    p.add_argument("--no-tare", action="store_true", help="use the raw wrench (no bias/payload compensation)")
+    p.add_argument(
+        "--orientation-rpy-deg",
+        type=float_vector(3, "--orientation-rpy-deg"),
+        default=list(SENSOR_DOWN_RPY),
+        help="sensor orientation in the arm base frame for payload compensation (default 180,0,0)",
+    )
+    p.add_argument("--duration-s", type=float, default=None, help="stop after this many seconds (default: Ctrl-C)")
+    p.add_argument("--print-hz", type=float, default=10.0, help="display/JSON rate (default 10)")
+    p.add_argument("--json", action="store_true", help="one JSON object per line instead of the table")
+    p.set_defaults(func=_run)
+
+    p = cli.add(
+        "wrench",
+        "preview",
+        help="servo angles a wrench produces under the mapping config (for tuning)",
+        description="Apply the FT->hand rotation and the paper's Eq. 1-2 to one wrench and print the hand-frame\n"
+        "wrench, the weights w_j, the coefficients c_ji and the four servo angles (clamped to the safe\n"
+        "range). No device is needed.",
+        epilog="Example: glovity wrench preview --wrench 0,5,0,0.2,0,0 --json",
+    )
+    p.add_argument(
+        "--wrench",
+        required=True,
+        type=float_vector(6, "--wrench"),
+        help="fx,fy,fz,tx,ty,tz in the FT300 frame (N, N*m)",
+    )
+    p.add_argument("--config", help="mapping config JSON/TOML (default: the packaged wrench_default.json)")
+    p.add_argument("--json", action="store_true", help="print JSON")
+    p.set_defaults(func=_preview)
+
+    p = cli.add(
+        "wrench",
+        "tare",
+        help="fit the FT300 bias and the payload's mass and centre of mass; save per sensor",
+        description="Take FT300 readings at several wrist orientations, fit bias, payload mass and centre of\n"
+        "mass by least squares, print the residual and save the result for the sensor's serial number\n"
+        "(used by `glovity ft monitor` and `glovity wrench run`).\n\n"
+        "Where the orientations come from:\n"
+        "  --twin          an in-process FT300 twin with a simulated payload; the scripted orientations\n"
+        "                  (or --orientations) are applied to it. No hardware needed.\n"
+        "  --port/auto     a real sensor: the arm is not driven by this command yet, so for each\n"
+        "                  orientation it prints the target (sensor roll,pitch,yaw in the arm base frame)\n"
+        "                  and waits for Enter once the wrist is there (jog the UR5e on the pendant).\n"
+        "Keep the hand free of contact and still while the readings are taken.",
+        epilog='Orientations file (JSON): {"orientations_rpy_deg": [[180, 0, 0], [135, 0, 0], ...]}\n'
+        "with at least three clearly different tilts (30 degrees or more apart).",
+    )
+    p.add_argument("--port", help="serial port of the FT300 (default: find by VID:PID)")
+    p.add_argument("--twin", action="store_true", help="use an in-process FT300 twin with a simulated payload")
+    p.add_argument("--orientations", help="JSON file with orientations_rpy_deg (default: the scripted set)")
+    p.add_argument("--samples", type=int, default=50, help="readings averaged per orientation (default 50)")
+    p.add_argument("--settle-s", type=float, default=0.5, help="wait after reaching an orientation (default 0.5)")
+    p.add_argument("--sim-mass-kg", type=float, default=0.6, help="--twin: payload mass (default 0.6)")
+    p.add_argument(
+        "--sim-com-m",
+        type=float_vector(3, "--sim-com-m"),
+        default=[0.0, 0.0, 0.08],
+        help="--twin: payload centre of mass in the sensor frame (default 0,0,0.08)",
+    )
+    p.add_argument(
+        "--sim-bias",
+        type=float_vector(6, "--sim-bias"),
+        default=[2.0, -1.0, 5.0, 0.1, -0.05, 0.02],
+        help="--twin: sensor bias",
+    )
+    p.add_argument("--sim-noise-force-n", type=float, default=0.1, help="--twin: force noise (N)")
+    p.add_argument("--json", action="store_true", help="print the result as JSON")
+    p.add_argument("--no-save", action="store_true", help="do not save the result")
+    p.set_defaults(func=_tare)
+
+    p = cli.add(
+        "wrench",
+        "calibrate",
+        help="set each forearm servo's neutral and safe limits by hand; saved per device",
+        description="Torque goes off; the wearer moves the servos by hand and presses Enter to capture:\n"
+        "  1. all four servos at NEUTRAL (pads just touching the forearm),\n"
+        "  2. each servo at one end of its comfortable range,\n"
+        "  3. each servo at the other end.\n"
+        "The result is saved for this adapter's USB serial number and used by `glovity wrench run`\n"
+        "(host clamp and the servos' Min/Max Position Limit registers).\n"
+        "--non-interactive captures the present positions as neutral and sets the limits to\n"
+        "neutral +- --half-range-deg (for scripts and tests).",
+        epilog="Without hardware: `glovity twin forearm` in one shell, then\n"
+        "`glovity wrench calibrate --port <port printed by the twin> --non-interactive`.",
+    )
+    p.add_argument("--port", help="serial port of the U2D2 (default: find by USB VID:PID)")
+    p.add_argument("--baud", type=int, default=1_000_000, help="bus baud (default 1000000)")
+    p.add_argument("--servo-ids", type=int_list, default=[1, 2, 3, 4], help="servo ids (default 1,2,3,4)")
+    p.add_argument("--device-id", help="save under this id (default: the adapter's USB serial number)")
+    p.add_argument(
+        "--non-interactive",
+        action="store_true",
+        help="no prompts: neutral = present positions, limits = neutral +- --half-range-deg",
+    )
+    p.add_argument("--half-range-deg", type=float, default=30.0, help="--non-interactive range (default 30)")
+    p.add_argument(
+        "--rx-timeout-ms",
+        type=float,
+        default=None,
+        help="floor of the servo reply timeout in ms (default: the SDK's ~34 ms; raise on a loaded host)",
+    )
+    p.add_argument("--json", action="store_true", help="print the result as JSON")
+    p.set_defaults(func=_calibrate)
+
+    p = cli.add(
+        "wrench",
+        "setup-servo",
+        help="first-time setup of one XL330 servo: give it its forearm id and the bus baud",
+        description=SETUP_DESCRIPTION,
+        epilog=SETUP_EPILOG,
+    )
+    p.add_argument(
+        "--id",
+        type=int,
+        dest="servo_id",
+        default=None,
+        help="id to give the servo (the forearm uses 1, 2, 3, 4); required unless --scan",
+    )
+    p.add_argument(
+        "--baud",
+        type=int,
+        default=1_000_000,
+        help="baud to set, bps (default 1000000, the forearm default; 2000000/3000000/4000000 allowed)",
+    )
+    p.add_argument("--port", help="serial port of the U2D2 (default: find by USB VID:PID)")
+    p.add_argument(
+        "--scan",
+        action="store_true",
+        help="only list every servo found at every baud (id, model, firmware, baud); writes nothing",
+    )
+    p.add_argument("--dry-run", action="store_true", help="scan and print the plan; write nothing")
+    p.add_argument(
+        "--scan-ids",
+        type=id_set,
+        default=None,
+        help="ping only these ids, e.g. 1-4 or 1,3 (about 34 ms per silent id and baud); "
+        "default: a broadcast ping, which finds any id (about 10 s for the 7 bauds)",
+    )
+    p.add_argument(
+        "--scan-bauds",
+        type=int_list,
+        default=None,
+        help="bauds to scan, comma-separated (default all XL330 bauds: 9600,57600,115200,"
+        "1000000,2000000,3000000,4000000)",
+    )
+    p.add_argument(
+        "--rx-timeout-ms",
+        type=float,
+        default=None,
+        help="floor of the servo reply timeout in ms (default: the SDK's ~34 ms; raise on a loaded host)",
+    )
+    p.add_argument("--json", action="store_true", help="print the result as one JSON object")
+    p.set_defaults(func=_setup_servo)
