@@ -2,13 +2,21 @@
 
 Configs are plain dataclasses. `from_mapping` builds one from a dict (parsed
 from JSON or TOML), checking every field against its annotation, so a typo or a
-wrong type is reported as e.g. ``wrench.kappa.fy: expected a number, got 'x'``.
+wrong type is reported as e.g. ``wrench.kappa_fx_deg_per_n: expected a number, got 'x'``.
+
+Every number must be finite. A field declared with `bounded(default, lo, hi)`
+carries its allowed range (and unit) in its metadata; `check_fields` enforces
+it, and `from_mapping` calls it, so a config file, a CLI flag that fills a
+dataclass, and code that builds one directly all go through the same check.
+Safety settings (staleness budgets, ramp times, servo ranges, duties) are
+declared with an upper bound too, so a typo cannot switch the safety off.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import tomllib
 import types
 import typing
@@ -19,20 +27,102 @@ from glovity.errors import ConfigError
 
 T = TypeVar("T")
 
+# Nesting deeper than this in a config file is refused (a crafted file must not exhaust the stack).
+MAX_DEPTH = 32
+
+
+def bounded(default: Any, lo: float | None = None, hi: float | None = None, unit: str = "", **kwargs) -> Any:
+    """A dataclass field with an allowed closed range [lo, hi] (None: open on that side) and a unit."""
+    md = dict(kwargs.pop("metadata", {}) or {})
+    md["range"] = (lo, hi)
+    md["unit"] = unit
+    if callable(default) and not isinstance(default, (int, float)):
+        return dataclasses.field(default_factory=default, metadata=md, **kwargs)
+    return dataclasses.field(default=default, metadata=md, **kwargs)
+
+
+def short_repr(value: Any, limit: int = 40) -> str:
+    """repr() cut to `limit` characters, so a pathological value cannot flood an error message."""
+    r = repr(value)
+    return r if len(r) <= limit else r[: limit - 3] + "..."
+
+
+def _describe_range(lo, hi, unit: str) -> str:
+    u = f" {unit}" if unit else ""
+    if lo is not None and hi is not None:
+        return f"{lo:g}..{hi:g}{u}"
+    if lo is not None:
+        return f">= {lo:g}{u}"
+    return f"<= {hi:g}{u}"
+
+
+def check_number(value: Any, where: str, lo: float | None = None, hi: float | None = None, unit: str = "") -> None:
+    """Finite, and inside [lo, hi] when given; else a ConfigError naming `where`, the value and the range."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        return
+    if isinstance(value, float) and not math.isfinite(value):
+        raise ConfigError(f"{where}: must be a finite number, got {value!r}")
+    if (lo is not None and value < lo) or (hi is not None and value > hi):
+        raise ConfigError(f"{where}: {short_repr(value)} is out of range (allowed: {_describe_range(lo, hi, unit)})")
+
+
+def check_fields(obj: Any, where: str = "") -> None:
+    """Check every number of dataclass `obj` (and nested lists/tuples/dicts of numbers) for finiteness
+    and its `bounded` range. Nested dataclasses are checked too."""
+    prefix = f"{where}." if where else ""
+    for f in dataclasses.fields(obj):
+        value = getattr(obj, f.name, None)
+        lo, hi = f.metadata.get("range", (None, None))
+        unit = f.metadata.get("unit", "")
+        _check_tree(value, f"{prefix}{f.name}", lo, hi, unit, 0)
+
+
+def _check_tree(value: Any, where: str, lo, hi, unit: str, depth: int) -> None:
+    if depth > MAX_DEPTH:
+        raise ConfigError(f"{where}: nested deeper than {MAX_DEPTH} levels")
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        check_fields(value, where)
+    elif isinstance(value, (list, tuple)):
+        for i, v in enumerate(value):
+            _check_tree(v, f"{where}[{i}]", lo, hi, unit, depth + 1)
+    elif isinstance(value, dict):
+        for k, v in value.items():
+            _check_tree(v, f"{where}.{k}", lo, hi, unit, depth + 1)
+    else:
+        check_number(value, where, lo, hi, unit)
+
 
 def load_file(path: str | Path) -> dict:
-    """Read a JSON or TOML file into a dict; errors name the file."""
+    """Read a JSON or TOML file into a dict; any problem is a ConfigError naming the file."""
     p = Path(path)
     try:
-        text = p.read_text()
+        text = p.read_bytes().decode("utf-8")
     except OSError as exc:
-        raise ConfigError(f"cannot read config file {p}: {exc.strerror}") from exc
+        raise ConfigError(f"cannot read config file {p}: {exc.strerror or exc}") from exc
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"config file {p} is not UTF-8 text (byte {exc.start}): is it the right file?") from exc
+    kind = "TOML" if p.suffix == ".toml" else "JSON"
     try:
-        if p.suffix == ".toml":
-            return tomllib.loads(text)
-        return json.loads(text)
-    except (ValueError, tomllib.TOMLDecodeError) as exc:
-        raise ConfigError(f"config file {p} is not valid {p.suffix[1:] or 'JSON'}: {exc}") from exc
+        data = tomllib.loads(text) if kind == "TOML" else json.loads(text)
+    except RecursionError:
+        raise ConfigError(f"config file {p}: nested too deeply to be a config") from None
+    except (ValueError, OverflowError, tomllib.TOMLDecodeError) as exc:
+        raise ConfigError(f"config file {p} is not valid {kind}: {exc}") from exc
+    if not isinstance(data, dict):
+        raise ConfigError(f"config file {p}: the top level must be a table/object, got {type(data).__name__}")
+    _check_depth(data, str(p), 0)
+    return data
+
+
+def _check_depth(value: Any, where: str, depth: int) -> None:
+    if depth > MAX_DEPTH:
+        raise ConfigError(f"{where}: nested deeper than {MAX_DEPTH} levels")
+    if isinstance(value, dict):
+        for v in value.values():
+            _check_depth(v, where, depth + 1)
+    elif isinstance(value, list):
+        for v in value:
+            _check_depth(v, where, depth + 1)
 
 
 def _check(value: Any, tp: Any, where: str) -> Any:
@@ -78,7 +168,13 @@ def _check(value: Any, tp: Any, where: str) -> Any:
     if tp is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ConfigError(f"{where}: expected a number, got {value!r}")
-        return float(value)
+        try:
+            out = float(value)
+        except OverflowError:
+            raise ConfigError(f"{where}: {short_repr(value)} is too large for a number") from None
+        if not math.isfinite(out):
+            raise ConfigError(f"{where}: must be a finite number, got {value!r}")
+        return out
     if tp is int:
         if isinstance(value, bool) or not isinstance(value, int):
             raise ConfigError(f"{where}: expected an integer, got {value!r}")
@@ -91,7 +187,9 @@ def _check(value: Any, tp: Any, where: str) -> Any:
         if not isinstance(value, str):
             raise ConfigError(f"{where}: expected a string, got {value!r}")
         return value
-    return value
+    if isinstance(tp, type) and isinstance(value, tp):
+        return value
+    raise ConfigError(f"{where}: expected {getattr(tp, '__name__', tp)}, got {value!r}")
 
 
 def from_mapping(cls: type[T], data: dict, where: str = "") -> T:
@@ -112,6 +210,9 @@ def from_mapping(cls: type[T], data: dict, where: str = "") -> T:
         obj = cls(**kwargs)
     except TypeError as exc:
         raise ConfigError(f"{where or cls.__name__}: {exc}") from exc
+    except ConfigError as exc:  # raised by a __post_init__ check
+        raise ConfigError(f"{where + '.' if where else ''}{exc}") from exc
+    check_fields(obj, where)
     validate = getattr(obj, "validate", None)
     if callable(validate):
         try:
@@ -132,11 +233,21 @@ def to_mapping(obj: Any) -> Any:
     return obj
 
 
-def load(cls: type[T], path: str | Path, section: str | None = None) -> T:
-    """Load `cls` from a JSON/TOML file (optionally one top-level section)."""
+def load(cls: type[T], path: str | Path, section: str | None = None, section_optional: bool = False) -> T:
+    """Load `cls` from a JSON/TOML file (optionally one top-level section).
+
+    A missing `section` is an error naming the file and the sections it has,
+    unless `section_optional` (then `cls`'s defaults are used).
+    """
     data = load_file(path)
     if section is not None:
-        data = data.get(section, {})
+        if section not in data:
+            if not section_optional:
+                have = ", ".join(sorted(data)) or "none"
+                raise ConfigError(f"{path}: no [{section}] section (sections in the file: {have})")
+            data = {}
+        else:
+            data = data[section]
     try:
         return from_mapping(cls, data, section or "")
     except ConfigError as exc:

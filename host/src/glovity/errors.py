@@ -21,6 +21,15 @@ class DeviceNotFound(DeviceError):
     """No device matched (USB VID:PID scan or an explicit port)."""
 
 
+class DeviceBusy(DeviceError):
+    """The port is held by another process (named in the message and in `holders`)."""
+
+    def __init__(self, message: str, port: str = "", holders: list[tuple[int, str]] | None = None):
+        super().__init__(message)
+        self.port = port
+        self.holders = holders or []
+
+
 class StaleStream(DeviceError):
     """A stream stopped delivering valid data for longer than its budget."""
 
