@@ -122,6 +122,9 @@ class Twin:
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
         self.error: BaseException | None = None
+        self._link_path: str | None = None  # stable path (symlink) that survives unplug/replug
+        self._link_dir: str | None = None
+        self._plug_lock = threading.Lock()
 
     # -- subclass hooks -------------------------------------------------
     def on_rx(self, data: bytes, now_s: float) -> None:  # pragma: no cover - hook
@@ -137,9 +140,69 @@ class Twin:
     # -- lifecycle --------------------------------------------------------
     @property
     def path(self) -> str:
+        """The path a client opens: the stable symlink when enabled, else the pty itself."""
+        if self._link_path is not None:
+            return self._link_path
         if self.port.path is None:
             raise RuntimeError("twin not started")
         return self.port.path
+
+    # -- fault injection shared by every twin ------------------------------
+    def use_stable_path(self, link_path: str | None = None) -> str:
+        """Serve through a symlink that keeps its name across unplug()/replug(), like a udev
+        by-id path of a USB adapter (a pty's own number changes when it is recreated).
+        Call before start(); returns the path."""
+        if link_path is None:
+            import tempfile
+
+            self._link_dir = tempfile.mkdtemp(prefix=f"glovity-{self.device}-")
+            link_path = os.path.join(self._link_dir, f"tty-{self.device}")
+        self._link_path = link_path
+        return link_path
+
+    def _point_link(self) -> None:
+        if self._link_path is None or self.port.path is None:
+            return
+        tmp = self._link_path + ".new"
+        try:
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
+        os.symlink(self.port.path, tmp)
+        os.replace(tmp, self._link_path)  # atomic re-point
+
+    def unplug(self) -> None:
+        """The device vanishes: the pty closes (the client's reads and writes fail) and the path is gone."""
+        with self._plug_lock:
+            if self._link_path is not None:
+                try:
+                    os.unlink(self._link_path)
+                except FileNotFoundError:
+                    pass
+            self.port.close()
+
+    def replug(self) -> str:
+        """The device comes back on the same (stable) path, with a fresh pty behind it."""
+        with self._plug_lock:
+            if not self.port.is_open:
+                self.port.open()
+            self._point_link()
+            self.on_replug()
+        return self.path
+
+    def on_replug(self) -> None:  # pragma: no cover - hook
+        """Subclass hook: reset protocol state as a power-cycled device would."""
+
+    @property
+    def plugged(self) -> bool:
+        return self.port.is_open
+
+    def inject_garbage(self, n_bytes: int, seed: int | None = None) -> int:
+        """Send `n_bytes` of random bytes to the client (line noise, a babbling device)."""
+        import random
+
+        rng = random.Random(seed)
+        return self.send(bytes(rng.randrange(256) for _ in range(n_bytes)))
 
     def info(self) -> dict:
         return {"device": self.device, "port": self.path, **self.settings()}
@@ -148,6 +211,7 @@ class Twin:
         if self._thread is not None:
             return self.path
         self.port.open()
+        self._point_link()
         self._stop.clear()
         self._thread = threading.Thread(target=self._run, name=f"twin-{self.device}", daemon=True)
         self._thread.start()
@@ -159,6 +223,17 @@ class Twin:
             self._thread.join(timeout=2.0)
             self._thread = None
         self.port.close()
+        if self._link_path is not None:
+            for path in (self._link_path, self._link_path + ".new"):
+                try:
+                    os.unlink(path)
+                except OSError:
+                    pass
+            if self._link_dir is not None:
+                try:
+                    os.rmdir(self._link_dir)
+                except OSError:
+                    pass
 
     def __enter__(self):
         self.start()
@@ -168,7 +243,13 @@ class Twin:
         self.stop()
 
     def send(self, data: bytes) -> int:
-        return self.port.write(data)
+        """Bytes to the client; nothing (0) while unplugged."""
+        if not self.port.is_open:
+            return 0
+        try:
+            return self.port.write(data)
+        except OSError:
+            return 0  # unplugged under our feet
 
     def _run(self) -> None:
         next_tick = time.monotonic()
@@ -179,7 +260,16 @@ class Twin:
                     timeout = max(0.0, min(next_tick - now, 0.05))
                 else:
                     timeout = 0.05
-                data = self.port.read(timeout)
+                if not self.port.is_open:  # unplugged: a dead device neither reads nor ticks
+                    self._stop.wait(0.005)
+                    next_tick = time.monotonic()
+                    continue
+                try:
+                    data = self.port.read(timeout)
+                except OSError:
+                    if not self.port.is_open:
+                        continue  # closed by unplug() while we waited
+                    raise
                 now = time.monotonic()
                 if data:
                     self.on_rx(data, now)
