@@ -1,4 +1,12 @@
-"""Find devices by USB VID:PID so nobody hard-codes /dev/ttyUSB0."""
+"""Find devices by USB VID:PID (and, for look-alike adapters, by serial number) so nobody hard-codes
+/dev/ttyUSB0.
+
+The U2D2, the FT300's and the RH56's USB-RS485 adapters all carry FTDI ids, so
+on the full rig VID:PID alone cannot tell them apart. `glovity ports --assign`
+saves, once, which adapter (by its USB serial number) is which device role;
+`resolve_port` then finds each device by role without writing a byte to any
+adapter. An explicit --port (or a rig config port) always wins.
+"""
 
 from __future__ import annotations
 
@@ -55,3 +63,82 @@ def find_port(ids: list[UsbId] | UsbId, device: str, hint: str = "") -> str:
         listing = ", ".join(f"{p.device} (serial {p.serial_number})" for p in found)
         raise DeviceNotFound(f"more than one {device} matches VID:PID {wanted}: {listing}; pass --port PATH to choose")
     return found[0].device
+
+
+ROLES = ("glove", "forearm", "ft300", "rh56")
+
+
+def assignments_path():
+    from glovity import storage
+
+    return storage.data_dir() / "ports.json"
+
+
+def load_assignments() -> dict[str, dict]:
+    """{role: {"serial": ..., ...}} as saved by `glovity ports --assign`."""
+    import json
+
+    from glovity.errors import ConfigError
+
+    path = assignments_path()
+    try:
+        data = json.loads(path.read_text())
+    except FileNotFoundError:
+        return {}
+    except (OSError, ValueError) as exc:
+        raise ConfigError(
+            f"{path}: unreadable port assignments ({exc}); fix or delete it, then run `glovity ports --assign`"
+        ) from exc
+    roles = data.get("roles", {}) if isinstance(data, dict) else {}
+    if not isinstance(roles, dict):
+        raise ConfigError(f"{path}: 'roles' must be a table; run `glovity ports --assign` again")
+    return {r: v for r, v in roles.items() if isinstance(v, dict) and isinstance(v.get("serial"), str)}
+
+
+def save_assignments(roles: dict[str, dict]) -> str:
+    from glovity import storage
+
+    unknown = sorted(set(roles) - set(ROLES))
+    if unknown:
+        raise ValueError(f"unknown device role(s) {unknown}; roles are {', '.join(ROLES)}")
+    return str(storage.save_json(assignments_path(), {"roles": roles}))
+
+
+def resolve_port(role: str, explicit: str | None, ids: list[UsbId] | UsbId, device: str, hint: str = "") -> str:
+    """The port of device `role`: `explicit` if given; else the adapter assigned to the role by USB
+    serial number; else the single VID:PID match not assigned to another role. Only USB descriptors
+    are read: nothing is written to any adapter."""
+    from serial.tools import list_ports
+
+    if explicit:
+        return explicit
+    ids = [ids] if isinstance(ids, UsbId) else ids
+    ports = list(list_ports.comports())
+    assigned = load_assignments()
+    mine = assigned.get(role)
+    if mine is not None:
+        for p in ports:
+            if p.serial_number == mine["serial"]:
+                return p.device
+        seen = ", ".join(f"{p.device} (serial {p.serial_number})" for p in ports if p.vid) or "none"
+        raise DeviceNotFound(
+            f"no {device} found: the adapter assigned to it (USB serial {mine['serial']}) is not connected "
+            f"(USB serial ports seen: {seen}). Plug it in, pass --port PATH, or run `glovity ports --assign` "
+            "if you replaced the adapter"
+        )
+    others = {v["serial"] for r, v in assigned.items() if r != role}
+    found = [p for p in ports if _matches(p, ids) and p.serial_number not in others]
+    wanted = " or ".join(str(i) for i in ids)
+    if len(found) == 1:
+        return found[0].device
+    if not found:
+        seen = ", ".join(f"{p.device} ({p.vid:04x}:{p.pid:04x})" if p.vid else p.device for p in ports) or "none"
+        raise DeviceNotFound(
+            f"no {device} found: no USB serial port with VID:PID {wanted} (ports seen: {seen}). "
+            "Plug it in and check `glovity ports`, or pass --port PATH" + (f". {hint}" if hint else "")
+        )
+    listing = ", ".join(f"{p.device} (serial {p.serial_number})" for p in found)
+    raise DeviceNotFound(
+        f"more than one adapter could be the {device} (VID:PID {wanted}): {listing}. Run `glovity ports --assign` "
+        "once to save which adapter is which device, or pass --port PATH"
+    )
