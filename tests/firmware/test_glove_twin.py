@@ -170,7 +170,7 @@ def test_cli_twin_glove_prints_its_port_and_serves_until_sigterm():
             assert link.wait_state(2.0) is not None
     finally:
         p.send_signal(signal.SIGTERM)
-        assert p.wait(10) == 0
+        assert p.wait(10) == 130  # stopped by a signal, like every glovity command
 
 
 def test_cli_calibrate_hall_on_the_twin_and_readdress_dry_run(capsys):

@@ -260,7 +260,7 @@ def test_calibrate_non_interactive_captures_present_positions_as_neutral(twin, c
             "calibrate",
             "--port",
             twin.path,
-            "--non-interactive",
+            "--yes",
             "--half-range-deg",
             "20",
             "--device-id",

@@ -249,4 +249,4 @@ def test_glovity_twin_forearm_prints_its_settings_serves_the_sdk_and_stops_on_si
     finally:
         proc.send_signal(signal.SIGINT)
         rc = proc.wait(timeout=10)
-    assert rc == 0
+    assert rc == 130  # Ctrl-C exits 130 everywhere

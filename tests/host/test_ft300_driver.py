@@ -326,7 +326,7 @@ def test_cli_twin_prints_its_settings_and_monitor_reads_it_as_json(tmp_path):
         assert recs[-1]["frames"] > 10 and recs[-1]["stale"] is False
     finally:
         proc.send_signal(signal.SIGINT)
-        assert proc.wait(timeout=5) == 0
+        assert proc.wait(timeout=5) == 130  # Ctrl-C exits 130 everywhere
 
 
 def test_port_search_probes_several_adapters_and_picks_the_ft300():

@@ -20,19 +20,26 @@ def test_monitor_json_prints_one_decoded_state_per_line(capsys):
     assert all(first["imu_ok"].values())
 
 
-def test_monitor_table_shows_state_and_link_stats():
+class _Terminal(io.StringIO):
+    def isatty(self) -> bool:
+        return True
+
+
+def test_monitor_table_shows_state_and_link_stats_and_clears_the_screen_only_on_a_terminal():
     twin = GloveTwin()
     port = twin.start()
     try:
         with GloveLink(GloveLinkConfig(port=port)) as link:
-            out = io.StringIO()
-            stats = monitor(link, 0.5, False, out=out)
+            tty, pipe = _Terminal(), io.StringIO()
+            stats = monitor(link, 0.3, False, out=tty)
+            monitor(link, 0.3, False, out=pipe)
             table = render_table(link.latest(), stats)
     finally:
         twin.stop()
-    assert "\x1b[H\x1b[2J" in out.getvalue()  # refreshing screen
+    assert "\x1b[H\x1b[2J" in tty.getvalue()  # refreshing screen on a terminal
+    assert "\x1b" not in pipe.getvalue() and "rate" in pipe.getvalue()  # plain tables into a pipe or a log
     assert "rate" in table and "pinch" in table and "hand:ok" in table and port in table
-    assert stats["drops"] == 0
+    assert stats["drops"] == 0 and stats["interrupted"] is False
 
 
 def test_glove_only_demo_runs_on_the_twin_and_reports_zero_drops(capsys):

@@ -263,7 +263,7 @@ def test_twin_rh56_cli_prints_port_baud_and_hand_id_then_serves():
             assert h.read_angles() == (1000,) * 6
     finally:
         proc.send_signal(signal.SIGINT)
-        assert proc.wait(timeout=10) == 0
+        assert proc.wait(timeout=10) == 130  # Ctrl-C exits 130 everywhere
 
 
 # -- read placement: FrameClock (injected times, no wall clock) ---------------------

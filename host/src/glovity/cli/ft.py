@@ -6,7 +6,9 @@ from __future__ import annotations
 import json
 import time
 
-from glovity.cli._args import SENSOR_DOWN_RPY, float_vector
+from glovity.cli import _args as A
+from glovity.cli._args import SENSOR_DOWN_RPY
+from glovity.cli._view import show
 
 
 FT_EPILOG = """\
@@ -41,8 +43,8 @@ def _monitor(args) -> int:
 
     g = gravity_in_sensor(rotation_from_rpy_deg(args.orientation_rpy_deg))
     t_end = None if args.duration_s is None else time.monotonic() + args.duration_s
-    period = 1.0 / max(args.print_hz, 0.1)
-    with FT300(FT300Config(port=args.port)) as ft:
+    period = 1.0 / args.print_hz
+    with FT300(A.config_from_flags(FT300Config, "ft300", port=args.port)) as ft:
         tare, tare_path = _load_tare(ft.serial_number, args.tare_file)
         if not args.json:
             print(
@@ -74,7 +76,7 @@ def _monitor(args) -> int:
                 print(json.dumps(rec), flush=True)
             else:
                 lines = [
-                    "\x1b[H\x1b[2J" + f"FT300 {ft.serial_number} on {ft.port}   Ctrl-C to stop",
+                    f"FT300 {ft.serial_number} on {ft.port}   Ctrl-C to stop",
                     f"{'':14}{'fx_n':>9} {'fy_n':>9} {'fz_n':>9} {'tx_nm':>9} {'ty_nm':>9} {'tz_nm':>9}",
                     f"{'raw':14}{_fmt(raw)}",
                     f"{'compensated':14}{_fmt(comp) if comp is not None else '(no tare saved for this serial)'}",
@@ -82,8 +84,18 @@ def _monitor(args) -> int:
                     f"resyncs {st['resyncs']}  dropped bytes {st['dropped_bytes']}  restarts {st['restarts']}",
                     ("STALE" if st["stale"] else "ok") + ("  SATURATED" if s is not None and s.saturated else ""),
                 ]
-                print("\n".join(lines), flush=True)
+                show("\n".join(lines))
     return 0
+
+
+def add_orientation(p) -> None:
+    p.add_argument(
+        "--orientation-rpy-deg",
+        type=A.float_vector(3, lo=-360.0, hi=360.0, unit="deg"),
+        default=list(SENSOR_DOWN_RPY),
+        help="sensor orientation in the arm base frame for payload compensation, roll,pitch,yaw "
+        "degrees, each -360..360 (default 180,0,0: tool pointing down)",
+    )
 
 
 def register(cli) -> None:
@@ -96,16 +108,14 @@ def register(cli) -> None:
         "the frame rate and the parser's fault counters (CRC errors, resyncs, dropped bytes, restarts).",
         epilog=FT_EPILOG,
     )
-    p.add_argument("--port", help="serial port of the FT300 (default: find the FTDI adapter by VID:PID)")
+    p.add_argument("--port", type=A.PORT, help="serial port of the FT300 (default: find the FTDI adapter by VID:PID)")
     p.add_argument("--json", action="store_true", help="print one JSON object per line instead of a table")
-    p.add_argument("--duration-s", type=float, default=None, help="stop after this many seconds (default: Ctrl-C)")
-    p.add_argument("--print-hz", type=float, default=10.0, help="display/JSON rate (default 10)")
+    A.add_duration(p)
+    A.add_print_hz(p, 10.0)
+    add_orientation(p)
     p.add_argument(
-        "--orientation-rpy-deg",
-        type=float_vector(3, "--orientation-rpy-deg"),
-        default=list(SENSOR_DOWN_RPY),
-        help="sensor orientation in the arm base frame for payload compensation, roll,pitch,yaw "
-        "degrees (default 180,0,0: tool pointing down)",
+        "--tare-file",
+        type=A.existing_file,
+        help="tare JSON to use (default: the one saved for this sensor's serial)",
     )
-    p.add_argument("--tare-file", help="tare JSON to use (default: the one saved for this sensor's serial)")
     p.set_defaults(func=_monitor)

@@ -12,6 +12,8 @@ import time
 from contextlib import contextmanager
 from pathlib import Path
 
+from glovity.cli import _args as A
+from glovity.cli._view import show
 
 FINGERS = ("index", "middle", "ring", "little")
 
@@ -23,7 +25,9 @@ ERMS = ("thumb", "index", "middle", "ring", "little")
 
 
 def add_port_args(p) -> None:
-    p.add_argument("--port", help="glove serial port or pyserial URL (default: find by USB VID:PID 303a:4001)")
+    p.add_argument(
+        "--port", type=A.PORT, help="glove serial port or pyserial URL (default: find by USB VID:PID 303a:4001)"
+    )
     p.add_argument(
         "--twin",
         action="store_true",
@@ -43,7 +47,12 @@ def open_link(args, **cfg):
 
         twin = GloveTwin()
         port = twin.start()
-    link = GloveLink(GloveLinkConfig(port=port, **cfg))
+    try:
+        link = GloveLink(A.config_from_flags(GloveLinkConfig, "glove", port=port, **cfg))
+    except BaseException:
+        if twin is not None:
+            twin.stop()
+        raise
     try:
         link.connect()
         yield link
@@ -84,10 +93,12 @@ def render_table(state, stats) -> str:
 
 
 def monitor(link, duration_s: float | None, as_json: bool, out=None, refresh_s: float = 0.1) -> dict:
-    """Live view until duration_s (or Ctrl-C); returns the final stats."""
+    """Live view until duration_s (or Ctrl-C); returns the final stats, with "interrupted": True
+    when Ctrl-C (or SIGTERM) ended it."""
     out = out or sys.stdout
     t_end = None if duration_s is None else time.monotonic() + duration_s
     last_seq = None
+    interrupted = False
     try:
         while t_end is None or time.monotonic() < t_end:
             if as_json:
@@ -98,39 +109,60 @@ def monitor(link, duration_s: float | None, as_json: bool, out=None, refresh_s: 
                     out.flush()
             else:
                 time.sleep(refresh_s)
-                out.write("\x1b[H\x1b[2J" + render_table(link.latest(), link.stats) + "\n")
-                out.flush()
+                show(render_table(link.latest(), link.stats), out)
     except KeyboardInterrupt:
-        pass
-    return link.stats
+        interrupted = True
+    return {**link.stats, "interrupted": interrupted}
 
 
 def _cmd_monitor(args) -> int:
     with open_link(args) as link:
-        stats = monitor(link, args.duration_s, args.json)
+        stats = monitor(link, args.duration_s, args.json, refresh_s=1.0 / args.print_hz)
     if not args.json:
         print(f"\n{stats['states']} states at {stats['rate_hz']} Hz, drops {stats['drops']}, gaps {stats['gaps']}")
-    return 0
+    return 130 if stats["interrupted"] else 0
+
+
+def selftest_failures(rep: dict) -> list[str]:
+    """The checks of a STATUS self-test report that failed, by name (empty: all passed)."""
+
+    def missing(mask_key: str, names) -> list[str]:
+        mask = int(rep.get(mask_key, 0))
+        return [n for i, n in enumerate(names) if not mask >> i & 1]
+
+    failed = [
+        f"{k} ({', '.join(bad)})"
+        for k, names in (("imu_present", IMUS), ("imu_sane", IMUS), ("erm_ok", ERMS))
+        if (bad := missing(k, names))
+    ]
+    if not rep.get("hall_ok"):
+        failed.append(f"hall_ok (reads {rep.get('hall_uv')} uV)")
+    return failed
 
 
 def _cmd_selftest(args) -> int:
     with open_link(args) as link:
         rep = link.selftest()
+    failed = selftest_failures(rep)
     if args.json:
-        print(json.dumps(rep))
-        return 0 if rep["hall_ok"] and rep["imu_present"] == 63 else 1
-    for k, v in rep.items():
-        if k in ("imu_present", "imu_sane"):
-            v = ", ".join(f"{n}:{'ok' if int(v) >> i & 1 else 'FAIL'}" for i, n in enumerate(IMUS))
-        print(f"{k:12} {v}")
-    return 0 if rep["hall_ok"] and rep["imu_present"] == 63 else 1
+        print(json.dumps({**rep, "failed": failed}))
+    else:
+        for k, v in rep.items():
+            if k in ("imu_present", "imu_sane"):
+                v = ", ".join(f"{n}:{'ok' if int(v) >> i & 1 else 'FAIL'}" for i, n in enumerate(IMUS))
+            elif k == "erm_ok":
+                v = ", ".join(f"{n}:{'ok' if int(v) >> i & 1 else 'FAIL'}" for i, n in enumerate(ERMS))
+            print(f"{k:12} {v}")
+    if failed:
+        print(f"glovity: error: glove self-test FAILED: {'; '.join(failed)}", file=sys.stderr)
+        return 1
+    return 0
 
 
 def _cmd_config(args) -> int:
     with open_link(args) as link:
         if args.value is not None:
-            value = json.loads(args.value)
-            got = link.config_set(args.key, value)
+            got = link.config_set(args.key, args.value)
             if args.save:
                 link.config_save()
         else:
@@ -176,7 +208,7 @@ def _cmd_calibrate(args) -> int:
     from glovity.paths.retarget import CALIBRATION_STEPS, save_calibration
 
     def before_step(step, text):
-        if args.no_prompt:
+        if args.yes:
             time.sleep(args.wait_s)
         else:
             input("    press Enter when you hold the pose... ")
@@ -244,6 +276,9 @@ def _calibrate_hall(args) -> int:
 
 
 def _cmd_haptics_test(args) -> int:
+    from glovity.errors import DeviceError
+    from glovity.runtime.readback import glove_erms_after_off
+
     off = (0.0,) * 5
     with open_link(args) as link:
         try:
@@ -259,15 +294,12 @@ def _cmd_haptics_test(args) -> int:
                 time.sleep(args.gap_s)
         finally:
             link.send_haptics(off)
-    print("all ERMs off")
+        applied = glove_erms_after_off(link)
+    if applied is None or any(applied):
+        seen = "no STATE frame" if applied is None else " ".join(f"{d:.2f}" for d in applied)
+        raise DeviceError(f"glove on {link.port}: ERMs not confirmed off (applied duty read back: {seen})")
+    print(f"all ERMs off (applied duty read back from the glove: {' '.join(f'{d:.2f}' for d in applied)})")
     return 0
-
-
-def _addr(text: str) -> int:
-    v = int(text, 0)
-    if not 0x08 <= v <= 0x77:
-        raise ValueError(f"I2C address {text} outside 0x08..0x77")
-    return v
 
 
 def readdress_command(port: str, old: int, new: int, bus: int) -> list[str]:
@@ -280,14 +312,11 @@ def readdress_command(port: str, old: int, new: int, bus: int) -> list[str]:
 
 
 def _readdress(args) -> int:
-    try:
-        old, new = _addr(args.from_addr), _addr(args.to_addr)
-    except ValueError as exc:
-        print(f"glovity: {exc}", file=sys.stderr)
-        return 2
+    from glovity.errors import ConfigError
+
+    old, new = args.from_addr, args.to_addr
     if old == new:
-        print("glovity: --from and --to are the same address", file=sys.stderr)
-        return 2
+        raise ConfigError(f"--from and --to are the same address (0x{old:02x}): give the new address with --to")
     port = args.port
     if port is None and not args.dry_run:
         from glovity.devices.usb import GLOVE, find_port
@@ -322,10 +351,9 @@ def register(cli) -> None:
         "A refreshing table for people, or one JSON object per state frame with --json.",
     )
     add_port_args(p)
-    p.add_argument("--json", action="store_true", help="one JSON object per line instead of the table")
-    p.add_argument(
-        "--duration-s", type=float, default=None, help="stop after this many seconds (default: until Ctrl-C)"
-    )
+    p.add_argument("--json", action="store_true", help="one JSON object per state frame instead of the table")
+    A.add_duration(p)
+    A.add_print_hz(p, 10.0, "table refresh rate (--json prints every state frame)")
     p.set_defaults(func=_cmd_monitor)
 
     p = cli.add(
@@ -333,10 +361,10 @@ def register(cli) -> None:
         "selftest",
         help="run the glove's self-test and print the report",
         description="Ask the firmware to run its self-test (IMU presence and sanity, Hall range,\n"
-        "ERM channels) and print the STATUS report. Exit code 1 if anything failed.",
+        "ERM channels) and print the STATUS report. Exit code 1 if any check failed (named on stderr).",
     )
     add_port_args(p)
-    p.add_argument("--json", action="store_true")
+    p.add_argument("--json", action="store_true", help="print the report (and the failed checks) as JSON")
     p.set_defaults(func=_cmd_selftest)
 
     p = cli.add(
@@ -347,8 +375,10 @@ def register(cli) -> None:
         "Example: glovity glove config erm.watchdog_ms 250 --save",
     )
     add_port_args(p)
-    p.add_argument("key", help="dotted key, e.g. pinch.h_low_uv")
-    p.add_argument("value", nargs="?", help="JSON value to set (omit to read)")
+    p.add_argument("key", type=A.config_key, help="dotted key, e.g. hall.h_low_uv")
+    p.add_argument(
+        "value", nargs="?", type=A.json_value, help="JSON value to set: 250, 1.5, true, '\"text\"' (omit to read)"
+    )
     p.add_argument("--save", action="store_true", help="persist to the glove's flash (/config.json)")
     p.set_defaults(func=_cmd_config)
 
@@ -372,17 +402,19 @@ def register(cli) -> None:
         "$GLOVITY_HOME (default ~/.local/share/glovity)/calibration/glove-retarget/<glove id>.json. "
         "Prints the calibration as JSON.",
     )
-    p.add_argument("--port", help="glove port (default: find by USB VID:PID 303a:4001)")
-    p.add_argument("--twin", action="store_true", help="use an in-process glove twin")
-    p.add_argument("--glove-id", help="save under this id instead of the glove's own")
-    p.add_argument("--hold-s", type=float, default=1.0, help="capture time per pose (default 1 s)")
+    add_port_args(p)
+    p.add_argument("--glove-id", type=A.identifier, help="save under this id instead of the glove's own")
     p.add_argument(
-        "--no-prompt",
-        action="store_true",
-        help="do not wait for Enter: wait --wait-s before each capture (scripts, tests)",
+        "--hold-s", type=A.duration_s(60.0), default=1.0, help="capture time per pose, up to 60 s (default 1 s)"
     )
-    p.add_argument("--wait-s", type=float, default=2.0, help="with --no-prompt: delay before a capture")
-    p.add_argument("--dry-run", action="store_true", help="print the calibration without saving it")
+    A.add_yes(p, "do not wait for Enter: wait --wait-s before each capture (scripts, tests)", old="--no-prompt")
+    p.add_argument(
+        "--wait-s",
+        type=A.number(0.0, 600.0, "s"),
+        default=2.0,
+        help="with --yes: delay before a capture, 0..600 s (default 2)",
+    )
+    p.add_argument("--dry-run", action="store_true", help="change nothing: print the calibration without saving it")
     p.add_argument(
         "--skip-thumb-rotation",
         action="store_true",
@@ -399,9 +431,8 @@ def register(cli) -> None:
         "derives h_low = open + cal_low_frac*(pinched-open) and h_high = open + "
         "cal_high_frac*(pinched-open). --save stores them on the glove (/config.json).",
     )
-    p.add_argument("--port", help="glove serial port (default: find by USB VID:PID 303a:4001)")
-    p.add_argument("--twin", action="store_true", help="calibrate an in-process glove twin (scripted pinch)")
-    p.add_argument("--yes", action="store_true", help="do not wait for Enter between the steps")
+    add_port_args(p)
+    A.add_yes(p, "do not wait for Enter between the steps")
     p.add_argument("--save", action="store_true", help="store the thresholds on the glove (CONFIG_SAVE)")
     p.set_defaults(func=_calibrate_hall)
 
@@ -410,13 +441,14 @@ def register(cli) -> None:
         "haptics-test",
         help="pulse each ERM in turn (thumb, index, middle, ring, little)",
         description="Pulse every ERM motor through GloveLink.send_haptics, one after the other, "
-        "then turn them all off.",
+        "then turn them all off and confirm it from the applied duty the glove reports.",
     )
-    p.add_argument("--port", help="glove port (default: find by USB VID:PID 303a:4001)")
-    p.add_argument("--twin", action="store_true", help="use an in-process glove twin")
-    p.add_argument("--duty", type=float, default=0.8, help="pulse duty 0..1 (default 0.8)")
-    p.add_argument("--pulse-s", type=float, default=0.5, help="pulse length (default 0.5 s)")
-    p.add_argument("--gap-s", type=float, default=0.3, help="pause between ERMs (default 0.3 s)")
+    add_port_args(p)
+    p.add_argument("--duty", type=A.number(0.0, 1.0), default=0.8, help="pulse duty 0..1 (default 0.8)")
+    p.add_argument("--pulse-s", type=A.duration_s(10.0), default=0.5, help="pulse length, up to 10 s (default 0.5 s)")
+    p.add_argument(
+        "--gap-s", type=A.number(0.0, 10.0, "s"), default=0.3, help="pause between ERMs, 0..10 s (default 0.3 s)"
+    )
     p.set_defaults(func=_cmd_haptics_test)
 
     p = cli.add(
@@ -428,9 +460,11 @@ def register(cli) -> None:
         "`mpremote exec` (mpremote interrupts the streaming firmware by itself). "
         "Default plan: hand 0x50, thumb 0x51, index 0x52, middle 0x53, ring 0x54, little 0x55.",
     )
-    p.add_argument("--from", dest="from_addr", default="0x50", help="current address (default 0x50)")
-    p.add_argument("--to", dest="to_addr", required=True, help="new address, e.g. 0x51")
-    p.add_argument("--bus", type=int, default=0, choices=(0, 1), help="I2C controller (default 0)")
-    p.add_argument("--port", help="glove serial port (default: find by USB VID:PID 303a:4001)")
-    p.add_argument("--dry-run", action="store_true", help="print the mpremote command instead of running it")
+    p.add_argument("--from", dest="from_addr", type=A.i2c_address, default=0x50, help="current address (default 0x50)")
+    p.add_argument("--to", dest="to_addr", type=A.i2c_address, required=True, help="new address, 0x08..0x77, e.g. 0x51")
+    p.add_argument("--bus", type=A.integer(0, 1), default=0, help="I2C controller, 0 or 1 (default 0)")
+    p.add_argument("--port", type=A.PORT, help="glove serial port (default: find by USB VID:PID 303a:4001)")
+    p.add_argument(
+        "--dry-run", action="store_true", help="change nothing: print the mpremote command instead of running it"
+    )
     p.set_defaults(func=_readdress)

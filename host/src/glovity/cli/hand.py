@@ -9,6 +9,8 @@ import time
 from contextlib import ExitStack
 from types import SimpleNamespace
 
+from glovity.cli import _args as A
+from glovity.cli._view import show
 from glovity.cli.glove import open_link
 
 
@@ -24,17 +26,20 @@ OBJECTS = ("none", "cylinder", "card")
 def _hand_config(port, hand_id, baud):
     from glovity.devices.rh56.driver import RH56Config
 
-    return RH56Config(port=port, hand_id=hand_id, baud=baud)
+    return A.config_from_flags(RH56Config, "hand", port=port, hand_id=hand_id, baud=baud)
 
 
 def _add_hand_args(p, flag: str) -> None:
     p.add_argument(
         flag,
         dest="hand_port",
+        type=A.PORT,
         help="RS-485 adapter port of the RH56 (default: find an FTDI/CH340/CP210x adapter by USB VID:PID)",
     )
-    p.add_argument("--hand-id", type=int, default=1, help="RH56 hand id (default 1)")
-    p.add_argument("--baud", type=int, default=115200, help="RS-485 baud (default 115200)")
+    p.add_argument("--hand-id", type=A.integer(1, 254), default=1, help="RH56 hand id, 1..254 (default 1)")
+    p.add_argument(
+        "--baud", type=A.rh56_baud(), default=115200, help="RS-485 baud: 19200, 57600 or 115200 (default 115200)"
+    )
 
 
 def _virtual_object(name: str):
@@ -78,6 +83,7 @@ def _cmd_run(args) -> int:
     from glovity.devices.rh56.twin import RH56Twin
     from glovity.paths.hand_path import HandPath, HandPathConfig
     from glovity.paths.retarget import Retargeter, RetargetCalibration, load_calibration, load_profile
+    from glovity.runtime.readback import unrecovered
 
     pcfg = cfgmod.load(HandPathConfig, args.config) if args.config else HandPathConfig()
     if args.profile:
@@ -105,9 +111,10 @@ def _cmd_run(args) -> int:
         path = HandPath(link, HandBus(hand, pcfg.bus), Retargeter(profile, cal, pcfg.cutoff_hz), pcfg)
         stack.enter_context(path)
         t_end = None if args.duration_s is None else time.monotonic() + args.duration_s
+        interrupted = False
         try:
             while t_end is None or time.monotonic() < t_end:
-                time.sleep(0.1)
+                time.sleep(1.0 / args.print_hz)
                 st = path.status()
                 if args.json:
                     out.write(json.dumps(st) + "\n")
@@ -120,17 +127,27 @@ def _cmd_run(args) -> int:
                         f"{st['haptics_hz']} Hz",
                         "glove": f"{glove_id} on {link.port} {'STALE' if link.is_stale() else 'live'}",
                     }
-                    out.write("\x1b[H\x1b[2J" + render_hand(path.bus.feedback(), extra) + "\n")
+                    show(render_hand(path.bus.feedback(), extra), out)
+                    continue
                 out.flush()
-        except KeyboardInterrupt:
-            pass
+        except KeyboardInterrupt:  # Ctrl-C or SIGTERM: leave through the stack (ERMs off), then 130
+            interrupted = True
         final = path.status()
+        problems = unrecovered(link, hand)
+        if final["hand_lost"] or final["holding"]:
+            problems.append(
+                f"RH56 on {hand.port}: {'lost' if final['hand_lost'] else 'holding after a fault'}: {final['fault']}"
+            )
     if not args.json:
         print(
             f"\n{final['glove_frames']} glove frames, {final['bus_writes']} hand writes, "
             f"{final['bus_force_reads']} force reads, haptics {final['haptics_hz']} Hz"
         )
-    return 0
+    if problems:
+        for p in dict.fromkeys(problems):
+            print(f"glovity: error: not recovered: {p}", file=sys.stderr)
+        return 1
+    return 130 if interrupted else 0
 
 
 def _cmd_monitor(args) -> int:
@@ -146,7 +163,9 @@ def _cmd_monitor(args) -> int:
         if args.clear_error:
             hand.clear_error()
         t_end = None if args.duration_s is None else time.monotonic() + args.duration_s
+        period = 1.0 / args.print_hz
         fault = None
+        interrupted = False
         try:
             while t_end is None or time.monotonic() < t_end:
                 t0 = time.monotonic()
@@ -177,12 +196,12 @@ def _cmd_monitor(args) -> int:
                 else:
                     fb = HandFeedback(angles, forces, status, error, None, None, None, False, fault is not None, fault)
                     extra = {"temp_c": temp, "hand": f"id {args.hand_id} on {hand.port}"}
-                    out.write("\x1b[H\x1b[2J" + render_hand(fb, extra) + "\n")
+                    show(render_hand(fb, extra), out)
                 out.flush()
-                time.sleep(max(0.0, args.period_s - (time.monotonic() - t0)))
+                time.sleep(max(0.0, period - (time.monotonic() - t0)))
         except KeyboardInterrupt:
-            pass
-    return 0
+            interrupted = True
+    return 130 if interrupted else 0
 
 
 def register(cli) -> None:
@@ -195,7 +214,7 @@ def register(cli) -> None:
         "drive the glove's ERMs. A stale glove or a lost hand turns the ERMs off; a "
         "hand fault holds the last safe command. Ctrl-C stops with the ERMs off.",
     )
-    p.add_argument("--glove-port", help="glove port (default: find by USB VID:PID 303a:4001)")
+    p.add_argument("--glove-port", type=A.PORT, help="glove port (default: find by USB VID:PID 303a:4001)")
     _add_hand_args(p, "--hand-port")
     p.add_argument(
         "--twin", action="store_true", help="run the glove twin and the RH56 twin in-process instead of hardware"
@@ -206,10 +225,11 @@ def register(cli) -> None:
         default="cylinder",
         help="virtual object in the RH56 twin's hand with --twin (default cylinder)",
     )
-    p.add_argument("--profile", help="hand profile name or .json (default rh56_right)")
-    p.add_argument("--config", help="JSON/TOML file with HandPathConfig fields")
-    p.add_argument("--duration-s", type=float, help="stop after this many seconds (default: until Ctrl-C)")
-    p.add_argument("--json", action="store_true", help="one JSON status object per line (10 Hz)")
+    p.add_argument("--profile", type=A.text(), help="hand profile name or .json (default rh56_right)")
+    p.add_argument("--config", type=A.existing_file, help="JSON/TOML file with HandPathConfig fields")
+    A.add_duration(p)
+    A.add_print_hz(p, 10.0)
+    p.add_argument("--json", action="store_true", help="one JSON status object per line (at --print-hz)")
     p.set_defaults(func=_cmd_run)
 
     p = cli.add(
@@ -222,7 +242,7 @@ def register(cli) -> None:
     p.add_argument("--twin", action="store_true", help="monitor an in-process RH56 twin")
     p.add_argument("--object", choices=OBJECTS, default="none", help="virtual object for --twin")
     p.add_argument("--clear-error", action="store_true", help="write CLEAR_ERROR first")
-    p.add_argument("--period-s", type=float, default=0.05, help="poll period (default 0.05)")
-    p.add_argument("--duration-s", type=float, help="stop after this many seconds")
+    A.add_print_hz(p, 20.0, "poll and display rate")
+    A.add_duration(p)
     p.add_argument("--json", action="store_true", help="one JSON object per poll")
     p.set_defaults(func=_cmd_monitor)

@@ -4,10 +4,10 @@ with its port and the settings a client needs, then serves until SIGINT/SIGTERM.
 from __future__ import annotations
 
 
-import sys
 
-from glovity.cli._args import float_vector, int_list
+from glovity.cli import _args as A
 from glovity.cli.hand import OBJECTS, _virtual_object
+from glovity.cli.wrench import SERVO_IDS, WRENCH
 
 
 MOTIONS = ("demo", "rest", "slow_flexion", "fast_flexion", "hand_rotation", "pinch")
@@ -17,13 +17,14 @@ def _twin_glove(args) -> int:
     from glovity.devices.glove.twin import GloveTwin, load_trace
     from glovity.devices.twinport import serve_forever
 
+    from glovity.errors import ConfigError
+
     motion = args.motion
     if args.trace:
         try:
             motion = load_trace(args.trace)
         except (OSError, ValueError) as exc:
-            print(f"glovity: cannot replay {args.trace}: {exc}", file=sys.stderr)
-            return 2
+            raise ConfigError(f"--trace {args.trace}: cannot replay it: {exc}") from exc
     return serve_forever(GloveTwin(motion=motion, loop_hz=args.loop_hz, seed=args.seed))
 
 
@@ -73,13 +74,16 @@ def register(cli) -> None:
         "Ctrl-C. Open the port with GloveLink or `glovity glove monitor --port PORT`.",
     )
     p.add_argument("--motion", default="demo", choices=MOTIONS, help="scripted hand motion (default demo)")
-    p.add_argument("--loop-hz", type=int, default=100, help="firmware loop rate, 10..200 (default 100)")
+    p.add_argument(
+        "--loop-hz", type=A.integer(10, 200, "Hz"), default=100, help="firmware loop rate, 10..200 (default 100)"
+    )
     p.add_argument(
         "--trace",
+        type=A.existing_file,
         help="replay a recorded motion instead: CSV t_s,index,middle,ring,little,"
         "thumb_bend,thumb_rot,pinch_mm[,roll,pitch,yaw] (deg, mm), looped",
     )
-    p.add_argument("--seed", type=int, default=1, help="sensor noise/bias seed")
+    p.add_argument("--seed", type=A.integer(0, 2**32 - 1), default=1, help="sensor noise/bias seed")
     p.set_defaults(func=_twin_glove)
 
     p = cli.add(
@@ -88,7 +92,7 @@ def register(cli) -> None:
         help="serve an Inspire RH56 twin (RS-485 custom protocol) on a pty",
         description="Prints one JSON line with device, port, baud and hand_id, then serves until SIGINT/SIGTERM.",
     )
-    p.add_argument("--hand-id", type=int, default=1, help="hand id (default 1)")
+    p.add_argument("--hand-id", type=A.integer(1, 254), default=1, help="hand id, 1..254 (default 1)")
     p.add_argument("--object", choices=OBJECTS, default="none", help="virtual object in the hand")
     p.add_argument(
         "--no-wire-time", action="store_true", help="reply at once instead of after the 115 200 bps wire time"
@@ -103,23 +107,40 @@ def register(cli) -> None:
         "Modbus slave id (9) and serial number; serve until Ctrl-C/SIGTERM. It answers the ROS\n"
         "driver's start-up sequence and can simulate a payload (the hand) and noise.",
     )
-    p.add_argument("--serial", default="TWN-0001", help="serial number the twin reports (ABC-1234 form)")
+    p.add_argument(
+        "--serial", type=A.ft300_serial, default="TWN-0001", help="serial number the twin reports (ABC-1234 form)"
+    )
     p.add_argument(
         "--wrench",
-        type=float_vector(6, "--wrench"),
+        type=WRENCH,
         default=None,
-        help="constant contact wrench fx,fy,fz,tx,ty,tz (N, N*m)",
+        help="constant contact wrench fx,fy,fz,tx,ty,tz (N, N*m; within the sensor's +-300 N, +-30 N*m)",
     )
-    p.add_argument("--payload-mass-kg", type=float, default=0.0, help="simulated payload under the sensor")
+    p.add_argument(
+        "--payload-mass-kg",
+        type=A.number(0.0, 10.0, "kg"),
+        default=0.0,
+        help="simulated payload under the sensor, 0..10 kg",
+    )
     p.add_argument(
         "--payload-com-m",
-        type=float_vector(3, "--payload-com-m"),
+        type=A.float_vector(3, lo=-1.0, hi=1.0, unit="m"),
         default=[0.0, 0.0, 0.0],
         help="payload centre of mass x,y,z in the sensor frame (m)",
     )
-    p.add_argument("--bias", type=float_vector(6, "--bias"), default=[0.0] * 6, help="simulated sensor bias")
-    p.add_argument("--noise-force-n", type=float, default=0.0, help="Gaussian noise per force axis (N)")
-    p.add_argument("--noise-torque-nm", type=float, default=0.0, help="Gaussian noise per torque axis (N*m)")
+    p.add_argument("--bias", type=WRENCH, default=[0.0] * 6, help="simulated sensor bias")
+    p.add_argument(
+        "--noise-force-n",
+        type=A.number(0.0, 50.0, "N"),
+        default=0.0,
+        help="Gaussian noise per force axis, 0..50 N",
+    )
+    p.add_argument(
+        "--noise-torque-nm",
+        type=A.number(0.0, 5.0, "N*m"),
+        default=0.0,
+        help="Gaussian noise per torque axis, 0..5 N*m",
+    )
     p.add_argument("--streaming", action="store_true", help="start already streaming (as after a host crash)")
     p.set_defaults(func=_twin_ft300)
 
@@ -131,11 +152,13 @@ def register(cli) -> None:
         "and model number (1200); serve until Ctrl-C/SIGTERM. dynamixel-sdk (and `glovity wrench run\n"
         "--forearm-port <port>`) talk to it as to a U2D2 with four XL330-M288 servos.",
     )
-    p.add_argument("--baud", type=int, default=1_000_000, help="baud the servos are set to (default 1000000)")
-    p.add_argument("--servo-ids", type=int_list, default=[1, 2, 3, 4], help="servo ids (default 1,2,3,4)")
+    p.add_argument(
+        "--baud", type=A.xl330_baud(), default=1_000_000, help="baud the servos are set to (default 1000000)"
+    )
+    p.add_argument("--servo-ids", type=SERVO_IDS, default=[1, 2, 3, 4], help="servo ids, 0..252 (default 1,2,3,4)")
     p.add_argument(
         "--return-delay-time",
-        type=int,
+        type=A.integer(0, 254),
         default=250,
         help="Return Delay Time register, 2 us units (default 250, the factory value)",
     )

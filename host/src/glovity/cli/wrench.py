@@ -8,9 +8,10 @@ import json
 import sys
 import time
 
-from glovity.cli._args import SENSOR_DOWN_RPY, float_vector, id_set, int_list
+from glovity.cli import _args as A
+from glovity.cli._view import show
 from glovity.cli.ft import _fmt as _fmt6
-from glovity.runtime.signals import sigterm_as_interrupt
+from glovity.cli.ft import add_orientation
 
 
 RUN_EPILOG = """\
@@ -24,7 +25,7 @@ the tighter of the calibration and the mapping's safe_min_deg/safe_max_deg.
 
 Safety: the first command ramps from where the servos are; a stale FT stream (no valid
 frame for stale_after_s, default 50 ms) sends them to neutral until it resumes; on exit,
-error or Ctrl-C they go to neutral and torque goes off.
+error, Ctrl-C or SIGTERM they go to neutral and torque goes off.
 
 Without hardware: glovity wrench run --twin --duration-s 10
 """
@@ -46,12 +47,13 @@ def _run(args) -> int:
     from glovity.devices.ft300.twin import scripted_contact
     from glovity.paths.wrench_map import WrenchMapper, combined_limits
     from glovity.paths.wrench_path import WrenchPath, load_run_config
+    from glovity.runtime.readback import unrecovered
 
     map_cfg, fa_section, path_cfg = load_run_config(args.config)
     fa_section = dict(fa_section)
     if args.baud is not None:
         fa_section["baud"] = args.baud
-    with sigterm_as_interrupt(), contextlib.ExitStack() as stack:
+    with contextlib.ExitStack() as stack:
         ft_port, fa_port = args.ft_port, args.forearm_port
         if args.twin:
             from glovity.devices.forearm.twin import ForearmTwin
@@ -65,7 +67,7 @@ def _run(args) -> int:
             fa_section.setdefault("rx_timeout_floor_ms", 250.0)
         fa_section["port"] = fa_port if fa_port is not None else fa_section.get("port")
         fa_cfg = from_mapping(ForearmConfig, fa_section, "forearm")
-        ft = stack.enter_context(FT300(FT300Config(port=ft_port)))
+        ft = stack.enter_context(FT300(A.config_from_flags(FT300Config, "ft300", port=ft_port)))
         tare = None
         if not args.no_tare:
             p = args.tare_file or storage.calibration_path("ft300", ft.serial_number)
@@ -87,11 +89,9 @@ def _run(args) -> int:
             f"forearm on {fa.port} at {fa.config.baud} bps, mode {fa.config.operating_mode}; "
             f"tare: {'on' if tare is not None else 'off'}"
         )
-        for w in fa.warnings:
-            print(f"warning: {w}", file=sys.stderr)
         t0 = time.monotonic()
         t_end = None if args.duration_s is None else t0 + args.duration_s
-        period = 1.0 / max(args.print_hz, 0.1)
+        period = 1.0 / args.print_hz
         while t_end is None or time.monotonic() < t_end:
             time.sleep(period if t_end is None else max(0.0, min(period, t_end - time.monotonic())))
             st = path.stats()
@@ -114,7 +114,10 @@ def _run(args) -> int:
             if path.fault is not None:
                 print(f"glovity: error: {path.fault}", file=sys.stderr)
                 return 1
-    return 0
+        problems = unrecovered(ft, fa)
+    for p in problems:
+        print(f"glovity: error: not recovered: {p}", file=sys.stderr)
+    return 1 if problems else 0
 
 
 def _print_table(header: str, r: dict) -> None:
@@ -136,11 +139,12 @@ def _print_table(header: str, r: dict) -> None:
         f"FT {r['ft_rate_hz']:6.1f} Hz   crc errors {r['ft_crc_errors']}   restarts {r['ft_restarts']}   "
         f"t {r['t_s']:.1f} s   (Ctrl-C: neutral, torque off, exit)",
     ]
-    sys.stdout.write("\x1b[H\x1b[2J" + "\n".join(lines) + "\n")
-    sys.stdout.flush()
+    show("\n".join(lines))
 
 
 def _read_orientations(path):
+    import math
+
     from glovity import config
     from glovity.errors import ConfigError
     from glovity.paths.tare import rotation_from_rpy_deg, scripted_orientations
@@ -152,7 +156,12 @@ def _read_orientations(path):
     if (
         not isinstance(rpys, list)
         or not rpys
-        or not all(isinstance(r, list) and len(r) == 3 and all(isinstance(v, (int, float)) for v in r) for r in rpys)
+        or not all(
+            isinstance(r, list)
+            and len(r) == 3
+            and all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in r)
+            for r in rpys
+        )
     ):
         raise ConfigError(f"{path}: orientations_rpy_deg must be a list of [roll, pitch, yaw] in degrees")
     return [rotation_from_rpy_deg(r) for r in rpys]
@@ -243,9 +252,10 @@ def _rpy_deg(r) -> list[float]:
 
 
 def _preview(args) -> int:
-    from glovity.paths.wrench_map import COMPONENTS, WrenchMapper, load_map_config
+    from glovity.paths.wrench_map import COMPONENTS, WrenchMapper
+    from glovity.paths.wrench_path import load_run_config
 
-    cfg = load_map_config(args.config)
+    cfg, _, _ = load_run_config(args.config)  # the same files `wrench run --config` takes
     m = WrenchMapper(cfg)
     hand = m.to_hand(args.wrench)
     theta = m.map(args.wrench)
@@ -298,15 +308,21 @@ def _calibrate(args) -> int:
 
     from glovity.devices.forearm import calibration as calib
     from glovity.devices.forearm.bus import Forearm, ForearmConfig
-    from glovity.errors import ConfigError
+    from glovity.errors import GlovityError
 
     ids = list(args.servo_ids)
-    cfg = ForearmConfig(
-        port=args.port, baud=args.baud, servo_ids=ids, operating_mode="position", rx_timeout_floor_ms=args.rx_timeout_ms
+    cfg = A.config_from_flags(
+        ForearmConfig,
+        "forearm",
+        port=args.port,
+        baud=args.baud,
+        servo_ids=ids,
+        operating_mode="position",
+        rx_timeout_floor_ms=args.rx_timeout_ms,
     )
     # Limits wide open while calibrating: the old calibration must not constrain the new one.
     wide = calib.ForearmCalibration("calibrating", [calib.ServoCalibration(i, 180.0, 0.0, 360.0) for i in ids])
-    interactive = not args.non_interactive
+    interactive = not args.yes
     fa = Forearm(cfg, calibration=wide)
     fa.connect(enable_torque=False)
     try:
@@ -326,7 +342,7 @@ def _calibrate(args) -> int:
     servos = []
     for sid, n, a, b in zip(ids, neutral, lo, hi):
         if not a + 1.0 <= n <= b - 1.0:
-            raise ConfigError(
+            raise GlovityError(
                 f"servo {sid}: neutral {n:.1f} deg is not inside its captured range "
                 f"[{a:.1f}, {b:.1f}] deg (need 1 deg on each side); run the calibration again"
             )
@@ -433,6 +449,20 @@ def _print_scan(scan) -> None:
     print(f"{len(scan.servos)} servo(s) ({scan.how()}, {scan.duration_s:.1f} s)")
 
 
+# Forces within the FT300's +-300 N and torques within its +-30 N*m: the most the sensor can report.
+WRENCH = A.float_vector(6, lo=[-300.0] * 3 + [-30.0] * 3, hi=[300.0] * 3 + [30.0] * 3, unit="N / N*m")
+SERVO_IDS = A.int_list_of(0, 252)
+
+
+def add_rx_timeout(p) -> None:
+    p.add_argument(
+        "--rx-timeout-ms",
+        type=A.number(0.0, 5000.0, "ms", lo_open=True),
+        default=None,
+        help="floor of the servo reply timeout, up to 5000 ms (default: the SDK's ~34 ms; raise on a loaded host)",
+    )
+
+
 def register(cli) -> None:
     p = cli.add(
         "wrench",
@@ -444,25 +474,26 @@ def register(cli) -> None:
         "servo currents, the rate and the arrival -> sync-write latency (p50/p99).",
         epilog=RUN_EPILOG,
     )
-    p.add_argument("--ft-port", help="serial port of the FT300 (default: find by USB VID:PID)")
-    p.add_argument("--forearm-port", help="serial port of the U2D2 (default: find by USB VID:PID)")
-    p.add_argument("--config", help="mapping config (+ optional forearm/path sections), JSON or TOML")
+    p.add_argument("--ft-port", type=A.PORT, help="serial port of the FT300 (default: find by USB VID:PID)")
+    p.add_argument("--forearm-port", type=A.PORT, help="serial port of the U2D2 (default: find by USB VID:PID)")
+    p.add_argument(
+        "--config", type=A.existing_file, help="mapping config (+ optional forearm/path sections), JSON or TOML"
+    )
     p.add_argument(
         "--twin",
         action="store_true",
         help="run the FT300 and forearm twins in-process with a scripted contact wrench (no hardware)",
     )
-    p.add_argument("--baud", type=int, default=None, help="forearm baud (default 1000000; up to 4000000)")
-    p.add_argument("--tare-file", help="FT300 tare JSON (default: the one saved for the sensor's serial)")
-    p.add_argument("--no-tare", action="store_true", help="use the raw wrench (no bias/payload compensation)")
     p.add_argument(
-        "--orientation-rpy-deg",
-        type=float_vector(3, "--orientation-rpy-deg"),
-        default=list(SENSOR_DOWN_RPY),
-        help="sensor orientation in the arm base frame for payload compensation (default 180,0,0)",
+        "--baud", type=A.xl330_baud(), default=None, help="forearm baud, an XL330 baud (default 1000000; up to 4000000)"
     )
-    p.add_argument("--duration-s", type=float, default=None, help="stop after this many seconds (default: Ctrl-C)")
-    p.add_argument("--print-hz", type=float, default=10.0, help="display/JSON rate (default 10)")
+    p.add_argument(
+        "--tare-file", type=A.existing_file, help="FT300 tare JSON (default: the one saved for the sensor's serial)"
+    )
+    p.add_argument("--no-tare", action="store_true", help="use the raw wrench (no bias/payload compensation)")
+    add_orientation(p)
+    A.add_duration(p)
+    A.add_print_hz(p, 10.0)
     p.add_argument("--json", action="store_true", help="one JSON object per line instead of the table")
     p.set_defaults(func=_run)
 
@@ -478,10 +509,15 @@ def register(cli) -> None:
     p.add_argument(
         "--wrench",
         required=True,
-        type=float_vector(6, "--wrench"),
-        help="fx,fy,fz,tx,ty,tz in the FT300 frame (N, N*m)",
+        type=WRENCH,
+        help="fx,fy,fz,tx,ty,tz in the FT300 frame (N, N*m; forces within +-300 N, torques +-30 N*m)",
     )
-    p.add_argument("--config", help="mapping config JSON/TOML (default: the packaged wrench_default.json)")
+    p.add_argument(
+        "--config",
+        type=A.existing_file,
+        help="mapping config JSON/TOML, or a `wrench run` config (its forearm/path sections are ignored here); "
+        "default: the packaged wrench_default.json",
+    )
     p.add_argument("--json", action="store_true", help="print JSON")
     p.set_defaults(func=_preview)
 
@@ -502,25 +538,43 @@ def register(cli) -> None:
         epilog='Orientations file (JSON): {"orientations_rpy_deg": [[180, 0, 0], [135, 0, 0], ...]}\n'
         "with at least three clearly different tilts (30 degrees or more apart).",
     )
-    p.add_argument("--port", help="serial port of the FT300 (default: find by VID:PID)")
+    p.add_argument("--port", type=A.PORT, help="serial port of the FT300 (default: find by VID:PID)")
     p.add_argument("--twin", action="store_true", help="use an in-process FT300 twin with a simulated payload")
-    p.add_argument("--orientations", help="JSON file with orientations_rpy_deg (default: the scripted set)")
-    p.add_argument("--samples", type=int, default=50, help="readings averaged per orientation (default 50)")
-    p.add_argument("--settle-s", type=float, default=0.5, help="wait after reaching an orientation (default 0.5)")
-    p.add_argument("--sim-mass-kg", type=float, default=0.6, help="--twin: payload mass (default 0.6)")
+    p.add_argument(
+        "--orientations",
+        type=A.existing_file,
+        help="JSON file with orientations_rpy_deg (default: the scripted set)",
+    )
+    p.add_argument(
+        "--samples", type=A.integer(1, 10_000), default=50, help="readings averaged per orientation (default 50)"
+    )
+    p.add_argument(
+        "--settle-s",
+        type=A.number(0.0, 60.0, "s"),
+        default=0.5,
+        help="wait after reaching an orientation, 0..60 s (default 0.5)",
+    )
+    p.add_argument(
+        "--sim-mass-kg", type=A.number(0.0, 10.0, "kg"), default=0.6, help="--twin: payload mass (default 0.6)"
+    )
     p.add_argument(
         "--sim-com-m",
-        type=float_vector(3, "--sim-com-m"),
+        type=A.float_vector(3, lo=-1.0, hi=1.0, unit="m"),
         default=[0.0, 0.0, 0.08],
-        help="--twin: payload centre of mass in the sensor frame (default 0,0,0.08)",
+        help="--twin: payload centre of mass in the sensor frame, m (default 0,0,0.08)",
     )
     p.add_argument(
         "--sim-bias",
-        type=float_vector(6, "--sim-bias"),
+        type=WRENCH,
         default=[2.0, -1.0, 5.0, 0.1, -0.05, 0.02],
         help="--twin: sensor bias",
     )
-    p.add_argument("--sim-noise-force-n", type=float, default=0.1, help="--twin: force noise (N)")
+    p.add_argument(
+        "--sim-noise-force-n",
+        type=A.number(0.0, 50.0, "N"),
+        default=0.1,
+        help="--twin: force noise, 0..50 N (default 0.1)",
+    )
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.add_argument("--no-save", action="store_true", help="do not save the result")
     p.set_defaults(func=_tare)
@@ -540,22 +594,22 @@ def register(cli) -> None:
         epilog="Without hardware: `glovity twin forearm` in one shell, then\n"
         "`glovity wrench calibrate --port <port printed by the twin> --non-interactive`.",
     )
-    p.add_argument("--port", help="serial port of the U2D2 (default: find by USB VID:PID)")
-    p.add_argument("--baud", type=int, default=1_000_000, help="bus baud (default 1000000)")
-    p.add_argument("--servo-ids", type=int_list, default=[1, 2, 3, 4], help="servo ids (default 1,2,3,4)")
-    p.add_argument("--device-id", help="save under this id (default: the adapter's USB serial number)")
+    p.add_argument("--port", type=A.PORT, help="serial port of the U2D2 (default: find by USB VID:PID)")
+    p.add_argument("--baud", type=A.xl330_baud(), default=1_000_000, help="bus baud (default 1000000)")
+    p.add_argument("--servo-ids", type=SERVO_IDS, default=[1, 2, 3, 4], help="servo ids, 0..252 (default 1,2,3,4)")
     p.add_argument(
-        "--non-interactive",
-        action="store_true",
-        help="no prompts: neutral = present positions, limits = neutral +- --half-range-deg",
+        "--device-id", type=A.identifier, help="save under this id (default: the adapter's USB serial number)"
     )
-    p.add_argument("--half-range-deg", type=float, default=30.0, help="--non-interactive range (default 30)")
+    A.add_yes(
+        p, "no prompts: neutral = present positions, limits = neutral +- --half-range-deg", old="--non-interactive"
+    )
     p.add_argument(
-        "--rx-timeout-ms",
-        type=float,
-        default=None,
-        help="floor of the servo reply timeout in ms (default: the SDK's ~34 ms; raise on a loaded host)",
+        "--half-range-deg",
+        type=A.number(2.0, 90.0, "deg"),
+        default=30.0,
+        help="with --yes: the safe range each side of neutral, 2..90 deg (default 30)",
     )
+    add_rx_timeout(p)
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.set_defaults(func=_calibrate)
 
@@ -568,43 +622,38 @@ def register(cli) -> None:
     )
     p.add_argument(
         "--id",
-        type=int,
+        type=A.integer(0, 252),
         dest="servo_id",
         default=None,
         help="id to give the servo (the forearm uses 1, 2, 3, 4); required unless --scan",
     )
     p.add_argument(
         "--baud",
-        type=int,
+        type=A.xl330_baud(),
         default=1_000_000,
         help="baud to set, bps (default 1000000, the forearm default; 2000000/3000000/4000000 allowed)",
     )
-    p.add_argument("--port", help="serial port of the U2D2 (default: find by USB VID:PID)")
+    p.add_argument("--port", type=A.PORT, help="serial port of the U2D2 (default: find by USB VID:PID)")
     p.add_argument(
         "--scan",
         action="store_true",
         help="only list every servo found at every baud (id, model, firmware, baud); writes nothing",
     )
-    p.add_argument("--dry-run", action="store_true", help="scan and print the plan; write nothing")
+    p.add_argument("--dry-run", action="store_true", help="change nothing: scan and print the plan, write nothing")
     p.add_argument(
         "--scan-ids",
-        type=id_set,
+        type=A.id_set,
         default=None,
         help="ping only these ids, e.g. 1-4 or 1,3 (about 34 ms per silent id and baud); "
         "default: a broadcast ping, which finds any id (about 10 s for the 7 bauds)",
     )
     p.add_argument(
         "--scan-bauds",
-        type=int_list,
+        type=A.bauds_list(A.xl330_baud()),
         default=None,
         help="bauds to scan, comma-separated (default all XL330 bauds: 9600,57600,115200,"
         "1000000,2000000,3000000,4000000)",
     )
-    p.add_argument(
-        "--rx-timeout-ms",
-        type=float,
-        default=None,
-        help="floor of the servo reply timeout in ms (default: the SDK's ~34 ms; raise on a loaded host)",
-    )
+    add_rx_timeout(p)
     p.add_argument("--json", action="store_true", help="print the result as one JSON object")
     p.set_defaults(func=_setup_servo)

@@ -284,7 +284,10 @@ class Twin:
 
 
 def serve_forever(twin, out=None) -> int:
-    """Start `twin`, print one JSON line with its port and settings, serve until SIGINT/SIGTERM."""
+    """Start `twin`, print one JSON line with its port and settings, serve until SIGINT/SIGTERM.
+
+    Returns 130 when a signal stopped it (the exit code of every interrupted glovity command), 1 when
+    the twin failed."""
     out = out or sys.stdout
     done = threading.Event()
 
@@ -305,4 +308,4 @@ def serve_forever(twin, out=None) -> int:
         twin.stop()
         signal.signal(signal.SIGINT, old_int)
         signal.signal(signal.SIGTERM, old_term)
-    return 0
+    return 130
