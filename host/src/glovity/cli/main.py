@@ -22,6 +22,7 @@ import os
 import pkgutil
 import select
 import sys
+import threading
 from collections.abc import Callable
 
 from glovity import __version__
@@ -179,6 +180,17 @@ def setup_logging(verbose: int) -> None:
         _log_state["once"] = once
     root.addHandler(handler)
     root.setLevel(logging.WARNING - 10 * min(verbose, 2))
+    threading.excepthook = _thread_died
+
+
+def _thread_died(hook_args) -> None:
+    """A driver thread that dies of an exception is one error line (its traceback with -v)."""
+    if hook_args.exc_type is SystemExit:
+        return
+    name = hook_args.thread.name if hook_args.thread is not None else "?"
+    logging.getLogger("glovity").error(
+        "thread %s stopped", name, exc_info=(hook_args.exc_type, hook_args.exc_value, hook_args.exc_traceback)
+    )
 
 
 def _report_suppressed() -> None:

@@ -4,7 +4,6 @@ with its port and the settings a client needs, then serves until SIGINT/SIGTERM.
 from __future__ import annotations
 
 
-
 from glovity.cli import _args as A
 from glovity.cli.hand import OBJECTS, _virtual_object
 from glovity.cli.wrench import SERVO_IDS, WRENCH

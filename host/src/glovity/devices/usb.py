@@ -142,3 +142,41 @@ def resolve_port(role: str, explicit: str | None, ids: list[UsbId] | UsbId, devi
         f"more than one adapter could be the {device} (VID:PID {wanted}): {listing}. Run `glovity ports --assign` "
         "once to save which adapter is which device, or pass --port PATH"
     )
+
+
+def _known_ids() -> list[tuple[UsbId, tuple[str, ...], str]]:
+    """(ids, roles that search for them, what such an adapter is likely to be on the rig)."""
+    from glovity.devices.rh56.driver import CH340, CP210X  # the RH56's extra adapter kinds
+
+    return [
+        (GLOVE, ("glove",), "the glove (MicroPython on the XIAO ESP32-S3)"),
+        (FTDI, ("forearm",), "the forearm's U2D2 (FTDI FT232H) or another FTDI adapter"),
+        (FTDI_FT232R, ("ft300", "rh56"), "a USB-RS485 adapter (FTDI FT232R): the FT300's or the RH56's"),
+        (CH340, ("rh56",), "a USB-RS485 adapter (CH340): likely the RH56's"),
+        (CP210X, ("rh56",), "a USB-RS485 adapter (CP210x): likely the RH56's"),
+    ]
+
+
+def inventory() -> list[dict]:
+    """Every serial port with its USB descriptors, the role assigned to its serial number (`glovity ports
+    --assign`) and what it is likely to be. Only descriptors are read: nothing is opened or written."""
+    from serial.tools import list_ports
+
+    assigned = {v["serial"]: role for role, v in load_assignments().items()}
+    known = _known_ids()
+    out = []
+    for p in sorted(list_ports.comports(), key=lambda p: p.device):
+        match = [(roles, what) for ids, roles, what in known if _matches(p, [ids])]
+        out.append(
+            {
+                "port": p.device,
+                "vid_pid": f"{p.vid:04x}:{p.pid:04x}" if p.vid is not None and p.pid is not None else None,
+                "serial": p.serial_number,
+                "description": getattr(p, "description", None) or getattr(p, "product", None),
+                "manufacturer": getattr(p, "manufacturer", None),
+                "role": assigned.get(p.serial_number) if p.serial_number else None,
+                "candidate_roles": list(match[0][0]) if match else [],
+                "likely": match[0][1] if match else "not a Glovity device (no known USB id)",
+            }
+        )
+    return out
