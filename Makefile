@@ -25,6 +25,7 @@ help:
 	@echo "make firmware-build precompile firmware with mpy-cross -march=xtensawin into build/device"
 	@echo "make deploy [PORT=/dev/ttyACM0]  copy firmware to the glove with mpremote, then reset"
 	@echo "make flash PORT=... FIRMWARE=ESP32_GENERIC_S3-SPIRAM_OCT-....bin  erase and flash MicroPython"
+	@echo "make firmware-check FIRMWARE=....bin  show what a downloaded MicroPython image is (esptool image-info)"
 	@echo "make bench          benchmarks (prints figures; not part of make test)"
 	@echo "make gen            regenerate protocol codecs from protocol/glove_protocol.json"
 	@echo "make stl            regenerate hardware/stl from the parametric CAD (installs the cad extra)"
@@ -67,7 +68,7 @@ firmware-build: $(STAMP)
 	$(PY) firmware/tools/build.py --out build/device
 
 firmware-check: $(STAMP)
-	@test -n "$(FIRMWARE)" || { echo "error: set FIRMWARE=path/to/ESP32_GENERIC_S3-SPIRAM_OCT-<version>.bin (see README, 'Flashing')"; exit 2; }
+	@test -n "$(FIRMWARE)" || { echo "error: set FIRMWARE=path/to/ESP32_GENERIC_S3-SPIRAM_OCT-<version>.bin (see firmware/README.md, section '1. Get MicroPython')"; exit 2; }
 	$(BIN)/esptool --chip esp32s3 image-info "$(FIRMWARE)"
 
 ESPTOOL_PORT_ARGS = $(if $(PORT),--port $(PORT),--port-filter vid=0x303A)

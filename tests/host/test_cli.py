@@ -12,16 +12,12 @@ from glovity.errors import require_package
 def _commands():
     parser = build_parser()
     tree = parser._glovity_tree
-    out = []
-    for noun, sub in tree._verbs.items():
-        for verb, p in sub.choices.items():
-            out.append((noun, verb, p))
-    return out
+    return [(*cmd.split(" ", 1), p) if " " in cmd else (cmd, "", p) for cmd, p in tree.parsers()]
 
 
 def test_every_command_has_help_and_a_handler():
     cmds = _commands()
-    assert ("glove", "monitor") in [(n, v) for n, v, _ in cmds]
+    assert ("glove", "monitor") in [(n, v) for n, v, _ in cmds] and ("ports", "") in [(n, v) for n, v, _ in cmds]
     for noun, verb, p in cmds:
         assert p.description and len(p.description) > 10, f"{noun} {verb} needs a description"
         assert p.get_default("func") is not None, f"{noun} {verb} has no handler"

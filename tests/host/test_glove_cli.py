@@ -61,4 +61,7 @@ def test_rig_demo_drives_both_paths_on_the_twins_and_leaves_them_safe(capsys):
     assert last["glove"]["drops"] == 0 and last["glove"]["states"] > 100
     assert last["hand"]["writes"] > 50 and last["hand"]["fault"] is None
     assert last["wrench"]["samples"] > 100 and last["wrench"]["fault"] is None
-    assert "hardware left safe" in out
+    # the summary prints what was read back from the devices after stopping, not a fixed sentence
+    assert "applied duty 0.00 0.00 0.00 0.00 0.00 (glove STATE)" in out
+    assert "Torque Enable 0 0 0 0;" in out and ", at neutral" in out
+    assert "twins        stopped (exit codes: glove 130, rh56 130, forearm 130)" in out

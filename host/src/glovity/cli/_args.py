@@ -344,7 +344,7 @@ def i2c_address(value: str) -> int:
     try:
         v = int(value, 0)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"{value!r} is not an address (like 0x51)") from None
+        raise argparse.ArgumentTypeError(f"{value!r} is not an address like 0x51 (allowed: 0x08..0x77)") from None
     if not 0x08 <= v <= 0x77:
         raise argparse.ArgumentTypeError(f"{value} is out of range (allowed: 0x08..0x77)")
     return v
@@ -360,7 +360,7 @@ for _fn, _kind in (
     (json_value, "json"),
 ):
     _mark(_fn, _kind)
-_mark(i2c_address, "number", lo=0x08, hi=0x77)
+_mark(i2c_address, "number", lo=0x08, hi=0x77, integer=True)
 
 
 # -- the flags every command spells the same way ------------------------------------------------------

@@ -144,17 +144,21 @@ def resolve_port(role: str, explicit: str | None, ids: list[UsbId] | UsbId, devi
     )
 
 
-def _known_ids() -> list[tuple[UsbId, tuple[str, ...], str]]:
-    """(ids, roles that search for them, what such an adapter is likely to be on the rig)."""
-    from glovity.devices.rh56.driver import CH340, CP210X  # the RH56's extra adapter kinds
+def role_ids() -> dict[str, list[UsbId]]:
+    """The USB ids each role's driver looks for (the same lists the drivers pass to find/resolve_port)."""
+    from glovity.devices.rh56.driver import RH56_ADAPTERS
 
-    return [
-        (GLOVE, ("glove",), "the glove (MicroPython on the XIAO ESP32-S3)"),
-        (FTDI, ("forearm",), "the forearm's U2D2 (FTDI FT232H) or another FTDI adapter"),
-        (FTDI_FT232R, ("ft300", "rh56"), "a USB-RS485 adapter (FTDI FT232R): the FT300's or the RH56's"),
-        (CH340, ("rh56",), "a USB-RS485 adapter (CH340): likely the RH56's"),
-        (CP210X, ("rh56",), "a USB-RS485 adapter (CP210x): likely the RH56's"),
-    ]
+    return {"glove": [GLOVE], "forearm": [FTDI], "ft300": [FTDI_FT232R, FTDI], "rh56": list(RH56_ADAPTERS)}
+
+
+# What an adapter with these ids is likely to be on the Glovity rig (a guess from descriptors only).
+LIKELY = {
+    (GLOVE.vid, GLOVE.pid): "the glove (MicroPython on the XIAO ESP32-S3)",
+    (FTDI.vid, FTDI.pid): "likely the forearm's U2D2 (FTDI FT232H); FTDI adapters look alike",
+    (FTDI_FT232R.vid, FTDI_FT232R.pid): "a USB-RS485 adapter (FTDI FT232R): the FT300's or the RH56's",
+    (0x1A86, 0x7523): "a USB-RS485 adapter (CH340): likely the RH56's",
+    (0x10C4, 0xEA60): "a USB-RS485 adapter (CP210x): likely the RH56's",
+}
 
 
 def inventory() -> list[dict]:
@@ -163,10 +167,10 @@ def inventory() -> list[dict]:
     from serial.tools import list_ports
 
     assigned = {v["serial"]: role for role, v in load_assignments().items()}
-    known = _known_ids()
+    roles = role_ids()
     out = []
     for p in sorted(list_ports.comports(), key=lambda p: p.device):
-        match = [(roles, what) for ids, roles, what in known if _matches(p, [ids])]
+        candidates = [role for role, ids in roles.items() if _matches(p, ids)]
         out.append(
             {
                 "port": p.device,
@@ -175,8 +179,9 @@ def inventory() -> list[dict]:
                 "description": getattr(p, "description", None) or getattr(p, "product", None),
                 "manufacturer": getattr(p, "manufacturer", None),
                 "role": assigned.get(p.serial_number) if p.serial_number else None,
-                "candidate_roles": list(match[0][0]) if match else [],
-                "likely": match[0][1] if match else "not a Glovity device (no known USB id)",
+                "candidate_roles": candidates,
+                "likely": LIKELY.get((p.vid, p.pid))
+                or ("an adapter a Glovity driver may use" if candidates else "not a Glovity device (no known USB id)"),
             }
         )
     return out

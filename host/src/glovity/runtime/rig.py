@@ -184,8 +184,9 @@ class Rig:
             self.ft_twin.start()
             self.ft = FT300(FT300Config(port=self.ft_twin.path))
             self.ft.connect()
+            # The forearm twin is another process: on a loaded machine its reply can be late.
             self.forearm = Forearm(
-                ForearmConfig(port=self.twins["forearm"].port, device_id="twin", rx_timeout_floor_ms=250.0)
+                ForearmConfig(port=self.twins["forearm"].port, device_id="twin", rx_timeout_floor_ms=1000.0)
             )
             self.forearm.connect()
             map_cfg = load_map_config()
