@@ -77,24 +77,19 @@ def _parse_number(text: str, integer: bool) -> float | int:
     t = text.strip()
     if integer:
         try:
-            return int(t, 0)
+            return int(t, 0)  # also 0x50
         except ValueError:
             pass
-        try:
-            v = float(t)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-        if not math.isfinite(v):
-            raise argparse.ArgumentTypeError(f"{text!r} is not a finite number")
+    try:
+        v = float(t)  # also 1e6 for an integer
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not {'an integer' if integer else 'a number'}") from None
+    if not math.isfinite(v):
+        raise argparse.ArgumentTypeError(f"{text!r} is not a finite number")
+    if integer:
         if not v.is_integer():
             raise argparse.ArgumentTypeError(f"{text!r} is not an integer")
         return int(v)
-    try:
-        v = float(t)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-    if not math.isfinite(v):
-        raise argparse.ArgumentTypeError(f"{text!r} is not a finite number")
     return v
 
 

@@ -88,6 +88,21 @@ def _monitor(args) -> int:
     return 0
 
 
+# Forces within the FT300's +-300 N and torques within its +-30 N*m: the most the sensor can report.
+WRENCH = A.float_vector(6, lo=[-300.0] * 3 + [-30.0] * 3, hi=[300.0] * 3 + [30.0] * 3, unit="N / N*m")
+
+
+def add_payload_sim(p, flags: tuple[str, str, str, str], defaults: tuple, what: str = "") -> None:
+    """The FT300 twin's simulated payload mass, centre of mass, bias and force noise (flags in that order;
+    used by `twin ft300` and `wrench tare --twin`)."""
+    mass, com, bias, noise = defaults
+    kg, m, n = A.number(0.0, 10.0, "kg"), A.float_vector(3, lo=-1.0, hi=1.0, unit="m"), A.number(0.0, 50.0, "N")
+    p.add_argument(flags[0], type=kg, default=mass, help=f"{what}simulated payload mass, 0..10 kg (default {mass:g})")
+    p.add_argument(flags[1], type=m, default=com, help=f"{what}payload centre of mass x,y,z in the sensor frame (m)")
+    p.add_argument(flags[2], type=WRENCH, default=bias, help=f"{what}simulated sensor bias fx,fy,fz,tx,ty,tz")
+    p.add_argument(flags[3], type=n, default=noise, help=f"{what}Gaussian noise per force axis, 0..50 N")
+
+
 def add_orientation(p) -> None:
     p.add_argument(
         "--orientation-rpy-deg",

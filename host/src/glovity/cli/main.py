@@ -48,6 +48,18 @@ def _add_verbose(p: argparse.ArgumentParser, dest: str) -> None:
     p.add_argument("-v", "--verbose", dest=dest, action="count", default=0, help=VERBOSE_HELP)
 
 
+def _command_parser(sub, name: str, help: str, description: str | None, epilog: str | None):
+    p = sub.add_parser(
+        name,
+        help=help,
+        description=description or help,
+        epilog=epilog,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    _add_verbose(p, "verbose_verb")
+    return p
+
+
 class CommandTree:
     """Collects `noun verb` subcommands (and verb-less nouns such as `ports`) from the command modules."""
 
@@ -64,28 +76,13 @@ class CommandTree:
             _add_verbose(np, "verbose_noun")
             self._noun_parsers[noun] = np
             self._verbs[noun] = np.add_subparsers(dest="verb", metavar="<verb>")
-        p = self._verbs[noun].add_parser(
-            verb,
-            help=help,
-            description=description or help,
-            epilog=epilog,
-            formatter_class=argparse.RawDescriptionHelpFormatter,
-        )
-        _add_verbose(p, "verbose_verb")
-        return p
+        return _command_parser(self._verbs[noun], verb, help, description, epilog)
 
     def add_command(
         self, noun: str, help: str, description: str | None = None, epilog: str | None = None
     ) -> argparse.ArgumentParser:
         """A command without verbs (`glovity ports`)."""
-        p = self._nouns.add_parser(
-            noun,
-            help=help,
-            description=description or help,
-            epilog=epilog,
-            formatter_class=argparse.RawDescriptionHelpFormatter,
-        )
-        _add_verbose(p, "verbose_verb")
+        p = _command_parser(self._nouns, noun, help, description, epilog)
         self._noun_parsers[noun] = p
         return p
 

@@ -6,7 +6,8 @@ from __future__ import annotations
 
 from glovity.cli import _args as A
 from glovity.cli.hand import OBJECTS, _virtual_object
-from glovity.cli.wrench import SERVO_IDS, WRENCH
+from glovity.cli.ft import WRENCH, add_payload_sim
+from glovity.cli.wrench import SERVO_IDS
 
 
 MOTIONS = ("demo", "rest", "slow_flexion", "fast_flexion", "hand_rotation", "pinch")
@@ -115,31 +116,11 @@ def register(cli) -> None:
         default=None,
         help="constant contact wrench fx,fy,fz,tx,ty,tz (N, N*m; within the sensor's +-300 N, +-30 N*m)",
     )
-    p.add_argument(
-        "--payload-mass-kg",
-        type=A.number(0.0, 10.0, "kg"),
-        default=0.0,
-        help="simulated payload under the sensor, 0..10 kg",
+    add_payload_sim(
+        p, ("--payload-mass-kg", "--payload-com-m", "--bias", "--noise-force-n"), (0.0, [0.0, 0.0, 0.0], [0.0] * 6, 0.0)
     )
-    p.add_argument(
-        "--payload-com-m",
-        type=A.float_vector(3, lo=-1.0, hi=1.0, unit="m"),
-        default=[0.0, 0.0, 0.0],
-        help="payload centre of mass x,y,z in the sensor frame (m)",
-    )
-    p.add_argument("--bias", type=WRENCH, default=[0.0] * 6, help="simulated sensor bias")
-    p.add_argument(
-        "--noise-force-n",
-        type=A.number(0.0, 50.0, "N"),
-        default=0.0,
-        help="Gaussian noise per force axis, 0..50 N",
-    )
-    p.add_argument(
-        "--noise-torque-nm",
-        type=A.number(0.0, 5.0, "N*m"),
-        default=0.0,
-        help="Gaussian noise per torque axis, 0..5 N*m",
-    )
+    nm = A.number(0.0, 5.0, "N*m")
+    p.add_argument("--noise-torque-nm", type=nm, default=0.0, help="Gaussian noise per torque axis, 0..5 N*m")
     p.add_argument("--streaming", action="store_true", help="start already streaming (as after a host crash)")
     p.set_defaults(func=_twin_ft300)
 

@@ -11,7 +11,7 @@ import time
 from glovity.cli import _args as A
 from glovity.cli._view import show
 from glovity.cli.ft import _fmt as _fmt6
-from glovity.cli.ft import add_orientation
+from glovity.cli.ft import WRENCH, add_orientation, add_payload_sim
 
 
 RUN_EPILOG = """\
@@ -449,8 +449,6 @@ def _print_scan(scan) -> None:
     print(f"{len(scan.servos)} servo(s) ({scan.how()}, {scan.duration_s:.1f} s)")
 
 
-# Forces within the FT300's +-300 N and torques within its +-30 N*m: the most the sensor can report.
-WRENCH = A.float_vector(6, lo=[-300.0] * 3 + [-30.0] * 3, hi=[300.0] * 3 + [30.0] * 3, unit="N / N*m")
 SERVO_IDS = A.int_list_of(0, 252)
 
 
@@ -554,26 +552,11 @@ def register(cli) -> None:
         default=0.5,
         help="wait after reaching an orientation, 0..60 s (default 0.5)",
     )
-    p.add_argument(
-        "--sim-mass-kg", type=A.number(0.0, 10.0, "kg"), default=0.6, help="--twin: payload mass (default 0.6)"
-    )
-    p.add_argument(
-        "--sim-com-m",
-        type=A.float_vector(3, lo=-1.0, hi=1.0, unit="m"),
-        default=[0.0, 0.0, 0.08],
-        help="--twin: payload centre of mass in the sensor frame, m (default 0,0,0.08)",
-    )
-    p.add_argument(
-        "--sim-bias",
-        type=WRENCH,
-        default=[2.0, -1.0, 5.0, 0.1, -0.05, 0.02],
-        help="--twin: sensor bias",
-    )
-    p.add_argument(
-        "--sim-noise-force-n",
-        type=A.number(0.0, 50.0, "N"),
-        default=0.1,
-        help="--twin: force noise, 0..50 N (default 0.1)",
+    add_payload_sim(
+        p,
+        ("--sim-mass-kg", "--sim-com-m", "--sim-bias", "--sim-noise-force-n"),
+        (0.6, [0.0, 0.0, 0.08], [2.0, -1.0, 5.0, 0.1, -0.05, 0.02], 0.1),
+        "--twin: ",
     )
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.add_argument("--no-save", action="store_true", help="do not save the result")
