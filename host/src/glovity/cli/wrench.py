@@ -572,10 +572,10 @@ def register(cli) -> None:
         "  3. each servo at the other end.\n"
         "The result is saved for this adapter's USB serial number and used by `glovity wrench run`\n"
         "(host clamp and the servos' Min/Max Position Limit registers).\n"
-        "--non-interactive captures the present positions as neutral and sets the limits to\n"
+        "--yes captures the present positions as neutral and sets the limits to\n"
         "neutral +- --half-range-deg (for scripts and tests).",
         epilog="Without hardware: `glovity twin forearm` in one shell, then\n"
-        "`glovity wrench calibrate --port <port printed by the twin> --non-interactive`.",
+        "`glovity wrench calibrate --port <port printed by the twin> --yes`.",
     )
     p.add_argument("--port", type=A.PORT, help="serial port of the U2D2 (default: find by USB VID:PID)")
     p.add_argument("--baud", type=A.xl330_baud(), default=1_000_000, help="bus baud (default 1000000)")
