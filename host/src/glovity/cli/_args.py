@@ -381,6 +381,18 @@ def add_duration(p, what: str = "stop after this many seconds (default: until Ct
     p.add_argument("--duration-s", type=duration_s(), default=None, help=what)
 
 
+def exit_code(problems: list[str], interrupted: bool = False) -> int:
+    """The end of a command: each device that ended lost or faulted named on one line and exit 1; else 130
+    after Ctrl-C/SIGTERM; else 0."""
+    import sys
+
+    for p in dict.fromkeys(problems):
+        print(f"glovity: error: not recovered: {p}", file=sys.stderr)
+    if problems:
+        return 1
+    return 130 if interrupted else 0
+
+
 # -- flags that fill a config dataclass -----------------------------------------------------------
 
 

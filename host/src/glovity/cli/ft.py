@@ -40,6 +40,7 @@ def _monitor(args) -> int:
 
     from glovity.devices.ft300.driver import FT300, FT300Config
     from glovity.paths.tare import compensate, gravity_in_sensor, rotation_from_rpy_deg
+    from glovity.runtime.readback import unrecovered
 
     g = gravity_in_sensor(rotation_from_rpy_deg(args.orientation_rpy_deg))
     t_end = None if args.duration_s is None else time.monotonic() + args.duration_s
@@ -53,39 +54,44 @@ def _monitor(args) -> int:
                 flush=True,
             )
         next_print = time.monotonic()
-        while t_end is None or time.monotonic() < t_end:
-            ft.wait_sample(period)
-            now = time.monotonic()
-            if now < next_print:
-                continue
-            next_print = now + period
-            s = ft.latest()
-            st = ft.stats
-            raw = s.wrench if s is not None else np.full(6, np.nan)
-            comp = compensate(raw, g, tare) if tare is not None else None
-            if args.json:
-                rec = {
-                    "t_s": now,
-                    "seq": s.seq if s else 0,
-                    "raw": [float(v) for v in raw],
-                    "compensated": None if comp is None else [float(v) for v in comp],
-                    "saturated": bool(s.saturated) if s else False,
-                    "age_ms": None if s is None else 1000.0 * (now - s.t_s),
-                    **st,
-                }
-                print(json.dumps(rec), flush=True)
-            else:
-                lines = [
-                    f"FT300 {ft.serial_number} on {ft.port}   Ctrl-C to stop",
-                    f"{'':14}{'fx_n':>9} {'fy_n':>9} {'fz_n':>9} {'tx_nm':>9} {'ty_nm':>9} {'tz_nm':>9}",
-                    f"{'raw':14}{_fmt(raw)}",
-                    f"{'compensated':14}{_fmt(comp) if comp is not None else '(no tare saved for this serial)'}",
-                    f"rate {st['rate_hz']:6.1f} Hz  frames {st['frames']}  crc errors {st['crc_errors']}  "
-                    f"resyncs {st['resyncs']}  dropped bytes {st['dropped_bytes']}  restarts {st['restarts']}",
-                    ("STALE" if st["stale"] else "ok") + ("  SATURATED" if s is not None and s.saturated else ""),
-                ]
-                show("\n".join(lines))
-    return 0
+        interrupted = False
+        try:
+            while t_end is None or time.monotonic() < t_end:
+                ft.wait_sample(period)
+                now = time.monotonic()
+                if now < next_print:
+                    continue
+                next_print = now + period
+                s = ft.latest()
+                st = ft.stats
+                raw = s.wrench if s is not None else np.full(6, np.nan)
+                comp = compensate(raw, g, tare) if tare is not None else None
+                if args.json:
+                    rec = {
+                        "t_s": now,
+                        "seq": s.seq if s else 0,
+                        "raw": [float(v) for v in raw],
+                        "compensated": None if comp is None else [float(v) for v in comp],
+                        "saturated": bool(s.saturated) if s else False,
+                        "age_ms": None if s is None else 1000.0 * (now - s.t_s),
+                        **st,
+                    }
+                    print(json.dumps(rec), flush=True)
+                else:
+                    lines = [
+                        f"FT300 {ft.serial_number} on {ft.port}   Ctrl-C to stop",
+                        f"{'':14}{'fx_n':>9} {'fy_n':>9} {'fz_n':>9} {'tx_nm':>9} {'ty_nm':>9} {'tz_nm':>9}",
+                        f"{'raw':14}{_fmt(raw)}",
+                        f"{'compensated':14}{_fmt(comp) if comp is not None else '(no tare saved for this serial)'}",
+                        f"rate {st['rate_hz']:6.1f} Hz  frames {st['frames']}  crc errors {st['crc_errors']}  "
+                        f"resyncs {st['resyncs']}  dropped bytes {st['dropped_bytes']}  restarts {st['restarts']}",
+                        ("STALE" if st["stale"] else "ok") + ("  SATURATED" if s is not None and s.saturated else ""),
+                    ]
+                    show("\n".join(lines))
+        except KeyboardInterrupt:  # Ctrl-C or SIGTERM: the sensor is closed below, then 130
+            interrupted = True
+        problems = unrecovered(ft)
+    return A.exit_code(problems, interrupted)
 
 
 # Forces within the FT300's +-300 N and torques within its +-30 N*m: the most the sensor can report.

@@ -116,11 +116,14 @@ def monitor(link, duration_s: float | None, as_json: bool, out=None, refresh_s: 
 
 
 def _cmd_monitor(args) -> int:
+    from glovity.runtime.readback import unrecovered
+
     with open_link(args) as link:
         stats = monitor(link, args.duration_s, args.json, refresh_s=1.0 / args.print_hz)
+        problems = unrecovered(link)
     if not args.json:
         print(f"\n{stats['states']} states at {stats['rate_hz']} Hz, drops {stats['drops']}, gaps {stats['gaps']}")
-    return 130 if stats["interrupted"] else 0
+    return A.exit_code(problems, stats["interrupted"])
 
 
 def selftest_failures(rep: dict) -> list[str]:

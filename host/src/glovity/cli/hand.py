@@ -143,16 +143,13 @@ def _cmd_run(args) -> int:
             f"\n{final['glove_frames']} glove frames, {final['bus_writes']} hand writes, "
             f"{final['bus_force_reads']} force reads, haptics {final['haptics_hz']} Hz"
         )
-    if problems:
-        for p in dict.fromkeys(problems):
-            print(f"glovity: error: not recovered: {p}", file=sys.stderr)
-        return 1
-    return 130 if interrupted else 0
+    return A.exit_code(problems, interrupted)
 
 
 def _cmd_monitor(args) -> int:
     from glovity.devices.rh56.driver import RH56, HandFeedback, RH56Error
     from glovity.devices.rh56.twin import RH56Twin
+    from glovity.runtime.readback import unrecovered
 
     out = sys.stdout
     with ExitStack() as stack:
@@ -201,7 +198,8 @@ def _cmd_monitor(args) -> int:
                 time.sleep(max(0.0, period - (time.monotonic() - t0)))
         except KeyboardInterrupt:
             interrupted = True
-    return 130 if interrupted else 0
+        problems = unrecovered(hand)
+    return A.exit_code(problems, interrupted)
 
 
 def register(cli) -> None:

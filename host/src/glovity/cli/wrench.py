@@ -115,9 +115,7 @@ def _run(args) -> int:
                 print(f"glovity: error: {path.fault}", file=sys.stderr)
                 return 1
         problems = unrecovered(ft, fa)
-    for p in problems:
-        print(f"glovity: error: not recovered: {p}", file=sys.stderr)
-    return 1 if problems else 0
+    return A.exit_code(problems)
 
 
 def _print_table(header: str, r: dict) -> None:
