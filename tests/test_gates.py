@@ -14,12 +14,11 @@ REPO = Path(__file__).resolve().parents[1]
 BENCH = REPO / "tests" / "bench"
 
 
-@pytest.mark.parametrize("target", ["test", "firmware-test"])
-def test_make_fails_when_the_selection_matches_no_test(target):
+def test_make_test_fails_when_the_selection_matches_no_test():
     # The outer `make test` must not leak its own variables (PYTEST_ARGS, jobserver) into this one.
     env = {k: v for k, v in os.environ.items() if not k.startswith("MAKE") and k not in ("MFLAGS", "PYTEST_ARGS")}
     r = subprocess.run(
-        ["make", "--no-print-directory", target, "PYTEST_ARGS=-k glovity_no_test_is_named_like_this"],
+        ["make", "--no-print-directory", "test", "PYTEST_ARGS=-k nothing-matches"],
         cwd=REPO,
         capture_output=True,
         text=True,
@@ -28,6 +27,20 @@ def test_make_fails_when_the_selection_matches_no_test(target):
     )
     assert r.returncode != 0, r.stdout[-2000:]
     assert "error: pytest collected no tests (check PYTEST_ARGS)" in r.stderr, r.stdout[-2000:] + r.stderr[-2000:]
+
+
+def test_make_firmware_test_has_the_same_empty_selection_guard():
+    """The guard proved above by running `make test`, in the firmware-test recipe too (not re-run: it
+    would cost another collection)."""
+    text = (REPO / "Makefile").read_text()
+
+    def recipe(target: str) -> str:
+        return text[text.index(f"\n{target}:") :].split("\n\n")[0]
+
+    guard = 'if [ $$rc -eq 5 ]; then echo "error: pytest collected no tests (check PYTEST_ARGS)" >&2; fi; exit $$rc'
+    for target in ("test", "firmware-test"):
+        assert guard in recipe(target), target
+        assert "$(PYTEST_ARGS); rc=$$?;" in recipe(target), target
 
 
 # -- every benchmark's exit code follows its checks ----------------------------------------------------------

@@ -1,4 +1,4 @@
-"""`make demo` on real processes: SIGTERM, a twin that dies, and the demo itself killed."""
+"""`make demo` on real processes: SIGTERM, a twin that dies, and the process that started the twins killed."""
 
 import json
 import os
@@ -61,9 +61,14 @@ def test_a_twin_that_dies_makes_the_demo_exit_1_and_say_which():
     assert all(_gone(t["pid"]) for t in twins.values())
 
 
-def test_twins_do_not_outlive_a_killed_demo():
-    proc = _start()
-    pids = [t["pid"] for t in _first_row(proc)["twins"].values()]
-    proc.kill()  # SIGKILL: no cleanup runs in the demo; the twins get SIGTERM from the kernel
-    proc.communicate(timeout=30)
-    assert all(_gone(pid) for pid in pids)
+def test_a_twin_the_rig_started_does_not_outlive_its_killed_parent():
+    """SIGKILL leaves no cleanup to run: the kernel sends each twin SIGTERM when its parent dies."""
+    code = (
+        "from glovity.runtime.rig import start_twin_process; import time; "
+        "tp = start_twin_process('rh56'); print(tp.pid, flush=True); time.sleep(120)"
+    )
+    parent = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+    twin_pid = int(parent.stdout.readline())
+    parent.kill()
+    parent.wait(timeout=30)
+    assert _gone(twin_pid)
