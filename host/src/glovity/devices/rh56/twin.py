@@ -13,6 +13,12 @@ Faults for tests: `inject_error` sets ERROR bits (the DOF stops, STATUS 7),
 next n with a wrong checksum. CLEAR_ERROR (1004) clears every bit except
 over-temperature, as the manual says.
 
+``plant`` (optional, see `HandPlant`) hands the fingers to a physics world: the twin still moves
+each actuator toward ANGLE_SET at SPEED_SET and stops it when FORCE_ACT reaches FORCE_SET, but the
+actuator positions become the world's joint targets, and ANGLE_ACT and FORCE_ACT are what the world
+measures (joint angles, contact force at the fingertip pads). Without a plant the virtual objects
+above decide, as before.
+
 ``wire_time=True`` delays each reply by the time request and reply take on a
 real 115 200 bps line, so bus-rate figures measured on the twin are close to
 the wire-limited rates of real hardware (hand processing time is UNCONFIRMED
@@ -24,7 +30,9 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import Protocol
 
 from glovity.devices.rh56 import codec as c
 from glovity.devices.twinport import Twin
@@ -51,6 +59,18 @@ class VirtualObject:
     def card(index: float = 520.0, thumb_bend: float = 480.0) -> VirtualObject:
         """A thin card between thumb and index: only those two close on it."""
         return VirtualObject("card", (None, None, None, index, thumb_bend, None))
+
+
+class HandPlant(Protocol):
+    """Where the fingers physically are: a physics world (glovity.world.devices.WorldHand)."""
+
+    def command(self, actuator: Sequence[float]) -> None:
+        """Six actuator positions in ANGLE units (0 closed .. 1000 open): the world's joint targets."""
+        ...
+
+    def read(self) -> tuple[Sequence[float], Sequence[float]]:
+        """(six measured angles in ANGLE units, six fingertip forces in grams, FORCE_ACT's unit)."""
+        ...
 
 
 @dataclass
@@ -92,6 +112,7 @@ class RH56Twin(Twin):
         wire_time: bool = True,
         processing_s: float = 0.0,
         temperature_c: int = 35,
+        plant: HandPlant | None = None,
     ):
         super().__init__()
         self.hand_id = hand_id
@@ -102,6 +123,7 @@ class RH56Twin(Twin):
         self.processing_s = processing_s
         self._lock = threading.Lock()
         self._obj = obj
+        self._plant = plant
         self._dofs = [_Dof() for _ in range(c.N_DOF)]
         self._angle_set = [1000] * c.N_DOF
         self._speed = [1000] * c.N_DOF
@@ -161,6 +183,9 @@ class RH56Twin(Twin):
             self._step(dt)
 
     def _step(self, dt: float) -> None:
+        if self._plant is not None:
+            self._step_plant(dt)
+            return
         obj = self._obj
         for i, d in enumerate(self._dofs):
             contact = obj.contact[i] if obj is not None else None
@@ -199,6 +224,31 @@ class RH56Twin(Twin):
                     d.status = 1 if target < d.angle else 0
                 else:
                     d.status = 2
+
+    def _step_plant(self, dt: float) -> None:
+        """The actuators as above; angle and force come from the plant (no virtual object)."""
+        angles, forces = self._plant.read()
+        for i, d in enumerate(self._dofs):
+            d.angle = float(angles[i])
+            d.force_g = float(forces[i])
+            target = float(self._angle_set[i])
+            moving = False
+            if d.error:
+                d.status = 7  # actuator fault stop: the actuator holds where it is
+            else:
+                rate = self._speed[i] * (1000.0 / FULL_STROKE_S_AT_SPEED_1000) / 1000.0
+                delta = target - d.actuator
+                force_limited = delta < 0 and d.force_g >= self._force_set[i]
+                if abs(delta) > 1e-9 and not force_limited:
+                    d.actuator += max(-rate * dt, min(rate * dt, delta))
+                    moving = abs(d.actuator - target) > 1e-6
+                if d.force_g > 0 and d.force_g >= self._force_set[i] - 1e-6:
+                    d.status = 3
+                elif moving:
+                    d.status = 1 if target < d.angle else 0
+                else:
+                    d.status = 2
+        self._plant.command([d.actuator for d in self._dofs])
 
     # -- protocol -------------------------------------------------------------
     def on_rx(self, data: bytes, now_s: float) -> None:
