@@ -20,6 +20,7 @@ from glovity.devices.arm.backend import ArmBackendState
 from glovity.devices.arm.kinematics import fk
 
 GRAM_FORCE_N = 9.80665e-3
+FORCE_ACT_MAX_G = 1500.0  # the sensor saturates here, as in the standalone twin (thumb range 0-1500 g)
 # FORCE_ACT per DOF from these pads; the thumb rotation has no pad of its own (reads 0).
 DOF_PADS = ("little", "ring", "middle", "index", "thumb", None)
 
@@ -104,7 +105,7 @@ class WorldHand:
     def read(self) -> tuple[list[float], list[float]]:
         angles = self.world.hand_angles()
         pads = self.world.pad_forces_n()
-        forces = [0.0 if p is None else pads[p] / GRAM_FORCE_N for p in DOF_PADS]
+        forces = [0.0 if p is None else min(pads[p] / GRAM_FORCE_N, FORCE_ACT_MAX_G) for p in DOF_PADS]
         return [float(a) for a in angles], forces
 
 

@@ -81,7 +81,11 @@ THUMB_BEND_MAX_RAD = 0.58  # MCP; IP coupled 1:1 (total 66.6 deg, the -13..53.6 
 THUMB_BEND_COUPLING = 1.0
 THUMB_ROT_MAX_RAD = math.radians(75.0)  # 90..165 deg
 HAND_MASS_KG = {"palm": 0.36, "finger_prox": 0.018, "finger_dist": 0.012, "thumb_base": 0.03, "thumb_prox": 0.02}
-PAD_HALF_M = (0.0075, 0.003, 0.011)  # fingertip force-sensing pad (box), volar side of the distal link
+# Fingertip force-sensing pad: a sphere on the volar side of the distal link's end, proud of the
+# link so it is what touches; the `<finger>_tip` site is its centre (a surface is touched PAD_RADIUS_M
+# below it). A MuJoCo touch sensor (site slightly larger than the pad) sums its contacts' normal force.
+PAD_RADIUS_M = 0.0085
+PAD_OFFSET_M = 0.003
 FINGER_KP = 60.0  # N*m/rad: lead-screw fingers barely yield to a fingertip load
 FINGER_DAMPING = 0.4
 FINGER_ARMATURE = 0.002
@@ -174,8 +178,7 @@ def _arm_xml(g: ArmGains) -> str:
     last = UR5E_DH[-1]
     flange = (
         f'{indent * 8}<site name="flange" pos="{_v(last.a_m, 0.0, last.d_m)}" quat="{_quat_rx(last.alpha_rad)}" '
-        f'size="0.005" rgba="1 0 0 1"/>\n'
-        + f'{indent * 8}<camera name="wrist" pos="{_v(0.0, 0.09, last.d_m + 0.02)}" '
+        f'size="0.005" rgba="1 0 0 1"/>\n' + f'{indent * 8}<camera name="wrist" pos="{_v(0.0, 0.09, last.d_m + 0.02)}" '
         f'xyaxes="-1 0 0 0 -0.5 0.866" fovy="70"/>\n'
         + f'{indent * 8}<body name="ft300" pos="{_v(last.a_m, 0.0, last.d_m)}">\n'
         + _ft300_and_hand_xml(indent * 9)
@@ -225,6 +228,7 @@ def _hand_xml(ind: str) -> str:
     for f in FINGERS:
         l1, l2 = FINGER_LEN_M[f]
         x = FINGER_X_M[f]
+        pad = _v(0, -PAD_OFFSET_M, l2 - r - PAD_OFFSET_M)
         s.append(
             f'{ind}<body name="{f}_prox" pos="{_v(x, -0.004, top)}">\n'
             f'{ind}    <joint name="{f}_mcp" class="finger" range="0 {FINGER_PROX_MAX_RAD:g}"/>\n'
@@ -234,15 +238,14 @@ def _hand_xml(ind: str) -> str:
             f'{ind}        <joint name="{f}_pip" class="finger" range="0 {FINGER_PROX_MAX_RAD * FINGER_COUPLING:g}"/>\n'
             f'{ind}        <geom name="{f}_dist_g" class="hand" type="capsule" size="{r * 0.93:g}" '
             f'fromto="0 0 0.004 0 0 {l2 - r:g}" mass="{HAND_MASS_KG["finger_dist"]:g}"/>\n'
-            f'{ind}        <geom name="{f}_pad" class="pad" type="box" size="{_v(*PAD_HALF_M)}" '
-            f'pos="{_v(0, -(r * 0.93) + PAD_HALF_M[1] * 0.6, l2 - r - PAD_HALF_M[2] * 0.6)}"/>\n'
-            f'{ind}        <site name="{f}_pad" type="box" size="{_v(PAD_HALF_M[0] + 0.004, PAD_HALF_M[1] + 0.006, PAD_HALF_M[2] + 0.006)}" '
-            f'pos="{_v(0, -(r * 0.93) + PAD_HALF_M[1] * 0.6, l2 - r - PAD_HALF_M[2] * 0.6)}" rgba="1 0.5 0 0.3"/>\n'
-            f'{ind}        <site name="{f}_tip" pos="{_v(0, -(r * 0.93) - PAD_HALF_M[1] * 0.4, l2 - r - PAD_HALF_M[2] * 0.6)}" size="0.002"/>\n'
+            f'{ind}        <geom name="{f}_pad" class="pad" type="sphere" size="{PAD_RADIUS_M:g}" pos="{pad}"/>\n'
+            f'{ind}        <site name="{f}_pad" type="sphere" size="{PAD_RADIUS_M + 0.003:g}" pos="{pad}" rgba="1 0.5 0 0.3"/>\n'
+            f'{ind}        <site name="{f}_tip" pos="{pad}" size="0.002"/>\n'
             f"{ind}    </body>\n"
             f"{ind}</body>\n"
         )
     # Thumb: a rotation joint about the palm's z, then bend (MCP) and IP joints coupled 1:1.
+    tpad = _v(-PAD_OFFSET_M, 0, 0.018)
     s.append(
         f'{ind}<body name="thumb_base" pos="{_v(px - 0.006, -py - 0.004, PALM_BASE_Z_M + 0.030)}">\n'
         f'{ind}    <joint name="thumb_rot" class="finger" axis="0 0 -1" range="0 {THUMB_ROT_MAX_RAD:g}"/>\n'
@@ -256,11 +259,9 @@ def _hand_xml(ind: str) -> str:
         f'{ind}            <joint name="thumb_ip" class="finger" axis="0 1 0" range="0 {THUMB_BEND_MAX_RAD * THUMB_BEND_COUPLING:g}"/>\n'
         f'{ind}            <geom name="thumb_dist_g" class="hand" type="capsule" size="0.008" fromto="0 0 0.002 0 0 0.022" '
         f'mass="{HAND_MASS_KG["finger_dist"]:g}"/>\n'
-        f'{ind}            <geom name="thumb_pad" class="pad" type="box" size="{_v(0.003, PAD_HALF_M[0], PAD_HALF_M[2])}" '
-        f'pos="{_v(-0.0062, 0, 0.020)}"/>\n'
-        f'{ind}            <site name="thumb_pad" type="box" size="{_v(0.009, PAD_HALF_M[0] + 0.004, PAD_HALF_M[2] + 0.006)}" '
-        f'pos="{_v(-0.0062, 0, 0.020)}" rgba="1 0.5 0 0.3"/>\n'
-        f'{ind}            <site name="thumb_tip" pos="-0.0095 0 0.020" size="0.002"/>\n'
+        f'{ind}            <geom name="thumb_pad" class="pad" type="sphere" size="{PAD_RADIUS_M:g}" pos="{tpad}"/>\n'
+        f'{ind}            <site name="thumb_pad" type="sphere" size="{PAD_RADIUS_M + 0.003:g}" pos="{tpad}" rgba="1 0.5 0 0.3"/>\n'
+        f'{ind}            <site name="thumb_tip" pos="{tpad}" size="0.002"/>\n'
         f"{ind}        </body>\n"
         f"{ind}    </body>\n"
         f"{ind}</body>\n"

@@ -8,7 +8,8 @@ handover   a toy on the table; once it is held up, a scripted receiver pulls it 
 pinch      an envelope-thin card (2.5 mm) lying flat. Success: lifted 5 cm and carried 10 cm while touched
            by the thumb and a finger.
 probe      the consistency fixture: a 200 x 200 mm plate on a vertical spring of known stiffness and
-           friction (no task; its detector never reports success).
+           friction (its geom has contact priority, so its friction is the one in effect; no task, its
+           detector never reports success).
 
 A detector's `update(world_data)` runs on the world thread every `DETECT_EVERY_STEPS` steps; `status()`
 returns a plain dict, safe to read from any thread.
@@ -94,7 +95,7 @@ def _probe_xml(config) -> SceneXml:
         f"""    <geom name="probe_stand" class="env" type="box" size="0.1 0.1 {(top - 0.04) / 2:g}" pos="{_v(PROBE_X_M, PROBE_Y_M, (top - 0.04) / 2)}" rgba="0.4 0.4 0.4 1" contype="0" conaffinity="0"/>
     <body name="probe" pos="{_v(PROBE_X_M, PROBE_Y_M, top - 0.005)}">
       <joint name="probe_z" type="slide" axis="0 0 1" stiffness="{k:g}" damping="{c:g}" springref="{m * STANDARD_GRAVITY_MPS2 / k:g}" range="-0.05 0.02"/>
-      <geom name="probe_plate" class="env" type="box" size="0.1 0.1 0.005" mass="{m:g}" friction="{config.probe_friction:g} 0.01 0.001" rgba="0.3 0.6 0.4 1"/>
+      <geom name="probe_plate" class="env" type="box" size="0.1 0.1 0.005" mass="{m:g}" friction="{config.probe_friction:g} 0.01 0.001" priority="1" rgba="0.3 0.6 0.4 1"/>
     </body>"""
     )
 
@@ -255,7 +256,11 @@ class PageFlipDetector(Detector):
         self._spine = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, "spine")
         self._album = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "album")
         self._edge = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, "page_edge")
-        n = sum(1 for i in range(model.nbody) if (mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_BODY, i) or "").startswith("page_"))
+        n = sum(
+            1
+            for i in range(model.nbody)
+            if (mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_BODY, i) or "").startswith("page_")
+        )
         self._segs = _ids(model, mujoco.mjtObj.mjOBJ_BODY, [f"page_{i}" for i in range(n)])
         self._since: float | None = None
         self._max_lift = 0.0

@@ -293,6 +293,14 @@ class World:
         with self.lock:
             return self._site_pose(self._mj.mj_name2id(self.model, self._mj.mjtObj.mjOBJ_SITE, name))
 
+    def site_velocity(self, name: str) -> np.ndarray:
+        """Linear velocity (m/s, world axes) of a site."""
+        with self.lock:
+            sid = self._mj.mj_name2id(self.model, self._mj.mjtObj.mjOBJ_SITE, name)
+            v6 = np.zeros(6)
+            self._mj.mj_objectVelocity(self.model, self.data, self._mj.mjtObj.mjOBJ_SITE, sid, v6, 0)
+            return v6[3:].copy()
+
     def _site_pose(self, sid: int) -> np.ndarray:
         t = np.eye(4)
         t[:3, :3] = self.data.site_xmat[sid].reshape(3, 3)
