@@ -71,6 +71,10 @@ class Rig:
         self.world.advance(0.6)
 
     def ft_mean(self, n: int = 20) -> np.ndarray:
+        # The first frames after the world was advanced average the steps since the previous frame
+        # (motion included, as the sensor's filter would); skip them, then the world is at rest.
+        for _ in range(3):
+            self.ft.wait_sample(0.5)
         out = []
         for _ in range(n):
             s = self.ft.wait_sample(0.5)

@@ -86,6 +86,7 @@ HAND_MASS_KG = {"palm": 0.36, "finger_prox": 0.018, "finger_dist": 0.012, "thumb
 # below it). A MuJoCo touch sensor (site slightly larger than the pad) sums its contacts' normal force.
 PAD_RADIUS_M = 0.0085
 PAD_OFFSET_M = 0.003
+RANGE_MARGIN_RAD = 0.05  # joint limits just outside the actuated range: soft limits do not eat the ends
 FINGER_KP = 60.0  # N*m/rad: lead-screw fingers barely yield to a fingertip load
 FINGER_DAMPING = 0.4
 FINGER_ARMATURE = 0.002
@@ -159,7 +160,7 @@ def _arm_xml(g: ArmGains) -> str:
         i_perp = m * (3 * r * r + length * length) / 12 + m * r * r / 4
         i_ax = m * r * r / 2
         # the base joint's housing stands in the base: no contacts with the table under it
-        no_touch = ' contype="0" conaffinity="0"' if n == 1 else ""
+        no_touch = ' contype="0" conaffinity="0"' if n == 1 else ""  # (and its link column)
         geoms = [
             f'<geom name="ur_j{n}" class="arm" type="cylinder" size="{_v(r, r * 1.05)}" '
             f'rgba="0.35 0.55 0.75 1"{no_touch}/>'
@@ -167,7 +168,7 @@ def _arm_xml(g: ArmGains) -> str:
         if length > 1e-6:
             geoms.append(
                 f'<geom name="ur_l{n}" class="arm" type="capsule" size="{_v(r * 0.85)}" '
-                f'fromto="0 0 0 {_v(p.a_m, 0.0, p.d_m)}" rgba="0.82 0.84 0.86 1"/>'
+                f'fromto="0 0 0 {_v(p.a_m, 0.0, p.d_m)}" rgba="0.82 0.84 0.86 1"{no_touch}/>'
             )
         out.append(
             f'{indent * (n + 1)}<body name="ur_link{n}" pos="{pos}" quat="{quat}">\n'
@@ -231,11 +232,11 @@ def _hand_xml(ind: str) -> str:
         pad = _v(0, -PAD_OFFSET_M, l2 - r - PAD_OFFSET_M)
         s.append(
             f'{ind}<body name="{f}_prox" pos="{_v(x, -0.004, top)}">\n'
-            f'{ind}    <joint name="{f}_mcp" class="finger" range="0 {FINGER_PROX_MAX_RAD:g}"/>\n'
+            f'{ind}    <joint name="{f}_mcp" class="finger" range="{-RANGE_MARGIN_RAD:g} {FINGER_PROX_MAX_RAD + RANGE_MARGIN_RAD:g}"/>\n'
             f'{ind}    <geom name="{f}_prox_g" class="hand" type="capsule" size="{r:g}" fromto="0 0 0.004 0 0 {l1:g}" '
             f'mass="{HAND_MASS_KG["finger_prox"]:g}"/>\n'
             f'{ind}    <body name="{f}_dist" pos="0 0 {l1:g}">\n'
-            f'{ind}        <joint name="{f}_pip" class="finger" range="0 {FINGER_PROX_MAX_RAD * FINGER_COUPLING:g}"/>\n'
+            f'{ind}        <joint name="{f}_pip" class="finger" range="{-RANGE_MARGIN_RAD:g} {(FINGER_PROX_MAX_RAD + RANGE_MARGIN_RAD) * FINGER_COUPLING:g}"/>\n'
             f'{ind}        <geom name="{f}_dist_g" class="hand" type="capsule" size="{r * 0.93:g}" '
             f'fromto="0 0 0.004 0 0 {l2 - r:g}" mass="{HAND_MASS_KG["finger_dist"]:g}"/>\n'
             f'{ind}        <geom name="{f}_pad" class="pad" type="sphere" size="{PAD_RADIUS_M:g}" pos="{pad}"/>\n'
@@ -248,15 +249,15 @@ def _hand_xml(ind: str) -> str:
     tpad = _v(-PAD_OFFSET_M, 0, 0.018)
     s.append(
         f'{ind}<body name="thumb_base" pos="{_v(px - 0.006, -py - 0.004, PALM_BASE_Z_M + 0.030)}">\n'
-        f'{ind}    <joint name="thumb_rot" class="finger" axis="0 0 -1" range="0 {THUMB_ROT_MAX_RAD:g}"/>\n'
+        f'{ind}    <joint name="thumb_rot" class="finger" axis="0 0 -1" range="{-RANGE_MARGIN_RAD:g} {THUMB_ROT_MAX_RAD + RANGE_MARGIN_RAD:g}"/>\n'
         f'{ind}    <geom name="thumb_base_g" class="hand" type="capsule" size="0.009" fromto="0 0 0 0.022 0 0.012" '
         f'mass="{HAND_MASS_KG["thumb_base"]:g}"/>\n'
-        f'{ind}    <body name="thumb_prox" pos="0.022 0 0.012" euler="0 -0.9 0">\n'
-        f'{ind}        <joint name="thumb_mcp" class="finger" axis="0 1 0" range="0 {THUMB_BEND_MAX_RAD:g}"/>\n'
+        f'{ind}    <body name="thumb_prox" pos="0.022 0 0.012" euler="0 0.9 0">\n'
+        f'{ind}        <joint name="thumb_mcp" class="finger" axis="0 -1 0" range="{-RANGE_MARGIN_RAD:g} {THUMB_BEND_MAX_RAD + RANGE_MARGIN_RAD:g}"/>\n'
         f'{ind}        <geom name="thumb_prox_g" class="hand" type="capsule" size="0.0085" fromto="0 0 0 0 0 0.036" '
         f'mass="{HAND_MASS_KG["thumb_prox"]:g}"/>\n'
         f'{ind}        <body name="thumb_dist" pos="0 0 0.036">\n'
-        f'{ind}            <joint name="thumb_ip" class="finger" axis="0 1 0" range="0 {THUMB_BEND_MAX_RAD * THUMB_BEND_COUPLING:g}"/>\n'
+        f'{ind}            <joint name="thumb_ip" class="finger" axis="0 -1 0" range="{-RANGE_MARGIN_RAD:g} {(THUMB_BEND_MAX_RAD + RANGE_MARGIN_RAD) * THUMB_BEND_COUPLING:g}"/>\n'
         f'{ind}            <geom name="thumb_dist_g" class="hand" type="capsule" size="0.008" fromto="0 0 0.002 0 0 0.022" '
         f'mass="{HAND_MASS_KG["finger_dist"]:g}"/>\n'
         f'{ind}            <geom name="thumb_pad" class="pad" type="sphere" size="{PAD_RADIUS_M:g}" pos="{tpad}"/>\n'
