@@ -137,7 +137,7 @@ def _page_flip_xml(config) -> SceneXml:
         )
         ind += "  "
     page.append(f'{ind}<site name="page_edge" pos="{_v(-seg, 0, 0)}" size="0.004" rgba="1 0 0 1"/>\n')
-    for i in range(n - 1, -1, -1):
+    for _ in range(n):
         ind = ind[:-2]
         page.append(f"{ind}</body>\n")
     bodies = f"""    <geom name="pad" class="env" type="box" size="{_v(2 * ALBUM_HALF_M + 0.02, ALBUM_HALF_M + 0.02, PAD_THICKNESS_M / 2)}" pos="{_v(xs, ys, PAD_THICKNESS_M / 2)}" quat="{_v(cy, 0, 0, sy)}" rgba="0.85 0.8 0.3 1" contype="0" conaffinity="0"/>

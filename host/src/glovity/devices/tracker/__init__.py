@@ -1,2 +1,3 @@
-"""Wrist pose sources behind one interface (`base.PoseSource`): Vive Tracker (openvr), libsurvive,
-replay of a recorded pose stream, and a scripted source for the twin."""
+"""Wrist pose sources behind one interface (`base.PoseSource`): Vive Tracker (openvr, by serial),
+libsurvive (pysurvive), replay of a recorded pose stream, and a scripted source for the twin;
+`frames` converts OpenVR's +Y-up poses for the arm path."""
