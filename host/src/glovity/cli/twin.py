@@ -62,6 +62,28 @@ def _twin_forearm(args) -> int:
     )
 
 
+def _twin_world(args) -> int:
+    from glovity.world.host import WorldTwinConfig, serve_world
+
+    cfg = WorldTwinConfig(
+        task=args.task,
+        seed=args.seed,
+        address=args.address,
+        ft_noise_force_n=args.ft_noise_force_n,
+        ft_noise_torque_nm=args.ft_noise_torque_nm,
+    )
+    return serve_world(cfg, status_period_s=args.status_s, duration_s=args.duration_s)
+
+
+WORLD_EPILOG = """\
+Prints one JSON line: {"device": "world", "task", "seed", "address", "physics_hz",
+"ur": {...ports...}, "ft300": {"port": ...}, "rh56": {"port": ...}}, then a status line
+({"event": "status", "physics": {"real_time_factor", "cpu_share_of_real_time", ...}, "task": {...}})
+every --status-s seconds, and {"event": "stopped", ...} on Ctrl-C/SIGTERM.
+Connect the real drivers to the printed ports, e.g. `glovity ft monitor --port <ft300 port>`.
+"""
+
+
 def register(cli) -> None:
     p = cli.add(
         "twin",
@@ -140,3 +162,23 @@ def register(cli) -> None:
         help="Return Delay Time register, 2 us units (default 250, the factory value)",
     )
     p.set_defaults(func=_twin_forearm)
+
+    p = cli.add(
+        "twin",
+        "world",
+        help="the MuJoCo world (UR5e, FT300, RH56, a task scene) serving the UR, FT300 and RH56 twins",
+        description="Build the world for one task, step its physics in real time (1 kHz) and serve the robot-side\n"
+        "twins on it: the FT300 reads the world's force/torque sensor, the RH56's fingers are the world's\n"
+        "fingers, and the UR controller twin (when installed) moves the world's arm.",
+        epilog=WORLD_EPILOG,
+    )
+    from glovity.world.model import TASKS  # numpy only; mujoco is imported when the world is built
+
+    p.add_argument("--task", choices=TASKS, default="page-flip", help="scene (default page-flip)")
+    p.add_argument("--address", default="127.0.0.1", help="loopback address for the UR twin's ports (127.0.0.x)")
+    p.add_argument("--seed", type=int, default=0, help="randomises the scene (album raise, object placement)")
+    p.add_argument("--status-s", type=float, default=5.0, help="seconds between status lines (default 5)")
+    p.add_argument("--duration-s", type=float, default=None, help="stop after this many seconds (default: Ctrl-C)")
+    p.add_argument("--ft-noise-force-n", type=float, default=0.1, help="FT300 noise per force axis (N)")
+    p.add_argument("--ft-noise-torque-nm", type=float, default=0.003, help="FT300 noise per torque axis (N*m)")
+    p.set_defaults(func=_twin_world)

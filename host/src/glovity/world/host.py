@@ -11,7 +11,12 @@ step cost, task detector). Code in the same process (the recorder, the scripted 
 from __future__ import annotations
 
 import ipaddress
+import json
 import logging
+import signal
+import sys
+import threading
+import time
 from dataclasses import dataclass
 
 from glovity.errors import ConfigError
@@ -147,3 +152,46 @@ class WorldTwinHost:
 
     def __exit__(self, *exc) -> None:
         self.stop()
+
+
+def serve_world(
+    config: WorldTwinConfig, out=None, status_period_s: float = 5.0, duration_s: float | None = None
+) -> int:
+    """`glovity twin world`: start, print the info line, a status line every status_period_s, serve until
+    SIGINT/SIGTERM (or duration_s), stop everything, print a last {"event": "stopped"} line."""
+    out = out or sys.stdout
+    host = WorldTwinHost(config)
+    done = threading.Event()
+
+    def _stop(signum, frame):
+        done.set()
+
+    old_int = signal.signal(signal.SIGINT, _stop)
+    old_term = signal.signal(signal.SIGTERM, _stop)
+    rc = 0
+    try:
+        host.start()
+        out.write(json.dumps(host.info()) + "\n")
+        out.flush()
+        t_end = None if duration_s is None else time.monotonic() + duration_s
+        next_status = time.monotonic() + status_period_s
+        while not done.wait(0.1):
+            now = time.monotonic()
+            if not host.healthy():
+                print(f"glovity: twin world failed: {json.dumps(host.status())}", file=sys.stderr)
+                rc = 1
+                break
+            if now >= next_status:
+                out.write(json.dumps(host.status()) + "\n")
+                out.flush()
+                next_status += status_period_s
+            if t_end is not None and now >= t_end:
+                break
+    finally:
+        host.stop()
+        signal.signal(signal.SIGINT, old_int)
+        signal.signal(signal.SIGTERM, old_term)
+    if host.world is not None:
+        out.write(json.dumps({**host.status(), "event": "stopped"}) + "\n")
+        out.flush()
+    return rc
