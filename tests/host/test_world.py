@@ -289,3 +289,32 @@ def test_glovity_twin_world_serves_the_ft300_and_rh56_and_stops_on_sigterm():
         if proc.poll() is None:
             proc.kill()
             proc.wait()
+
+
+def test_glovity_wrench_tare_world_recovers_the_models_hand_mass_and_com():
+    out = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "glovity",
+            "wrench",
+            "tare",
+            "--world",
+            "--json",
+            "--no-save",
+            "--samples",
+            "10",
+            "--settle-s",
+            "0.05",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=True,
+    ).stdout
+    res = json.loads(out.strip().splitlines()[-1])
+    truth = res["world_truth"]
+    assert res["meta"]["source"] == "world"
+    assert res["mass_kg"] == pytest.approx(truth["mass_kg"], rel=0.01)
+    np.testing.assert_allclose(res["com_m"], truth["com_m"], atol=0.002)
+    np.testing.assert_allclose(res["bias"][:3], truth["bias"][:3], atol=0.1)

@@ -181,6 +181,12 @@ def _tare(args) -> int:
 
         def move_to(r):
             twin.set_gravity_in_sensor(gravity_in_sensor(r))
+    elif args.world:
+        from glovity.world.scripts import TareWorld
+
+        twin = TareWorld()  # the MuJoCo world's arm holds the FT300 at each orientation
+        port = twin.start()
+        move_to = twin.move_to
     else:
         port = args.port
         if not sys.stdin.isatty():
@@ -210,21 +216,24 @@ def _tare(args) -> int:
     res.meta = {
         "orientations_rpy_deg": [_rpy_deg(r) for r in poses],
         "samples_per_pose": args.samples,
-        "source": "twin" if args.twin else "manual",
+        "source": "twin" if args.twin else ("world" if args.world else "manual"),
         "created_unix_s": time.time(),
     }
     path = None
     if not args.no_save:
         path = storage.save_json(storage.calibration_path("ft300", serial), res.to_dict())
+    truth = twin.truth() if args.world else None
     if args.json:
-        print(json.dumps({**res.to_dict(), "saved_to": str(path) if path else None}))
+        print(json.dumps({**res.to_dict(), "saved_to": str(path) if path else None, "world_truth": truth}))
     else:
         print(f"FT300 {serial}: tare from {len(poses)} orientations x {args.samples} samples")
         print(f"  bias        {_fmt6(res.bias)}")
         print(f"  mass        {res.mass_kg:.4f} kg")
         print(f"  COM         {_fmt6(res.com_m)} m")
         print(f"  residual    {res.residual_rms_force_n:.4f} N rms, {res.residual_rms_torque_nm:.5f} N*m rms")
-        if twin is not None:
+        if truth is not None:
+            print(f"  (world model: mass {truth['mass_kg']:.4f} kg, COM {_fmt6(truth['com_m'])} m)")
+        elif twin is not None:
             print(
                 f"  (twin truth: bias {_fmt6(args.sim_bias)}, mass {args.sim_mass_kg} kg, COM {_fmt6(args.sim_com_m)} m)"
             )
@@ -495,6 +504,8 @@ def register(cli) -> None:
         "Where the orientations come from:\n"
         "  --twin          an in-process FT300 twin with a simulated payload; the scripted orientations\n"
         "                  (or --orientations) are applied to it. No hardware needed.\n"
+        "  --world         the FT300 twin on the MuJoCo world: the simulated UR5e holds the RH56 at each\n"
+        "                  orientation; the fit should give the model's hand mass and centre of mass.\n"
         "  --port/auto     a real sensor: the arm is not driven by this command yet, so for each\n"
         "                  orientation it prints the target (sensor roll,pitch,yaw in the arm base frame)\n"
         "                  and waits for Enter once the wrist is there (jog the UR5e on the pendant).\n"
@@ -504,6 +515,9 @@ def register(cli) -> None:
     )
     p.add_argument("--port", help="serial port of the FT300 (default: find by VID:PID)")
     p.add_argument("--twin", action="store_true", help="use an in-process FT300 twin with a simulated payload")
+    p.add_argument(
+        "--world", action="store_true", help="the MuJoCo world's arm holds the hand at each orientation (no hardware)"
+    )
     p.add_argument("--orientations", help="JSON file with orientations_rpy_deg (default: the scripted set)")
     p.add_argument("--samples", type=int, default=50, help="readings averaged per orientation (default 50)")
     p.add_argument("--settle-s", type=float, default=0.5, help="wait after reaching an orientation (default 0.5)")

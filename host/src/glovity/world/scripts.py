@@ -127,3 +127,51 @@ def run_page_flip(world, seed: int, press_m: float = 0.003) -> dict:
     q = start_above(world, wps, tcp, HOME_Q_RAD)
     follow(world, wps, tcp, q)
     return world.task_status()
+
+
+class TareWorld:
+    """An FT300 twin on a world whose arm holds the sensor at each asked orientation, in free space.
+
+    What `glovity wrench tare --world` runs: `start()` returns the twin's port for the real FT300
+    driver, `move_to(R_base_sensor)` puts the arm there (IK, then a settle in lockstep), `truth()`
+    gives the model's payload (mass and centre of mass below the FT300 origin) and the twin's bias.
+    """
+
+    def __init__(self, centre_m=(-0.45, -0.13, 0.45), settle_s: float = 0.3, seed: int = 0) -> None:
+        self.centre_m = np.asarray(centre_m, dtype=float)
+        self.settle_s = settle_s
+        self.seed = seed
+        self.world = None
+        self.twin = None
+        self._q = None
+
+    def start(self) -> str:
+        from glovity.world.devices import world_ft300_twin
+        from glovity.world.model import WorldConfig
+        from glovity.world.world import HOME_Q_RAD, World
+
+        self.world = World(WorldConfig(task="probe", seed=self.seed))
+        self.world.set_hand_targets(PAGE_FLIP_HAND)
+        self.world.advance(0.6)
+        self._q = np.array(HOME_Q_RAD)
+        self.twin = world_ft300_twin(self.world, seed=self.seed)
+        return self.twin.start()
+
+    def move_to(self, r_base_sensor) -> None:
+        from glovity.world.model import FT300_ORIGIN_Z_M
+
+        t = np.eye(4)
+        t[:3, :3] = r_base_sensor
+        t[:3, 3] = self.centre_m
+        q = ik.solve(t, self._q, [0.0, 0.0, FT300_ORIGIN_Z_M, 0.0, 0.0, 0.0], max_iter=500)
+        self.world.set_arm_joints(q)
+        self.world.advance(self.settle_s)
+        self._q = q
+
+    def truth(self) -> dict:
+        mass, com = self.world.payload_truth()
+        return {"mass_kg": mass, "com_m": [float(v) for v in com], "bias": [float(v) for v in self.twin.bias]}
+
+    def stop(self) -> None:
+        if self.twin is not None:
+            self.twin.stop()
