@@ -102,7 +102,14 @@ class WorldTwinHost:
             self.ur_note = "UR controller twin not installed in this build (devices/arm/twin*)"
             log.warning("world twin: %s; serving FT300 and RH56 only", self.ur_note)
             return
-        self.ur = mod.host_on_backend(self.arm_backend, address=self.config.address)  # pragma: no cover
+        # The arm branch's twin is not on main yet; the factory name below is the integration point
+        # to agree on (host the RTDE/dashboard/script servers on a given ArmBackend and address).
+        factory = getattr(mod, "host_on_backend", None)
+        if factory is None:
+            self.ur_note = "devices/arm/twin has no host_on_backend(backend, address) yet: UR ports not served"
+            log.warning("world twin: %s", self.ur_note)
+            return
+        self.ur = factory(self.arm_backend, address=self.config.address)  # pragma: no cover - arm branch
 
     def info(self) -> dict:
         c = self.config
