@@ -100,6 +100,11 @@ def test_vectors_take_negative_numbers_as_typed(capsys):
     assert json.loads(capsys.readouterr().out)["wrench_ft"][:2] == [-0.001, -0.5]
 
 
+def test_a_negative_positional_value_is_a_value_too():
+    args = build_parser().parse_args(["glove", "config", "fusion.bias_gain", "-1e-3"])
+    assert args.value == -0.001
+
+
 def test_options_added_later_by_any_group_take_negative_vectors_too():
     """An `arm` group registered like every group (cli.add) gets the same parsing, with no code of its own."""
     parser = A.GlovityArgumentParser(prog="glovity")

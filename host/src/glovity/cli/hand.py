@@ -100,7 +100,7 @@ def _cmd_run(args) -> int:
         cal = load_calibration(glove_id)
         if cal is None:
             print(
-                f"glovity: no retarget calibration for glove {glove_id!r}; using defaults "
+                f"glovity: warning: no retarget calibration for glove {glove_id!r}; using defaults "
                 f"(run `glovity glove calibrate`)",
                 file=sys.stderr,
             )

@@ -408,8 +408,7 @@ def _setup_servo(args) -> int:
             how = "a broadcast ping" if args.scan_ids is None else "pings of ids " + fs.describe_ids(args.scan_ids)
             print(f"scanning {su.port} with {how} at {', '.join(str(b) for b in bauds)} bps ...", flush=True)
         scan = su.scan()
-        for w in scan.warnings:
-            print(f"warning: {w}", file=sys.stderr)
+        # scan.warnings were logged by the scan itself: printed once, by the log
         if args.scan:
             if args.json:
                 print(
