@@ -25,6 +25,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from targets import Report
 
 REPO = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(REPO / "host" / "src"))
@@ -108,33 +109,18 @@ def main() -> int:
     print(json.dumps(a))
     b = bench_realtime(args.seed, args.realtime_s)
     print(json.dumps(b))
-    print()
-    print("| measure | figure | target |")
-    print("|---|---|---|")
-    print(
-        f"| step cost, scripted page flip (mean / p50 / p99) | {a['step_cost_us_mean']} / {a['step_cost_us_p50']} / "
-        f"{a['step_cost_us_p99']} us at a {a['timestep_us']:.0f} us step | |"
-    )
-    print(
-        f"| CPU share of real time, scripted page flip | {a['cpu_share_of_real_time']:.3f} ({a['margin_x']}x) | <= {MAX_CPU_SHARE} (5x) |"
-    )
-    print(f"| real-time factor, real-time thread | {b['real_time_factor']:.4f} | 0.98..1.02 |")
-    print(f"| CPU share of real time, real-time thread | {b['cpu_share_of_real_time']:.3f} | <= {MAX_CPU_SHARE} |")
-    misses = []
-    if not a["page_flipped"]:
-        misses.append("the scripted page flip did not succeed")
-    if a["cpu_share_of_real_time"] > MAX_CPU_SHARE:
-        misses.append(f"step cost share {a['cpu_share_of_real_time']} > {MAX_CPU_SHARE}")
-    if not 0.98 <= b["real_time_factor"] <= 1.02:
-        misses.append(f"real-time factor {b['real_time_factor']} outside 0.98..1.02")
-    if b["cpu_share_of_real_time"] > MAX_CPU_SHARE:
-        misses.append(f"real-time thread CPU share {b['cpu_share_of_real_time']} > {MAX_CPU_SHARE}")
-    if b["late_resets"]:
-        misses.append(f"{b['late_resets']} backlog resets (the thread fell > 50 ms behind)")
-    for m in misses:
-        print(f"MISS: {m}")
-    print("bench_world: " + ("FAIL" if misses else "all targets met"))
-    return 1 if misses else 0
+    rep = Report("world (MuJoCo, one core)")
+    rep.figure("step cost, scripted page flip, mean", a["step_cost_us_mean"], "us")
+    rep.figure("step cost, scripted page flip, p50", a["step_cost_us_p50"], "us")
+    rep.figure("step cost, scripted page flip, p99", a["step_cost_us_p99"], "us")
+    rep.figure("physics step", a["timestep_us"], "us")
+    rep.check("scripted page flip succeeded", int(bool(a["page_flipped"])), "==", 1)
+    rep.check("CPU share of real time, scripted page flip", a["cpu_share_of_real_time"], "<=", MAX_CPU_SHARE)
+    rep.check("real-time factor, real-time thread (low)", b["real_time_factor"], ">=", 0.98)
+    rep.check("real-time factor, real-time thread (high)", b["real_time_factor"], "<=", 1.02)
+    rep.check("CPU share of real time, real-time thread", b["cpu_share_of_real_time"], "<=", MAX_CPU_SHARE)
+    rep.check("backlog resets (thread > 50 ms behind)", b["late_resets"], "==", 0)
+    return rep.finish()
 
 
 if __name__ == "__main__":
