@@ -232,14 +232,17 @@ def test_live_views_into_a_pipe_have_no_screen_control_and_each_warning_once(cap
 def test_glove_selftest_exits_1_naming_the_failed_check(monkeypatch, capsys):
     from glovity.devices.glove import twin as gtwin
 
+    def twin_with(**settings):
+        class Twin(gtwin.GloveTwin):  # a hand at rest: the demo motion can swing it past the sanity limits
+            def __init__(self, *a, **kw):
+                super().__init__(*a, **{**kw, "motion": "rest", **settings})
+
+        return Twin
+
+    monkeypatch.setattr(gtwin, "GloveTwin", twin_with())
     assert main(["glove", "selftest", "--twin", "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["failed"] == []
-
-    class ThumbImuMissing(gtwin.GloveTwin):
-        def __init__(self, *a, **kw):
-            super().__init__(*a, **{**kw, "missing_imus": ("thumb",)})
-
-    monkeypatch.setattr(gtwin, "GloveTwin", ThumbImuMissing)
+    monkeypatch.setattr(gtwin, "GloveTwin", twin_with(missing_imus=("thumb",)))
     assert main(["glove", "selftest", "--twin"]) == 1
     err = capsys.readouterr().err
     assert "self-test FAILED" in err and "imu_present (thumb)" in err
