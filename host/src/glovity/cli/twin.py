@@ -62,6 +62,22 @@ def _twin_forearm(args) -> int:
     )
 
 
+def _twin_ur(args) -> int:
+    from glovity.devices.arm.twin import URTwin, serve
+    from glovity.devices.arm.twin_controller import URTwinConfig
+
+    cfg = URTwinConfig(
+        address=args.address,
+        unlock_delay_s=args.unlock_delay_s,
+        contact_force_limit_n=args.contact_force_limit_n,
+        remote_control=not args.no_remote_control,
+        serial_number=args.serial,
+    )
+    if args.q_start is not None:
+        cfg.q_start_rad = tuple(args.q_start)
+    return serve(URTwin(cfg))
+
+
 def register(cli) -> None:
     p = cli.add(
         "twin",
@@ -140,3 +156,35 @@ def register(cli) -> None:
         help="Return Delay Time register, 2 us units (default 250, the factory value)",
     )
     p.set_defaults(func=_twin_forearm)
+
+    p = cli.add(
+        "twin",
+        "ur",
+        help="serve a UR5e controller twin (RTDE 30004, dashboard 29999, script 30003) on loopback",
+        description="A kinematic UR5e controller (no contacts) that the real ur_rtde package drives unchanged:\n"
+        "RTDE protocol 2 at 500 Hz, the dashboard server and the script port running ur_rtde's\n"
+        "rtde_control register protocol. Prints one JSON line with its address and ports, then serves\n"
+        'until Ctrl-C/SIGTERM. JSON lines on stdin inject faults or query it: {"inject": "drop"},\n'
+        '{"inject": "stall", "duration_s": 2}, {"inject": "protective_stop"}, {"inject": "emergency_stop"},\n'
+        '{"inject": "release_emergency_stop"}, {"inject": "contact", "force_n": 200}, {"query": "stats"}.',
+        epilog="ur_rtde's ports are fixed: run one twin per loopback address (127.0.0.2, 127.0.0.3, ...).\n"
+        "ur_rtde checks remote control on every address but 127.0.0.1, and the twin answers true.\n"
+        "Try: glovity twin ur --address 127.0.0.2 & glovity arm monitor --host 127.0.0.2",
+    )
+    p.add_argument("--address", default="127.0.0.1", help="loopback address 127.0.0.x, or auto (default 127.0.0.1)")
+    p.add_argument(
+        "--unlock-delay-s",
+        type=float,
+        default=5.0,
+        help="the dashboard refuses to unlock a protective stop this soon after it (default 5, as the e-Series)",
+    )
+    p.add_argument(
+        "--contact-force-limit-n",
+        type=float,
+        default=150.0,
+        help="contact force that protective-stops the arm (default 150 N, the e-Series Normal-mode default)",
+    )
+    p.add_argument("--serial", default="20235500001", help="serial number the dashboard reports (digits)")
+    p.add_argument("--no-remote-control", action="store_true", help="answer false to `is in remote control`")
+    p.add_argument("--q-start", type=float_vector(6, "--q-start"), default=None, help="joints at power-up (rad)")
+    p.set_defaults(func=_twin_ur)
