@@ -35,7 +35,7 @@ $(STAMP): host/pyproject.toml
 	  || { echo "error: $(PYTHON) is older than 3.11; run e.g. make test PYTHON=python3.11"; exit 1; }
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -e 'host[dev]'
+	$(PY) -m pip install --quiet -e 'host[dev,ur]'
 	@touch $@
 
 $(NPM_STAMP): $(WASM_DIR)/package.json $(WASM_DIR)/package-lock.json
