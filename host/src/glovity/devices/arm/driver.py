@@ -139,6 +139,7 @@ class ArmStatus:
     reconnects: int = 0
     ticks: int = 0
     late_ticks: int = 0
+    t_tick_s: float = 0.0  # start of the servo tick that computed q_command (time.monotonic())
 
     @property
     def protective_stopped(self) -> bool:
@@ -401,6 +402,7 @@ class URDriver:
             reconnects=max(self._reconnects, 0),
             ticks=d.get("ticks", 0),
             late_ticks=d.get("late_ticks", 0),
+            t_tick_s=d.get("t_tick_s", 0.0),
         )
 
     def _drain(self, child: _Child) -> None:

@@ -84,9 +84,8 @@ def child_main(conn, cfg: dict, guard, control: bool, start_held: bool = False) 
     try:
         rc = loop.run()
     except BaseException as exc:  # noqa: BLE001 - reported to the driver, then a hard exit
-        loop.fault = f"servo process failed: {type(exc).__name__}: {exc}"
-        loop.publish("lost", force=True)
-        rc = EXIT_LOST
+        # ur_rtde raises RuntimeError from a command when the controller went away mid-call
+        rc = loop.lost(f"ur_rtde failed ({type(exc).__name__}: {exc})")
     os._exit(rc)
 
 
@@ -123,6 +122,8 @@ class ServoLoop:
         self.history: deque = deque(maxlen=1000)  # (tick start, q_cmd) for the force-stop record
         self.last_publish = 0.0
         self.closing = False
+        self.tick_start = 0.0
+        self.prev_tick_start = 0.0
 
     # -- messages --------------------------------------------------------------------
     def send(self, msg) -> None:
@@ -164,6 +165,7 @@ class ServoLoop:
                     "fault": self.fault,
                     "ticks": self.ticks,
                     "late_ticks": self.late_ticks,
+                    "t_tick_s": self.tick_start,
                 },
             )
         )
@@ -208,6 +210,8 @@ class ServoLoop:
                 "t_sample_s": t_sample,
                 "t_sent_s": t_sent,
                 "t_applied_s": time.monotonic(),
+                "t_tick_s": self.tick_start,
+                "t_prev_tick_s": self.prev_tick_start,
                 "tick": self.ticks,
                 "q_frozen": None if self.q_cmd is None else tuple(self.q_cmd),
             }
@@ -335,6 +339,7 @@ class ServoLoop:
             if last_start is not None:
                 self.periods.append(start - last_start)
             last_start = start
+            self.prev_tick_start, self.tick_start = self.tick_start, start
             self.ticks += 1
             if not self.drain():
                 self.closing = True
@@ -400,12 +405,15 @@ class ServoLoop:
             q_des, v_ff, fresh = self.render(now)
             if q_des is None:
                 q_des, v_ff = self.q_cmd, np.zeros(6)
+            # The real time since the last tick (a late tick moves more, a tick right after it less),
+            # so the command's wall-clock speed stays under the limit; capped so a stall never leaps.
+            dt = min(max(now - self.prev_tick_start, 0.0), 4.0 * self.period) if self.prev_tick_start else self.period
             self.q_cmd, self.qd_cmd = ramp_step(
                 self.q_cmd,
                 self.qd_cmd,
                 q_des,
                 v_ff,
-                self.period,
+                dt,
                 self.cfg["joint_speed_max_rad_s"],
                 self.cfg["joint_acc_max_rad_s2"],
             )
@@ -481,12 +489,8 @@ class ServoLoop:
         elif r is not None:
             result = {"left_safe": True, "detail": "monitor only: no motion was commanded"}
         self.send(("closed", result))
-        for iface in (c, r):
-            if iface is not None:
-                try:
-                    iface.disconnect()
-                except Exception:  # noqa: BLE001
-                    pass
+        # No disconnect(): ur_rtde sleeps 0.5 s in each, and this process leaves with os._exit, which
+        # closes the sockets (the controller sees the clients go, as after disconnect()).
 
 
 if __name__ == "__main__":

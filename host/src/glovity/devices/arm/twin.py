@@ -512,7 +512,8 @@ class URTwin:
 def serve(twin: URTwin, inp=None, out=None) -> int:
     """Start `twin`, print one JSON line with its address and ports, serve until SIGINT/SIGTERM.
 
-    Each JSON line on `inp` (stdin) is a fault injection or a query, answered with one JSON line:
+    When stdin is a pipe, each JSON line on it is a fault injection or a query, answered with one
+    JSON line (and the end of the pipe stops the twin):
       {"inject": "drop"} | {"inject": "stall", "duration_s": 2} | {"inject": "protective_stop"}
       {"inject": "emergency_stop"} | {"inject": "release_emergency_stop"}
       {"inject": "contact", "force_n": 200} (or "wrench": [fx, fy, fz, tx, ty, tz], base axes)
@@ -536,7 +537,11 @@ def serve(twin: URTwin, inp=None, out=None) -> int:
         twin.start()
         out.write(json.dumps(twin.info()) + "\n")
         out.flush()
-        stdin_ok = inp is not None and not inp.closed
+        # Commands come on a pipe only (the test harness, a supervisor): a terminal is never read
+        # (a background `glovity twin ur &` would be stopped by SIGTTIN), and /dev/null is ignored.
+        # The end of the pipe means the controlling process is gone: the twin exits with it.
+        stdin_pipe = inp is not None and not inp.closed and _is_pipe(inp)
+        stdin_ok = stdin_pipe
         while not done.is_set():
             if twin.error is not None:
                 print(f"glovity: twin ur failed: {twin.error}", file=sys.stderr)
@@ -553,8 +558,7 @@ def serve(twin: URTwin, inp=None, out=None) -> int:
                 continue
             line = inp.readline()
             if not line:
-                stdin_ok = False  # stdin closed: keep serving until a signal
-                continue
+                break  # the controlling process closed the pipe
             out.write(json.dumps(_command(twin, line)) + "\n")
             out.flush()
     finally:
@@ -562,6 +566,16 @@ def serve(twin: URTwin, inp=None, out=None) -> int:
         signal.signal(signal.SIGINT, old_int)
         signal.signal(signal.SIGTERM, old_term)
     return 0
+
+
+def _is_pipe(f) -> bool:
+    import os
+    import stat
+
+    try:
+        return stat.S_ISFIFO(os.fstat(f.fileno()).st_mode)
+    except (OSError, ValueError, AttributeError):
+        return False
 
 
 def _command(twin: URTwin, line: str) -> dict:
@@ -605,3 +619,89 @@ def _command(twin: URTwin, line: str) -> dict:
         "error": f"unknown command {msg!r} (inject: drop, stall, protective_stop, "
         "emergency_stop, release_emergency_stop, contact; query: stats, events)",
     }
+
+
+class URTwinProcess:
+    """`glovity twin ur` in a process of its own (ur_rtde cannot share a process with the twin),
+    with its stdin fault-injection channel: `inject("stall", duration_s=1)`, `query("stats")`."""
+
+    def __init__(self, address: str = "auto", args: list[str] | None = None):
+        self.address = address
+        self.args = list(args or [])
+        self.proc = None
+        self.info: dict = {}
+
+    def start(self, timeout_s: float = 30.0) -> URTwinProcess:
+        import json
+        import os
+        import select
+        import subprocess
+        import sys
+
+        cmd = [sys.executable, "-m", "glovity", "twin", "ur", "--address", self.address, *self.args]
+        self.proc = subprocess.Popen(
+            cmd,
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            env=dict(os.environ, PYTHONUNBUFFERED="1"),
+        )
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            r, _, _ = select.select([self.proc.stdout], [], [], 0.1)
+            if r:
+                line = self.proc.stdout.readline()
+                if line:
+                    self.info = json.loads(line)
+                    self.address = self.info["address"]
+                    return self
+            if self.proc.poll() is not None:
+                break
+        err = self.proc.stderr.read() if self.proc.poll() is not None else ""
+        self.kill()
+        raise DeviceError(f"UR twin did not start ({' '.join(cmd)}): {err.strip()[-500:]}")
+
+    def _request(self, msg: dict, timeout_s: float = 5.0) -> dict:
+        import json
+        import select
+
+        self.proc.stdin.write(json.dumps(msg) + "\n")
+        self.proc.stdin.flush()
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            r, _, _ = select.select([self.proc.stdout], [], [], 0.1)
+            if r:
+                line = self.proc.stdout.readline()
+                if not line:
+                    break
+                return json.loads(line)
+        raise DeviceError(f"UR twin at {self.address} did not answer {msg}")
+
+    def inject(self, fault: str, **kw) -> dict:
+        return self._request({"inject": fault, **kw})
+
+    def query(self, what: str) -> dict:
+        return self._request({"query": what})
+
+    def stop(self, timeout_s: float = 5.0) -> None:
+        import subprocess
+
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(timeout_s)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(timeout_s)
+
+    def kill(self) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait(5.0)
+
+    def __enter__(self) -> URTwinProcess:
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop()

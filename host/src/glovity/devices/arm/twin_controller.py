@@ -540,6 +540,7 @@ class URController:
             self._start_blocking(mo.Stop(decel, tool=tool), cmd)
         elif cmd == 16:
             self.servo = None
+            self.note(f"servoStop (deceleration {self._in_float(0):g} m/s^2)", logging.DEBUG)
             self._start_blocking(mo.Stop(self._in_float(0), tool=True), cmd)
         elif cmd == 17:
             self.payload_kg = self._in_float(0)

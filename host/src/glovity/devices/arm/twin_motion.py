@@ -5,7 +5,9 @@ The controller then limits joint speed and acceleration and hands the reference 
 
 servoj filter (what `lookahead_time` and `gain` do here; UR does not publish its filter):
   1. the target velocity v is the change of the servo target divided by the controller time since
-     its previous change (zero once the target has not changed for two servo times);
+     its previous change, smoothed over 20 ms (the script samples the registers once a period, so
+     a client's jitter arrives as one or two steps per period); zero once the target has not
+     changed for two servo times or 20 ms, whichever is longer (the client stopped streaming);
   2. lookahead: the smoothed target s follows the projected target q_t + v * T through a first-order
      lag of time constant T = lookahead_time. At constant target velocity the projection cancels
      the lag exactly, so s = q_t (no tracking error on ramps); steps and noise are smoothed over ~T;
@@ -84,6 +86,10 @@ class Stop(Motion):
         return q + qd_new * dt, qd_new
 
 
+VELOCITY_SMOOTHING_S = 0.02
+SERVO_STREAM_GAP_S = 0.02
+
+
 class Servo(Motion):
     """servoj / servol target tracking (see the module docstring for the filter)."""
 
@@ -102,7 +108,10 @@ class Servo(Motion):
         q = np.asarray(q, dtype=float)
         if not np.array_equal(q, self.target):
             elapsed = max(now_s - self.t_change, 1e-4)
-            self.v_target = (q - self.target) / elapsed
+            # The script samples the registers once a period, so a client's jitter shows up as one
+            # or two servo steps per period: smooth the velocity estimate over VELOCITY_SMOOTHING_S.
+            beta = 1.0 - math.exp(-elapsed / VELOCITY_SMOOTHING_S)
+            self.v_target = self.v_target + beta * ((q - self.target) / elapsed - self.v_target)
             self.t_change = now_s
             self.target = q.copy()
         self.servo_time_s = max(float(servo_time_s), 1e-4)
@@ -110,7 +119,8 @@ class Servo(Motion):
         self.gain = min(max(float(gain), 100.0), 2000.0)
 
     def step(self, q, qd, dt, lim, ctx):
-        if ctx.now_s - self.t_change > 2.0 * max(self.servo_time_s, dt):
+        # The client stopped streaming (not merely one late packet, or a burst of catch-up periods).
+        if ctx.now_s - self.t_change > max(2.0 * self.servo_time_s, SERVO_STREAM_GAP_S):
             self.v_target = np.zeros(6)
         tau = self.lookahead_s
         alpha = 1.0 - math.exp(-dt / tau)
