@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import re
 
 # The FT300 tool pointing straight down in the arm's base frame, as roll, pitch, yaw (deg).
 SENSOR_DOWN_RPY = (180.0, 0.0, 0.0)
@@ -46,3 +47,14 @@ def id_set(text: str) -> list[int]:
     if not ids or not all(0 <= i <= 252 for i in ids):
         raise argparse.ArgumentTypeError(f"ids must be 0..252, got {text!r}")
     return ids
+
+
+# argparse reads "-0.3,0.2,0.5" as an unknown option (its negative-number pattern has no commas), so
+# `--pose -0.3,0.2,...` failed with "expected one argument". Every command parser accepts a
+# comma-separated list of numbers that starts with a minus as a value instead.
+NEGATIVE_VECTOR = re.compile(r"^-\d*\.?\d+(?:[eE][-+]?\d+)?(?:,[-+]?\d*\.?\d+(?:[eE][-+]?\d+)?)*$")
+
+
+def allow_negative_vectors(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    parser._negative_number_matcher = NEGATIVE_VECTOR  # noqa: SLF001 - argparse has no public hook for this
+    return parser

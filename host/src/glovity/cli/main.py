@@ -10,6 +10,7 @@ import sys
 from collections.abc import Callable
 
 from glovity import __version__
+from glovity.cli._args import allow_negative_vectors
 from glovity.errors import GlovityError
 
 NOUN_HELP = {
@@ -45,7 +46,7 @@ class CommandTree:
             epilog=epilog,
             formatter_class=argparse.RawDescriptionHelpFormatter,
         )
-        return p
+        return allow_negative_vectors(p)
 
     def noun_parser(self, noun: str) -> argparse.ArgumentParser | None:
         return self._noun_parsers.get(noun)
