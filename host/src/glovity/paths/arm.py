@@ -27,8 +27,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from glovity.config import bounded, check_fields
 from glovity.devices.arm import kinematics as kin
 from glovity.errors import ConfigError
+from glovity.devices.arm.kinematics import matrix_to_quat, quat_to_matrix  # noqa: F401 - re-exported
 from glovity.paths.arm_limits import ArmLimitsConfig, ForceLimit, in_box, joint_step_ok, limit_tcp, tcp_step_ok
 
 PROTECTIVE_OR_ESTOP_BITS = (1 << 2) | (1 << 5) | (1 << 6) | (1 << 7)
@@ -48,22 +50,17 @@ class ArmPathConfig:
     """
 
     limits: ArmLimitsConfig = field(default_factory=ArmLimitsConfig)
-    translation_scale: float = 1.0
-    filter_cutoff_hz: float = 5.0
-    tracker_stale_s: float = 0.1
+    translation_scale: float = bounded(1.0, 0.01, 5.0)
+    filter_cutoff_hz: float = bounded(5.0, 0.1, 100.0, "Hz")
+    tracker_stale_s: float = bounded(0.1, 0.005, 2.0, "s")
     follow_rotation: bool = True
-    tcp_offset: tuple[float, ...] = (0.0,) * 6
+    tcp_offset: tuple[float, ...] = bounded((0.0,) * 6, -4.0, 4.0, "m, rad")
     joint_limits: kin.JointLimits = kin.UR5E_JOINT_LIMITS
     ik: kin.IKConfig = field(default_factory=kin.IKConfig)
 
     def validate(self) -> None:
+        check_fields(self, "arm_path")
         self.limits.validate()
-        if not 0.0 < self.translation_scale <= 5.0:
-            raise ConfigError(f"arm_path.translation_scale: must be in (0, 5], got {self.translation_scale}")
-        if not 0.1 <= self.filter_cutoff_hz <= 100.0:
-            raise ConfigError(f"arm_path.filter_cutoff_hz: must be 0.1..100 Hz, got {self.filter_cutoff_hz}")
-        if not 0.005 <= self.tracker_stale_s <= 2.0:
-            raise ConfigError(f"arm_path.tracker_stale_s: must be 0.005..2 s, got {self.tracker_stale_s}")
         if len(self.tcp_offset) != 6:
             raise ConfigError("arm_path.tcp_offset: expected 6 values")
 
@@ -103,29 +100,6 @@ class FrameAlignment:
         if t.shape != (3,):
             raise ConfigError("frame alignment: 'translation_m' must be 3 numbers")
         return cls(r, t, float(d.get("residual_rms_m", 0.0)), str(d.get("source", "")), dict(d.get("meta", {})))
-
-
-def quat_to_matrix(q_wxyz) -> np.ndarray:
-    w, x, y, z = (float(v) for v in q_wxyz)
-    n = math.sqrt(w * w + x * x + y * y + z * z) or 1.0
-    w, x, y, z = w / n, x / n, y / n, z / n
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-        ]
-    )
-
-
-def matrix_to_quat(r) -> np.ndarray:
-    """3x3 rotation -> unit quaternion (w, x, y, z), w >= 0."""
-    rv = kin.matrix_to_rotvec(r)
-    ang = float(np.linalg.norm(rv))
-    if ang < 1e-12:
-        return np.array([1.0, 0.0, 0.0, 0.0])
-    axis = rv / ang
-    return np.concatenate([[math.cos(ang / 2)], axis * math.sin(ang / 2)])
 
 
 def fit_alignment(tracker_points, robot_points) -> FrameAlignment:
@@ -337,3 +311,27 @@ def _interp(a: np.ndarray, b: np.ndarray, u: float) -> np.ndarray:
     out[:3, 3] = a[:3, 3] + u * (b[:3, 3] - a[:3, 3])
     out[:3, :3] = a[:3, :3] @ kin.rotvec_to_matrix(u * kin.matrix_to_rotvec(a[:3, :3].T @ b[:3, :3]))
     return out
+
+
+def load_arm_config(path: str | None):
+    """(URDriverConfig, ArmPathConfig) from one JSON/TOML file:
+    {"tcp_offset": [x, y, z, rx, ry, rz], "driver": {...}, "path": {"limits": {...}, ...}}.
+    The top-level tcp_offset (m, rotation vector, in the flange frame) is the TCP of both."""
+    from glovity.config import from_mapping, load_file
+    from glovity.devices.arm.driver import URDriverConfig
+
+    if path is None:
+        return URDriverConfig(), ArmPathConfig()
+    data = dict(load_file(path))
+    unknown = sorted(set(data) - {"tcp_offset", "driver", "path"})
+    if unknown:
+        raise ConfigError(f"{path}: unknown section {unknown[0]!r} (valid: tcp_offset, driver, path)")
+    tcp = data.get("tcp_offset")
+    drv, pa = dict(data.get("driver", {})), dict(data.get("path", {}))
+    if tcp is not None:
+        drv["tcp_offset"] = tcp
+        pa["tcp_offset"] = tcp
+    try:
+        return from_mapping(URDriverConfig, drv, "driver"), from_mapping(ArmPathConfig, pa, "path")
+    except ConfigError as exc:
+        raise ConfigError(f"{path}: {exc}") from exc

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from glovity.config import bounded, check_fields
 from glovity.devices.arm import kinematics as kin
 from glovity.errors import ConfigError
 
@@ -35,38 +36,22 @@ class ArmLimitsConfig:
                                 source (the built-in sensor carries payload and model errors)
     """
 
-    box_lower_m: tuple[float, float, float] = (-0.70, -0.70, 0.0)
-    box_upper_m: tuple[float, float, float] = (0.70, 0.70, 0.80)
-    tcp_speed_max_m_s: float = 0.25
-    tcp_step_max_m: float = 0.005
-    tcp_rot_speed_max_rad_s: float = 1.0
-    tcp_rot_step_max_rad: float = 0.02
-    joint_speed_max_rad_s: float = 1.0
-    force_limit_n: float = 30.0
-    torque_limit_nm: float = 3.0
-    tcp_force_limit_n: float = 80.0
+    box_lower_m: tuple[float, float, float] = bounded((-0.70, -0.70, 0.0), -2.0, 2.0, "m")
+    box_upper_m: tuple[float, float, float] = bounded((0.70, 0.70, 0.80), -2.0, 2.0, "m")
+    tcp_speed_max_m_s: float = bounded(0.25, 0.001, 3.0, "m/s")
+    tcp_step_max_m: float = bounded(0.005, 0.0001, 0.1, "m")
+    tcp_rot_speed_max_rad_s: float = bounded(1.0, 0.001, 6.0, "rad/s")
+    tcp_rot_step_max_rad: float = bounded(0.02, 0.0001, 0.5, "rad")
+    joint_speed_max_rad_s: float = bounded(1.0, 0.001, 3.14, "rad/s")
+    force_limit_n: float = bounded(30.0, 0.1, 500.0, "N")
+    torque_limit_nm: float = bounded(3.0, 0.01, 50.0, "N m")
+    tcp_force_limit_n: float = bounded(80.0, 0.1, 500.0, "N")
 
     def validate(self) -> None:
+        check_fields(self, "limits")
         lo, hi = np.asarray(self.box_lower_m), np.asarray(self.box_upper_m)
         if lo.shape != (3,) or hi.shape != (3,) or np.any(lo >= hi):
             raise ConfigError(f"limits.box_lower_m must be below box_upper_m on x, y and z, got {lo} / {hi}")
-        for name in (
-            "tcp_speed_max_m_s",
-            "tcp_step_max_m",
-            "tcp_rot_speed_max_rad_s",
-            "tcp_rot_step_max_rad",
-            "joint_speed_max_rad_s",
-            "force_limit_n",
-            "torque_limit_nm",
-            "tcp_force_limit_n",
-        ):
-            v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
-                raise ConfigError(f"limits.{name}: must be a positive number, got {v!r}")
-        if self.tcp_speed_max_m_s > 3.0:
-            raise ConfigError(f"limits.tcp_speed_max_m_s: {self.tcp_speed_max_m_s} is above the UR's 3 m/s")
-        if self.joint_speed_max_rad_s > 3.14:
-            raise ConfigError(f"limits.joint_speed_max_rad_s: {self.joint_speed_max_rad_s} is above the UR5e's 3.14")
 
 
 def in_box(p, cfg: ArmLimitsConfig, tol_m: float = 1e-9) -> bool:

@@ -31,7 +31,9 @@ from typing import Literal, Protocol
 
 import numpy as np
 
+from glovity.config import bounded, check_fields
 from glovity.devices.arm import kinematics as kin
+from glovity.devices.health import Health
 from glovity.errors import ConfigError, DeviceError, require_package
 
 log = logging.getLogger(__name__)
@@ -66,38 +68,22 @@ class URDriverConfig:
 
     host: str = "127.0.0.1"
     mode: Literal["servoj", "servol"] = "servoj"
-    servo_rate_hz: float = 500.0
-    lookahead_time_s: float = 0.1
-    gain: float = 300.0
-    interp_delay_s: float = 0.015
-    target_timeout_s: float = 0.2
-    joint_speed_max_rad_s: float = 1.0
-    joint_acc_max_rad_s2: float = 4.0
-    tcp_offset: tuple[float, ...] = (0.0,) * 6
-    state_timeout_s: float = 0.3
-    reconnect_period_s: float = 0.5
-    probe_timeout_s: float = 0.5
-    watchdog_min_hz: float = 10.0
-    stop_decel_m_s2: float = 4.0
+    servo_rate_hz: float = bounded(500.0, 10.0, 500.0, "Hz")
+    lookahead_time_s: float = bounded(0.1, *LOOKAHEAD_RANGE_S, "s")
+    gain: float = bounded(300.0, *GAIN_RANGE)
+    interp_delay_s: float = bounded(0.015, 0.0, 0.2, "s")
+    target_timeout_s: float = bounded(0.2, 0.01, 5.0, "s")
+    joint_speed_max_rad_s: float = bounded(1.0, 0.01, 3.14, "rad/s")
+    joint_acc_max_rad_s2: float = bounded(4.0, 0.1, 40.0, "rad/s^2")
+    tcp_offset: tuple[float, ...] = bounded((0.0,) * 6, -4.0, 4.0, "m, rad")
+    state_timeout_s: float = bounded(0.3, 0.05, 5.0, "s")
+    reconnect_period_s: float = bounded(0.5, 0.05, 60.0, "s")
+    probe_timeout_s: float = bounded(0.5, 0.05, 10.0, "s")
+    watchdog_min_hz: float = bounded(10.0, 0.0, 500.0, "Hz")
+    stop_decel_m_s2: float = bounded(4.0, 0.1, 150.0, "m/s^2")
 
     def validate(self) -> None:
-        def rng(name, lo, hi):
-            v = getattr(self, name)
-            if not (lo <= v <= hi):
-                raise ConfigError(f"arm.{name}: {v} is outside {lo}..{hi}")
-
-        rng("lookahead_time_s", *LOOKAHEAD_RANGE_S)
-        rng("gain", *GAIN_RANGE)
-        rng("servo_rate_hz", 10.0, 500.0)
-        rng("interp_delay_s", 0.0, 0.2)
-        rng("target_timeout_s", 0.01, 5.0)
-        rng("joint_speed_max_rad_s", 0.01, 3.14)
-        rng("joint_acc_max_rad_s2", 0.1, 40.0)
-        rng("state_timeout_s", 0.05, 5.0)
-        rng("reconnect_period_s", 0.05, 60.0)
-        rng("probe_timeout_s", 0.05, 10.0)
-        rng("watchdog_min_hz", 0.0, 500.0)
-        rng("stop_decel_m_s2", 0.1, 150.0)
+        check_fields(self, "arm")
         if self.mode not in ("servoj", "servol"):
             raise ConfigError(f"arm.mode: must be 'servoj' or 'servol', got {self.mode!r}")
         if len(self.tcp_offset) != 6:
@@ -202,6 +188,7 @@ class URDriver:
         self._force_latched: dict | None = None
         self.left_safe: bool | None = None
         self.left_safe_detail = ""
+        self.health = Health(self.device, self.config.host)
 
     # -- lifecycle ---------------------------------------------------------------------
     def connect(self, timeout_s: float = 20.0) -> URDriver:
@@ -331,6 +318,31 @@ class URDriver:
         with self._changed:
             self._status = st
             self._changed.notify_all()
+        self._report_health(st)
+
+    def _report_health(self, st: ArmStatus) -> None:
+        """The shared fault model (devices.health): OK while the link works, LOST, FAULT for the
+        controller's own stops (they need the operator), CLOSED."""
+        h, host = self.health, self.config.host
+        if st.state in ("running", "holding", "monitoring", "connected", "force_stop"):
+            h.ok()
+        elif st.state == "lost":
+            h.lost(st.fault or f"UR5e at {host}: connection lost")
+        elif st.state in ("protective_stop", "emergency_stop"):
+            what = "protective stop" if st.state == "protective_stop" else "emergency stop"
+            fix = (
+                "find the cause, then unlock it on the pendant or with `glovity arm unlock --host " + host + "`"
+                if st.state == "protective_stop"
+                else "release the e-stop, then power on and release the brakes (pendant or dashboard)"
+            )
+            h.fault(
+                f"UR5e at {host}: {what} (safety status bits {st.safety_status_bits:#x}); {fix}; the arm path "
+                "waits for re-engage"
+            )
+        elif st.state == "robot_not_running":
+            h.fault(f"UR5e at {host}: robot mode {st.robot_mode} (not RUNNING): power on and release the brakes")
+        elif st.state == "closed":
+            h.closed()
 
     # -- the supervisor ---------------------------------------------------------------
     def _send(self, msg, stamp_sent: bool = False) -> None:

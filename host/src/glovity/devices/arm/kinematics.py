@@ -10,9 +10,12 @@ Pure numpy: no I/O, no clocks. The closed-form inverse lives beside it.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
+
+from glovity.errors import GlovityError
 
 
 @dataclass(frozen=True)
@@ -112,6 +115,29 @@ def matrix_to_pose(t) -> np.ndarray:
     return np.concatenate([t[:3, 3], matrix_to_rotvec(t[:3, :3])])
 
 
+def quat_to_matrix(q_wxyz) -> np.ndarray:
+    w, x, y, z = (float(v) for v in q_wxyz)
+    n = math.sqrt(w * w + x * x + y * y + z * z) or 1.0
+    w, x, y, z = w / n, x / n, y / n, z / n
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+def matrix_to_quat(r) -> np.ndarray:
+    """3x3 rotation -> unit quaternion (w, x, y, z), w >= 0."""
+    rv = matrix_to_rotvec(r)
+    ang = float(np.linalg.norm(rv))
+    if ang < 1e-12:
+        return np.array([1.0, 0.0, 0.0, 0.0])
+    axis = rv / ang
+    return np.concatenate([[math.cos(ang / 2)], axis * math.sin(ang / 2)])
+
+
 # -- closed-form inverse kinematics ------------------------------------------------
 #
 # The UR arm has three parallel axes (joints 2-4) and a spherical-like wrist offset, so the
@@ -124,10 +150,6 @@ def matrix_to_pose(t) -> np.ndarray:
 # distance of the wrist centre (origin of frame 5) from the plane through the base axis and the
 # shoulder axis. Each factor is one singularity: elbow (sin q3 = 0, arm stretched or folded),
 # wrist (sin q5 = 0, axes 4 and 6 aligned) and shoulder (X5 = 0, the two shoulder branches merge).
-
-import math  # noqa: E402
-
-from glovity.errors import GlovityError  # noqa: E402
 
 TAU = 2.0 * math.pi
 

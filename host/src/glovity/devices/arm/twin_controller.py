@@ -22,6 +22,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from glovity.config import bounded, check_fields
 from glovity.devices.arm import kinematics as kin
 from glovity.devices.arm import twin_motion as mo
 from glovity.devices.arm.backend import ArmBackend
@@ -109,32 +110,27 @@ class URTwinConfig:
     script_port: int = 30003
     controller_version: tuple[int, int, int, int] = (5, 11, 6, 108949)
     serial_number: str = "20235500001"
-    period_s: float = 0.002
-    joint_speed_max_rad_s: tuple[float, ...] = (math.pi,) * 6
-    joint_acc_max_rad_s2: tuple[float, ...] = (40.0,) * 6
-    contact_force_limit_n: float = 150.0
-    unlock_delay_s: float = 5.0
+    period_s: float = bounded(0.002, 0.0005, 0.01, "s")
+    joint_speed_max_rad_s: tuple[float, ...] = bounded((math.pi,) * 6, 0.01, 2 * math.pi, "rad/s")
+    joint_acc_max_rad_s2: tuple[float, ...] = bounded((40.0,) * 6, 0.1, 200.0, "rad/s^2")
+    contact_force_limit_n: float = bounded(150.0, 1.0, 1000.0, "N")
+    unlock_delay_s: float = bounded(5.0, 0.0, 60.0, "s")
     remote_control: bool = True
-    q_start_rad: tuple[float, ...] = UR5E_START_Q
-    tcp_offset: tuple[float, ...] = (0.0,) * 6
+    q_start_rad: tuple[float, ...] = bounded(UR5E_START_Q, -2 * math.pi, 2 * math.pi, "rad")
+    tcp_offset: tuple[float, ...] = bounded((0.0,) * 6, -4.0, 4.0, "m, rad")
     own_clock: bool = True
 
     def validate(self) -> None:
+        check_fields(self, "twin")
         if self.address != "auto" and not re.fullmatch(r"127\.0\.0\.(\d{1,3})", self.address):
-            raise ConfigError(f"address: the twin binds loopback only (127.0.0.x or auto), got {self.address!r}")
+            raise ConfigError(f"twin.address: the twin binds loopback only (127.0.0.x or auto), got {self.address!r}")
         if self.address != "auto" and not 1 <= int(self.address.rsplit(".", 1)[1]) <= 254:
-            raise ConfigError(f"address: 127.0.0.x needs x in 1..254, got {self.address!r}")
-        if not 0.0005 <= self.period_s <= 0.01:
-            raise ConfigError(f"period_s: must be 0.0005..0.01 s, got {self.period_s}")
+            raise ConfigError(f"twin.address: 127.0.0.x needs x in 1..254, got {self.address!r}")
         if not self.serial_number.isdigit():
-            raise ConfigError(f"serial_number: digits only (ur_rtde checks), got {self.serial_number!r}")
+            raise ConfigError(f"twin.serial_number: digits only (ur_rtde checks), got {self.serial_number!r}")
         for name in ("joint_speed_max_rad_s", "joint_acc_max_rad_s2", "q_start_rad", "tcp_offset"):
             if len(getattr(self, name)) != 6:
-                raise ConfigError(f"{name}: expected 6 values, got {len(getattr(self, name))}")
-        if any(v <= 0 for v in (*self.joint_speed_max_rad_s, *self.joint_acc_max_rad_s2)):
-            raise ConfigError("joint_speed_max_rad_s / joint_acc_max_rad_s2: every limit must be > 0")
-        if self.contact_force_limit_n <= 0 or self.unlock_delay_s < 0:
-            raise ConfigError("contact_force_limit_n must be > 0 and unlock_delay_s >= 0")
+                raise ConfigError(f"twin.{name}: expected 6 values, got {len(getattr(self, name))}")
 
     @property
     def version_string(self) -> str:
