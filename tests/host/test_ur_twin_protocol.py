@@ -26,13 +26,13 @@ class Rtde:
     def recv(self, want=None, timeout_s=3.0):
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
-            for i, (t, p) in enumerate(self.pending):
+            for i, (t, _p) in enumerate(self.pending):
                 if want is None or t == want:
                     return self.pending.pop(i)
             self.s.settimeout(max(0.01, deadline - time.monotonic()))
             try:
                 data = self.s.recv(65536)
-            except socket.timeout:
+            except TimeoutError:
                 continue
             if not data:
                 return None
@@ -97,7 +97,7 @@ def test_output_recipe_types_not_found_and_data_packages_at_the_recipe_rate(twin
     c.s.settimeout(0.1)
     try:
         c.pending.extend(c.reader.feed(c.s.recv(65536)))
-    except socket.timeout:
+    except TimeoutError:
         pass
     late = [p for t, p in c.pending if t == w.DATA_PACKAGE]
     assert len(late) <= 2  # at most what was in flight when the pause arrived
