@@ -269,6 +269,8 @@ def test_excessive_contact_force_protective_stops_pauses_the_path_and_unlock_plu
         assert not cmd.moving and "protective" in cmd.reason
         st = arm.wait_for(lambda s: s.state == "protective_stop", 3.0)
         assert st.protective_stopped and not st.program_running
+        h = arm.health.snapshot()
+        assert h.state.value == "fault" and "protective stop" in h.message and twin.address in h.message
         assert any("contact force 200 N" in e for e in events(twin))
         # motion is refused while stopped: the path holds, the driver sends nothing
         op.run_until(lambda cmd, st: True, 0.2)
@@ -329,6 +331,8 @@ def test_driver_reports_the_lost_controller_and_reconnects_after_the_twin_restar
         try:
             st = arm.wait_for(lambda s: s.state == "holding" and s.program_running, 20.0)
             assert st is not None and st.needs_resume and st.reconnects >= 1
+            h = arm.health.snapshot()
+            assert h.ok and h.losses >= 1 and h.recoveries >= 1 and host in h.last_problem
             arm.resume()
             q0 = st.q_rad.copy()
             drive(arm, lambda t: q0 + np.array([0.05 * min(1.0, 2 * t), 0, 0, 0, 0, 0]), 0.6)
