@@ -93,8 +93,9 @@ class URTwinConfig:
     period_s:              controller period (0.002 = the e-Series' 500 Hz)
     joint_speed_max_rad_s: per-joint speed limit of the reference (UR5e: 180 deg/s on every joint)
     joint_acc_max_rad_s2:  per-joint acceleration limit (ur_rtde accepts at most 40 rad/s^2)
-    contact_force_limit_n: a backend contact force above this protective-stops the arm (the e-Series
-                           default force limit of the Normal safety mode is 150 N; set your robot's)
+    contact_force_limit_n: a backend contact force above this protective-stops the arm (150 N: the
+                           e-Series' factory Normal-mode force limit as far as we know, UNCONFIRMED;
+                           set your robot's)
     unlock_delay_s:        the dashboard refuses `unlock protective stop` this soon after the stop
                            (the e-Series' 5 s rule; a test may shorten it)
     remote_control:        what `is in remote control` answers (ur_rtde checks it on every address but
