@@ -214,6 +214,12 @@ def test_force_limit_freezes_the_command_at_the_next_servo_tick(twin):
         assert arm.wait_for(lambda s: s.force_stop is None and not s.needs_resume, 3.0)
         drive(arm, lambda t: frozen + np.array([0.02, 0, 0, 0, 0, 0]), 0.6)
         assert arm.status().q_command[0] > frozen[0] + 0.01
+        # the second source: the UR's own TCP force (below the twin's 150 N protective stop)
+        twin.inject("contact", wrench=[0.0, 0.0, 100.0, 0.0, 0.0, 0.0])
+        st = arm.wait_for(lambda s: s.force_stop is not None, 3.0)
+        assert st.state == "force_stop" and "UR TCP force 100.0 N" in st.force_stop["reason"]
+        assert not ArmFeedback.from_status(st).ok  # the arm path pauses on it
+        twin.inject("contact", force_n=0.0)
 
 
 class Teleop:
@@ -234,15 +240,13 @@ class Teleop:
         return ArmFeedback.from_status(self.driver.status())
 
     def engage(self, timeout_s=10.0):
+        """The operator re-engages: the driver resumes (it holds after any stop), then the clutch closes."""
+        self.driver.resume()
+
         def attempt():
             now = time.monotonic()
             fb = self.feedback()
-            if fb is None or not fb.ok:
-                return False
-            ok, _ = self.path.engage(now, fb, self.sample(now))
-            if ok:
-                self.driver.resume()
-            return ok
+            return fb is not None and fb.ok and self.path.engage(now, fb, self.sample(now))[0]
 
         assert wait_until(attempt, timeout_s, 0.02), f"could not engage: {self.driver.status()}"
 

@@ -135,9 +135,12 @@ class ArmFeedback:
 
     @classmethod
     def from_status(cls, st) -> ArmFeedback | None:
+        """From the UR driver's ArmStatus. ok needs the driver to follow targets: after any stop it
+        waits for resume(), so re-engaging is driver.resume(), then (once ok) path.engage()."""
         if st.q_rad is None or st.tcp_pose is None:
             return None
-        return cls(np.asarray(st.q_rad), np.asarray(st.tcp_pose), int(st.safety_status_bits), bool(st.ok))
+        ok = bool(st.ok) and not bool(st.needs_resume)
+        return cls(np.asarray(st.q_rad), np.asarray(st.tcp_pose), int(st.safety_status_bits), ok)
 
 
 @dataclass(frozen=True)
