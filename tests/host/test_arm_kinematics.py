@@ -4,7 +4,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import assume, given
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from glovity.devices.arm import kinematics as k
@@ -70,6 +70,7 @@ def test_fast_pose_fk_matches_the_dh_product(q):
     assert dp < 1e-12 and dr < 1e-7
 
 
+@settings(max_examples=100)
 @given(joints, st.tuples(*[st.floats(-0.6, 0.6)] * 6))
 def test_branch_is_continuous_along_a_smooth_path(q0, dq):
     # q(t) = q0 + dq sin(t): a smooth path; each solve is seeded with the previous answer.

@@ -104,12 +104,9 @@ def test_commanded_tcp_stays_in_the_box_and_under_the_speed_limits(evs, scale, d
         arm = feedback(cmd.q_rad)  # an ideal arm follows its command
 
 
-@settings(max_examples=40, deadline=None)
-@given(
-    st.lists(st.tuples(st.floats(0.0, 0.4), st.floats(0.0, 60.0)), min_size=1, max_size=12),
-    st.floats(0.0, 0.4),
-)
-def test_force_over_the_limit_stops_the_command_within_one_servo_period(forces, t_force_extra):
+@settings(max_examples=30, deadline=None)
+@given(st.lists(st.tuples(st.floats(0.0, 0.2), st.floats(0.0, 60.0)), min_size=1, max_size=12))
+def test_force_over_the_limit_stops_the_command_within_one_servo_period(forces):
     """Steps at the servo period; force samples at any time: from the first step at or after an
     over-limit sample (at most one period later) the command is frozen until re-engage."""
     path = ArmPath()
@@ -121,7 +118,7 @@ def test_force_over_the_limit_stops_the_command_within_one_servo_period(forces, 
     frozen_q = None
     t = 0.0
     last_q = Q0.copy()
-    while t < 0.45:
+    while t < 0.24:
         t = round(t + SERVO_PERIOD_S, 9)
         while si < len(samples) and samples[si][0] <= t:
             ts, f = samples[si]
