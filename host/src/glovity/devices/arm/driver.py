@@ -487,8 +487,10 @@ class URDriver:
                 return
             alive = child.proc.poll() is None
             silent = time.monotonic() - child.last_msg_s
-            # Connecting may take a while (process start, script upload); a running loop talks every 10 ms.
-            limit = 15.0 if self.status().state == "connecting" else max(1.0, 3 * self.config.state_timeout_s)
+            # Connecting may take a while (process start, ur_rtde's constructors and the script upload,
+            # which block the servo process); a running loop talks every 10 ms.
+            starting = self.status().state in ("connecting", "connected")
+            limit = 15.0 if starting else max(1.0, 3 * self.config.state_timeout_s)
             if alive and silent > limit:
                 log.error("UR5e at %s: servo process silent for %.1f s; restarting it", self.config.host, silent)
                 child.proc.kill()
