@@ -90,6 +90,7 @@ class URTwin:
         self._stall_until = 0.0
         self._last_tick_s: float | None = None
         self._package_period = 1
+        self._unhook = None  # host_on_backend: removes the world step hook
         self.packages_sent = 0
 
     # -- lifecycle ------------------------------------------------------------------------
@@ -101,6 +102,9 @@ class URTwin:
         return self.info()
 
     def stop(self) -> None:
+        unhook, self._unhook = self._unhook, None
+        if unhook is not None:
+            unhook()
         self._running.clear()
         if self._thread is not None:
             self._thread.join(2.0)
@@ -507,6 +511,30 @@ class URTwin:
                 "safety_mode": ctrl.safety_mode,
                 "robot_mode": ctrl.robot_mode,
             }
+
+
+def host_on_backend(backend: ArmBackend, address: str = "127.0.0.1", **config) -> URTwin:
+    """The UR controller twin on another backend (the MuJoCo world's arm), started on `address`.
+
+    When the backend has a `world` with `add_step_hook(fn(model, data))` (glovity.world), the
+    controller runs inside the physics loop on simulated time: the hook calls `tick(data.time)`
+    before every physics step, so one 2 ms controller period passes per 2 ms of physics, and a
+    world that runs slow (or faster than real time) keeps the controller in step with it. Any
+    other backend gets the twin's own clock. `stop()` removes the hook. Extra keyword arguments
+    are URTwinConfig fields.
+    """
+    world = getattr(backend, "world", None)
+    add_hook = getattr(world, "add_step_hook", None)
+    twin = URTwin(URTwinConfig(address=address, own_clock=add_hook is None, **config), backend)
+    twin.start()
+    if add_hook is not None:
+
+        def hook(model, data) -> None:
+            twin.tick(float(data.time))
+
+        add_hook(hook)
+        twin._unhook = lambda: world.remove_step_hook(hook)
+    return twin
 
 
 def serve(twin: URTwin, inp=None, out=None) -> int:

@@ -14,6 +14,7 @@ loop, not URScript in general: any other program is logged as not emulated.
 
 from __future__ import annotations
 
+import ipaddress
 import logging
 import math
 import re
@@ -86,7 +87,7 @@ UR5E_START_Q = (0.0, -math.pi / 2, math.pi / 2, -math.pi / 2, -math.pi / 2, 0.0)
 class URTwinConfig:
     """The UR controller twin.
 
-    address:               loopback address to bind (127.0.0.x; "auto" picks a free one)
+    address:               loopback address to bind (127.0.0.x, any 127.x.y.z; "auto" picks a free 127.0.0.x)
     controller_version:    what RTDE `v` and the dashboard report; 5.11 avoids ur_rtde's
                            version-gated extra registers (5.23+) while keeping every 5.x feature it uses
     serial_number:         dashboard `get serial number` (digits only, as ur_rtde checks)
@@ -123,10 +124,15 @@ class URTwinConfig:
 
     def validate(self) -> None:
         check_fields(self, "twin")
-        if self.address != "auto" and not re.fullmatch(r"127\.0\.0\.(\d{1,3})", self.address):
-            raise ConfigError(f"twin.address: the twin binds loopback only (127.0.0.x or auto), got {self.address!r}")
-        if self.address != "auto" and not 1 <= int(self.address.rsplit(".", 1)[1]) <= 254:
-            raise ConfigError(f"twin.address: 127.0.0.x needs x in 1..254, got {self.address!r}")
+        if self.address != "auto":
+            try:
+                ip = ipaddress.IPv4Address(self.address)
+            except ValueError:
+                ip = None
+            if ip is None or not ip.is_loopback or str(ip).endswith(".0") or str(ip).endswith(".255"):
+                raise ConfigError(
+                    f"twin.address: the twin binds loopback only (127.0.0.x, any 127.x.y.z, or auto), got {self.address!r}"
+                )
         if not self.serial_number.isdigit():
             raise ConfigError(f"twin.serial_number: digits only (ur_rtde checks), got {self.serial_number!r}")
         for name in ("joint_speed_max_rad_s", "joint_acc_max_rad_s2", "q_start_rad", "tcp_offset"):
