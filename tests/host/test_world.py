@@ -263,7 +263,10 @@ def test_glovity_twin_world_serves_the_ft300_and_rh56_and_stops_on_sigterm():
 
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     proc = subprocess.Popen(
-        [sys.executable, "-m", "glovity", "twin", "world", "--task", "probe", "--seed", "2", "--status-s", "0.5"],
+        [
+            *[sys.executable, "-m", "glovity", "twin", "world", "--task", "probe", "--seed", "2", "--status-s", "0.5"],
+            *["--address", "auto"],  # the UR twin's ports are fixed: a free 127.0.0.x, parallel-safe
+        ],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
@@ -271,7 +274,8 @@ def test_glovity_twin_world_serves_the_ft300_and_rh56_and_stops_on_sigterm():
     )
     try:
         info = json.loads(proc.stdout.readline())
-        assert info["device"] == "world" and info["task"] == "probe" and info["address"] == "127.0.0.1"
+        assert info["device"] == "world" and info["task"] == "probe" and info["address"].startswith("127.0.0.")
+        assert info["ur"]["address"] == info["address"] and info["ur"]["clock"] == "hosted"
         assert info["physics_hz"] >= 500
         with FT300(FT300Config(port=info["ft300"]["port"])) as ft:
             s = ft.wait_sample(1.0)

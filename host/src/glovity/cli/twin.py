@@ -223,7 +223,9 @@ def register(cli) -> None:
     from glovity.world.model import TASKS  # numpy only; mujoco is imported when the world is built
 
     p.add_argument("--task", choices=TASKS, default="page-flip", help="scene (default page-flip)")
-    p.add_argument("--address", default="127.0.0.1", help="loopback address for the UR twin's ports (127.0.0.x)")
+    p.add_argument(
+        "--address", default="127.0.0.1", help="loopback address for the UR twin's ports (127.0.0.x, or auto)"
+    )
     p.add_argument("--seed", type=int, default=0, help="randomises the scene (album raise, object placement)")
     p.add_argument("--status-s", type=float, default=5.0, help="seconds between status lines (default 5)")
     p.add_argument("--duration-s", type=float, default=None, help="stop after this many seconds (default: Ctrl-C)")

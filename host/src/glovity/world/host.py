@@ -42,7 +42,8 @@ class WorldTwinConfig:
         if self.task not in TASKS:
             raise ConfigError(f"task: must be one of {', '.join(TASKS)}, got {self.task!r}")
         try:
-            ip = ipaddress.ip_address(self.address)
+            # "auto": the UR twin picks a free 127.0.0.x (its ports are fixed; parallel runs need their own)
+            ip = ipaddress.ip_address("127.0.0.1" if self.address == "auto" else self.address)
         except ValueError:
             raise ConfigError(f"address: must be a loopback IPv4 address 127.0.0.x, got {self.address!r}") from None
         if ip.version != 4 or not ip.is_loopback:
@@ -120,7 +121,7 @@ class WorldTwinHost:
             "device": "world",
             "task": c.task,
             "seed": c.seed,
-            "address": c.address,
+            "address": self.ur.address if self.ur is not None else c.address,
             "physics_hz": round(1.0 / self.world.timestep_s),
             "ur": ur if ur is not None else {"available": False, "note": self.ur_note},
             "ft300": self.ft300.info(),
