@@ -167,6 +167,15 @@ def test_shoulder_singularity_is_named_for_a_pose_just_off_it():
     assert np.allclose(k.ik(k.fk_pose(q), q), q, atol=1e-9)
 
 
+def test_regression_folded_elbow_is_named_singular_not_answered_from_another_branch():
+    # q3 = pi exactly: rounding put cos q3 a hair below -1, the branch was dropped as unreachable and
+    # a far, non-singular branch was answered instead (the arm would have flipped)
+    q = [-6.0, 1.828125, math.pi, 2.90625, -1.125, -5.0]
+    with pytest.raises(k.IKError) as exc:
+        k.ik(k.fk_pose(q), q)
+    assert "elbow" in exc.value.kinds
+
+
 def test_unreachable_and_joint_limit_errors_name_the_cause():
     with pytest.raises(k.IKError) as exc:
         k.ik([1.5, 0.0, 0.3, 0.0, 3.14, 0.0], [0, -1.57, 1.57, -1.57, -1.57, 0])

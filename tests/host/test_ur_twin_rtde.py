@@ -106,13 +106,16 @@ def test_servoj_servostop_stopscript_the_other_motion_commands_and_the_watchdog(
             worst = max(worst, abs(r.getActualQ()[0] - r.getTargetQ()[0]))
             time.sleep(max(0.0, 0.002 - (time.monotonic() - t0)))
         assert wait_until(lambda: abs(r.getActualQ()[0] - target[0]) < 1e-3, 3.0)
+        # servoStop returns when the script reports the stop done (on the control connection); the
+        # receive connection's newest package may be a few periods older, so wait for it
+        still = lambda: max(abs(v) for v in r.getActualQd()) < 1e-6  # noqa: E731
         assert c.servoStop(4.0)
-        assert max(abs(v) for v in r.getActualQd()) < 1e-6
+        assert wait_until(still, 1.0)
         # speedJ then speedStop
         assert c.speedJ([0.2, 0, 0, 0, 0, 0], 1.0, 0.002)
         assert wait_until(lambda: r.getActualQd()[0] > 0.19, 3.0)
         assert c.speedStop(5.0)
-        assert max(abs(v) for v in r.getActualQd()) < 1e-6
+        assert wait_until(still, 1.0)
         # moveJ back and moveL 5 cm up (blocking, done/clear handshake)
         assert c.moveJ(list(q0), 1.0, 2.0)
         assert np.allclose(r.getActualQ(), q0, atol=1e-9)

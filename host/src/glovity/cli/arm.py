@@ -100,12 +100,19 @@ def register(cli) -> None:
         "and the arm path uses it to map hand motion into the base frame.\n\n"
         "  --twin   a UR twin of its own and a simulated tracker on its tool with a random, known\n"
         "           alignment: shows the procedure and checks the fit against the truth\n"
-        "  --host   a real arm (it moves: --yes to skip the confirmation) with --source sim only until\n"
-        "           a real tracker source is available in devices/tracker",
+        "  --host   a real arm (it moves: --yes to skip the confirmation) and a real tracker\n"
+        "           (--source vive --serial LHR-..., or survive --name T20) strapped rigidly to the tool",
     )
     p.add_argument("--twin", action="store_true", help="use a UR twin and a simulated tracker (no hardware)")
     p.add_argument("--host", default=None, help="controller address of a real arm")
-    p.add_argument("--source", default="sim", choices=["sim"], help="pose source (sim: a tracker on the tool)")
+    p.add_argument(
+        "--source",
+        default="sim",
+        choices=["sim", "vive", "survive"],
+        help="pose source (sim: a simulated tracker on the tool; vive, survive: as `glovity tracker monitor`)",
+    )
+    p.add_argument("--serial", help="vive: the tracker's serial number")
+    p.add_argument("--name", help="survive: libsurvive's object name")
     p.add_argument("--config", help="arm config JSON/TOML")
     p.add_argument("--step-m", type=float, default=0.05, help="station distance from the start (default 0.05 m)")
     p.add_argument("--samples", type=int, default=20, help="tracker samples averaged per station (default 20)")
@@ -278,11 +285,15 @@ def _calibrate(args) -> int:
             )
             return 2
         input(f"the UR5e at {drv.host} will move +-{args.step_m} m along x, y, z from where it is; Enter to go ")
+    real_src = None if args.source == "sim" else _real_source(args)  # a bad source fails before the arm moves
     try:
         with sigterm_as_interrupt(), URDriver(drv) as arm:
-            src = FlangeTracker(
-                lambda: arm.status().tcp_pose, np.linalg.inv(truth), mount, noise_m=args.noise_m, seed=args.seed
-            )
+            if real_src is None:
+                src = FlangeTracker(
+                    lambda: arm.status().tcp_pose, np.linalg.inv(truth), mount, noise_m=args.noise_m, seed=args.seed
+                )
+            else:
+                src = real_src
             with src:
                 al = calibrate_frame(arm, src, step_m=args.step_m, samples=args.samples, speed_m_s=args.speed_m_s)
     finally:
@@ -305,6 +316,18 @@ def _calibrate(args) -> int:
             )
         print(f"  saved to {path}" if path else "  not saved (--no-save)")
     return 0
+
+
+def _real_source(args):
+    from glovity.cli.tracker import _make_source
+    from glovity.errors import ConfigError
+
+    if args.source == "vive" and not args.serial:
+        raise ConfigError(
+            "--source vive needs --serial (list the trackers with `glovity tracker monitor --source vive`)"
+        )
+    args.file, args.speed = None, 1.0
+    return _make_source(args)
 
 
 def _unlock(args) -> int:

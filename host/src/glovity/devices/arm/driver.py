@@ -197,13 +197,22 @@ class URDriver:
         self._stop.clear()
         self._thread = threading.Thread(target=self._supervise, name=f"ur-driver-{self.config.host}", daemon=True)
         self._thread.start()
-        st = self.wait_for(lambda s: s.connected or s.state not in ("disconnected", "connecting", "lost"), timeout_s)
-        if st is None:
-            fault = self.status().fault or f"no answer from {self.config.host} on ports 30004/29999/30003"
+        # Connected, or the very first probe failed (a wrong address or a controller that is off):
+        # say so now instead of after the timeout.
+        st = self.wait_for(
+            lambda s: (
+                s.connected
+                or s.state not in ("disconnected", "connecting", "lost")
+                or (s.state == "lost" and self._reconnects < 0)
+            ),
+            timeout_s,
+        )
+        if st is None or not st.connected:
+            fault = self.status().fault or f"UR5e at {self.config.host}: no answer on ports 30004/29999/30003"
             self.close()
             raise DeviceError(
-                f"UR5e at {self.config.host}: not connected after {timeout_s:g} s: {fault}. Check the address, that "
-                "the controller is on and in Remote Control (or start a twin: glovity twin ur)"
+                f"{fault.split('; the arm path holds')[0]}; check the address and that the controller is on and in "
+                f"Remote Control (no robot? start a twin: glovity twin ur --address {self.config.host})"
             )
         return self
 

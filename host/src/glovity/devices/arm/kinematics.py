@@ -312,7 +312,7 @@ def _ik_all(m, q6_hint, params) -> list:
             x = c1 * wx + s1 * wy - d5 * s234
             y = wz - d1 + d5 * c234
             c3 = (x * x + y * y - a2 * a2 - a3 * a3) / (2.0 * a2 * a3)
-            if abs(c3) > 1.0 + 1e-12:
+            if abs(c3) > 1.0 + 1e-9:  # rounding at the stretched or folded arm: elbow-singular, not unreachable
                 continue
             c3 = max(-1.0, min(1.0, c3))
             for i3, el in enumerate((1.0, -1.0)):
