@@ -219,6 +219,9 @@ class URDriver:
     def close(self, timeout_s: float = 10.0) -> None:
         """servoStop + stopScript (read back), disconnect, stop the supervisor. Idempotent."""
         self._stop.set()
+        # The supervisor first (it may be starting a servo process right now), then the servo process.
+        if self._thread is not None and self._thread is not threading.current_thread():
+            self._thread.join(timeout_s)
         child = self._child
         if child is not None:
             self._send(("close",))
@@ -236,8 +239,6 @@ class URDriver:
                 self.left_safe_detail = child.closed_result["detail"]
                 lvl = logging.INFO if self.left_safe else logging.ERROR
                 log.log(lvl, "UR5e at %s: closed: %s", self.config.host, self.left_safe_detail)
-        if self._thread is not None and self._thread is not threading.current_thread():
-            self._thread.join(timeout_s)
         self._child = None
         self._set_status(ArmStatus("closed", self.config.host, t_s=time.monotonic(), fault=self._fault))
 
