@@ -97,17 +97,15 @@ def test_servoj_servostop_stopscript_the_other_motion_commands_and_the_watchdog(
     c = rtde_control.RTDEControlInterface(host)
     try:
         q0 = np.array(r.getActualQ())
-        worst = 0.0
         for i in range(300):  # 0.6 s of servoJ at 500 Hz, ramping joint 1 by 0.05 rad
             t0 = time.monotonic()
             target = q0.copy()
             target[0] += 0.05 * min(1.0, i / 200)
             assert c.servoJ(list(target), 0.5, 0.5, 0.002, 0.1, 300)
-            worst = max(worst, abs(r.getActualQ()[0] - r.getTargetQ()[0]))
             time.sleep(max(0.0, 0.002 - (time.monotonic() - t0)))
         assert wait_until(lambda: abs(r.getActualQ()[0] - target[0]) < 1e-3, 3.0)
-        # servoStop returns when the script reports the stop done (on the control connection); the
-        # receive connection's newest package may be a few periods older, so wait for it
+        # A blocking command returns when the script reports it done on the control connection; the
+        # receive connection's newest package may be a few periods older, so the checks wait for it.
         still = lambda: max(abs(v) for v in r.getActualQd()) < 1e-6  # noqa: E731
         assert c.servoStop(4.0)
         assert wait_until(still, 1.0)
@@ -118,15 +116,15 @@ def test_servoj_servostop_stopscript_the_other_motion_commands_and_the_watchdog(
         assert wait_until(still, 1.0)
         # moveJ back and moveL 5 cm up (blocking, done/clear handshake)
         assert c.moveJ(list(q0), 1.0, 2.0)
-        assert np.allclose(r.getActualQ(), q0, atol=1e-9)
+        assert wait_until(lambda: np.allclose(r.getActualQ(), q0, atol=1e-9), 1.0)
         up = list(r.getActualTCPPose())
         up[2] += 0.05
         assert c.moveL(up, 0.25, 1.2)
-        assert np.allclose(r.getActualTCPPose(), up, atol=1e-6)
+        assert wait_until(lambda: np.allclose(r.getActualTCPPose(), up, atol=1e-6), 1.0)
         assert c.zeroFtSensor() and c.kickWatchdog()
         c.stopScript()
         assert wait_until(lambda: not c.isProgramRunning(), 3.0)
-        assert r.getRuntimeState() == 1
+        assert wait_until(lambda: r.getRuntimeState() == 1, 1.0)
         assert any("stopScript" in e for e in events(twin))
         # the watchdog: with nothing kicking it, the script stops after 1/20 s
         assert c.reuploadScript() and wait_until(c.isProgramRunning, 3.0)
