@@ -42,7 +42,8 @@ class WorldTwinConfig:
         if self.task not in TASKS:
             raise ConfigError(f"task: must be one of {', '.join(TASKS)}, got {self.task!r}")
         try:
-            ip = ipaddress.ip_address(self.address)
+            # "auto": the UR twin picks a free 127.0.0.x (its ports are fixed; parallel runs need their own)
+            ip = ipaddress.ip_address("127.0.0.1" if self.address == "auto" else self.address)
         except ValueError:
             raise ConfigError(f"address: must be a loopback IPv4 address 127.0.0.x, got {self.address!r}") from None
         if ip.version != 4 or not ip.is_loopback:
@@ -102,25 +103,25 @@ class WorldTwinHost:
             self.ur_note = "UR controller twin not installed in this build (devices/arm/twin*)"
             log.warning("world twin: %s; serving FT300 and RH56 only", self.ur_note)
             return
-        # The arm branch's twin is not on main yet; the factory name below is the integration point
-        # to agree on (host the RTDE/dashboard/script servers on a given ArmBackend and address).
+        # devices.arm.twin.host_on_backend: the RTDE/dashboard/script servers on this ArmBackend,
+        # the controller ticked from the physics loop (a step hook) on simulated time.
         factory = getattr(mod, "host_on_backend", None)
         if factory is None:
             self.ur_note = "devices/arm/twin has no host_on_backend(backend, address) yet: UR ports not served"
             log.warning("world twin: %s", self.ur_note)
             return
-        self.ur = factory(self.arm_backend, address=self.config.address)  # pragma: no cover - arm branch
+        self.ur = factory(self.arm_backend, address=self.config.address)
 
     def info(self) -> dict:
         c = self.config
         ur = None
-        if self.ur is not None:  # pragma: no cover - needs the arm branch
+        if self.ur is not None:
             ur = self.ur.info()
         return {
             "device": "world",
             "task": c.task,
             "seed": c.seed,
-            "address": c.address,
+            "address": self.ur.address if self.ur is not None else c.address,
             "physics_hz": round(1.0 / self.world.timestep_s),
             "ur": ur if ur is not None else {"available": False, "note": self.ur_note},
             "ft300": self.ft300.info(),
