@@ -27,3 +27,18 @@ def show(text: str, out=None) -> None:
 
 def period_s(print_hz: float) -> float:
     return 1.0 / print_hz
+
+
+def paced(wait, period_s: float, t_end: float | None):
+    """Yield the time of each print until t_end (None: until Ctrl-C): `wait(period_s)` waits for new data
+    (returns early when some arrives), and at most one print per period is due."""
+    import time
+
+    next_print = time.monotonic()
+    while t_end is None or time.monotonic() < t_end:
+        wait(period_s)
+        now = time.monotonic()
+        if now < next_print:
+            continue
+        next_print = now + period_s
+        yield now

@@ -8,7 +8,7 @@ import time
 
 from glovity.cli import _args as A
 from glovity.cli._args import SENSOR_DOWN_RPY
-from glovity.cli._view import show
+from glovity.cli._view import paced, show
 
 
 FT_EPILOG = """\
@@ -53,15 +53,9 @@ def _monitor(args) -> int:
                 f"tare: {tare_path or 'none (run glovity wrench tare)'}",
                 flush=True,
             )
-        next_print = time.monotonic()
         interrupted = False
         try:
-            while t_end is None or time.monotonic() < t_end:
-                ft.wait_sample(period)
-                now = time.monotonic()
-                if now < next_print:
-                    continue
-                next_print = now + period
+            for now in paced(ft.wait_sample, period, t_end):
                 s = ft.latest()
                 st = ft.stats
                 raw = s.wrench if s is not None else np.full(6, np.nan)

@@ -7,7 +7,7 @@ import sys
 import time
 
 from glovity.cli import _args as A
-from glovity.cli._view import is_terminal
+from glovity.cli._view import is_terminal, paced
 
 TRACKER_EPILOG = """\
 Sources:
@@ -123,13 +123,7 @@ def _monitor(args) -> int:
     src.add_listener(on_sample)
     try:
         with src:
-            next_print = time.monotonic() + period
-            while t_end is None or time.monotonic() < t_end:
-                src.wait_sample(period)
-                now = time.monotonic()
-                if now < next_print:
-                    continue
-                next_print = now + period
+            for now in paced(src.wait_sample, period, t_end):
                 s = src.latest()
                 if s is not None and args.zup:
                     s = sample_to_zup(s)
