@@ -79,6 +79,54 @@ def validate(spec: dict) -> None:
                 raise SpecError(f"{fw}: range must stay inside 31-bit small ints (no allocation on the ESP32)")
         if size > max_frame:
             raise SpecError(f"{where}: frame of {size} bytes exceeds max_frame_bytes {max_frame}")
+    validate_enums(spec)
+
+
+ENUM_KINDS = ("values", "bits", "order")
+
+
+def validate_enums(spec: dict) -> None:
+    """Enums: unique upper-case names and values; every field that names an enum can carry all of it."""
+    enums = spec.get("enums", {})
+    prefixes = set()
+    for name, e in enums.items():
+        where = f"enum {name}"
+        kind = e.get("kind")
+        if kind not in ENUM_KINDS:
+            raise SpecError(f"{where}: kind must be one of {', '.join(ENUM_KINDS)}")
+        if e["prefix"] in prefixes:
+            raise SpecError(f"{where}: prefix {e['prefix']} is used twice")
+        prefixes.add(e["prefix"])
+        if kind == "order":
+            vals = e["values"]
+            if len(set(vals)) != len(vals) or not vals:
+                raise SpecError(f"{where}: names must be unique and non-empty")
+            continue
+        vals = e["values"]
+        if len(set(vals.values())) != len(vals):
+            raise SpecError(f"{where}: duplicate value")
+        for k, v in vals.items():
+            if not k.isupper() or not isinstance(v, int) or v < 0:
+                raise SpecError(f"{where}.{k}: names are UPPER_CASE, values non-negative integers")
+            if kind == "bits" and (v & (v - 1)):
+                raise SpecError(f"{where}.{k}: {v} is not a single bit")
+    for m in spec["messages"]:
+        for f in m["fields"]:
+            ref = f.get("enum")
+            if ref is None:
+                continue
+            fw = f"message {m['name']}.{f['name']}"
+            if ref not in enums:
+                raise SpecError(f"{fw}: unknown enum {ref}")
+            e = enums[ref]
+            if e["kind"] == "order":
+                top = (1 << len(e["values"])) - 1  # a bitmask over the order
+            elif e["kind"] == "bits":
+                top = sum(e["values"].values())
+            else:
+                top = max(e["values"].values())
+            if f["min"] > 0 or f["max"] < top:
+                raise SpecError(f"{fw}: range {f['min']}..{f['max']} cannot carry enum {ref} (up to {top})")
 
 
 def fixed_fields(m: dict) -> list[dict]:
@@ -120,6 +168,27 @@ def _getter(name: str, ftype: str, off: int) -> list[str]:
     return lines
 
 
+def _camel(name: str) -> str:
+    return "".join(p.capitalize() for p in name.split("_"))
+
+
+def _fw_enums(spec: dict) -> list[str]:
+    out = []
+    for name, e in spec.get("enums", {}).items():
+        pre = e["prefix"]
+        out.append(f"# enum {name} ({e['kind']}): {e['doc']}")
+        if e["kind"] == "order":
+            for i, v in enumerate(e["values"]):
+                out.append(f"{pre}_{v.upper()} = const({i})")
+            out.append(f"{pre}_NAMES = {tuple(e['values'])!r}")
+            out.append(f"{pre}_ALL = const({(1 << len(e['values'])) - 1})")
+        else:
+            for k, v in e["values"].items():
+                out.append(f"{pre}_{k} = const({v})")
+        out.append("")
+    return out
+
+
 def gen_firmware(spec: dict) -> str:
     v = spec["version"]
     esc = spec["framing"]["escape"]
@@ -150,6 +219,7 @@ def gen_firmware(spec: dict) -> str:
     for k, val in sorted(spec.get("constants", {}).items()):
         out.append(f"{k} = const({val})")
     out.append("")
+    out.extend(_fw_enums(spec))
     for m in spec["messages"]:
         out.append(f"MSG_{m['name']} = const({m['id']})")
     out.append("")
@@ -202,6 +272,32 @@ def gen_firmware(spec: dict) -> str:
     return "\n".join(out)
 
 
+def _host_enums(spec: dict) -> list[str]:
+    out = []
+    for name, e in spec.get("enums", {}).items():
+        pre = e["prefix"]
+        if e["kind"] == "order":
+            out.append(f"# enum {name}: {e['doc']}")
+            out.append(f"{pre}_NAMES = {tuple(e['values'])!r}")
+            out.append("")
+            continue
+        base = "enum.IntFlag" if e["kind"] == "bits" else "enum.IntEnum"
+        out.append("")
+        out.append(f"class {_camel(name)}({base}):")
+        out.append(f'    """{e["doc"]}"""')
+        out.append("")
+        for k, v in e["values"].items():
+            out.append(f"    {k} = {v}")
+        out.append("")
+        texts = e.get("text", {})
+        if texts:
+            out.append("")
+            rows = ", ".join(f"{_camel(name)}.{k}: {texts[k]!r}" for k in e["values"] if k in texts)
+            out.append(f"{pre}_TEXT = {{{rows}}}")
+        out.append("")
+    return out
+
+
 def gen_host(spec: dict) -> str:
     body = pprint.pformat(spec, width=100, sort_dicts=False)
     return "\n".join(
@@ -211,9 +307,12 @@ def gen_host(spec: dict) -> str:
             "Change the spec and run `make gen`; tests fail when this file drifts.",
             '"""',
             "",
+            "import enum",
+            "",
             f"PROTO_MAJOR = {spec['version']['major']}",
             f"PROTO_MINOR = {spec['version']['minor']}",
             "",
+            *_host_enums(spec),
             f"SPEC = {body}",
             "",
         ]

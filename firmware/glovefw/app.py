@@ -1,5 +1,9 @@
 # The glove program: fixed-rate loop (ticks_us deadlines), sensors -> fusion
-# -> STATE frames, host commands, ERM watchdog, crash-restart.
+# -> STATE frames, host commands, ERM watchdog, crash-restart. The entry point
+# on the glove is firmware/main.py (config, board, link, then App).
+#
+# Result codes, STATE flag bits, STATUS reasons and the IMU/ERM order come from
+# wire.py, generated from protocol/glove_protocol.json (no copies here).
 #
 # The steady-state iteration (step) allocates nothing: drivers read into
 # preallocated buffers, the maths is small ints (filters.py) and the link
@@ -12,35 +16,22 @@ from glovefw import wire
 from glovefw import filters as F
 from glovefw import selftest
 from glovefw.compat import const, sleep_ms, sleep_us, ticks_add, ticks_diff, ticks_us
-from glovefw.config import BAD_ARGUMENT, FAILED, OK, Config, ConfigError
+from glovefw.config import Config, ConfigError
+from glovefw.derive import Derived
 from glovefw.erm import Erm
 from glovefw.fusion import Fusion
 from glovefw.hall import Hall
 from glovefw.jy61p import JY61P, NoBus
 
-FW_VERSION = (0, 3, 0)
+FW_VERSION = (0, 4, 0)
 
-RES_BUSY = const(4)
-RES_UNKNOWN_COMMAND = const(5)
-FLAG_WATCHDOG = const(1)
-FLAG_CALIBRATING = const(2)
-FLAG_RESTARTED = const(4)
-FLAG_HALL_RANGE = const(8)
-STATUS_BOOT = const(0)
-STATUS_REQUEST = const(1)
-STATUS_RESTART = const(2)
+OK = wire.RESULT_OK
+BAD_ARGUMENT = wire.RESULT_BAD_ARGUMENT
+FAILED = wire.RESULT_FAILED
 _MAX_CMDS_PER_LOOP = const(4)
 _GC_SLACK_US = const(2500)  # collect only when this much time is left before the deadline
-_ERM_NAMES = ("erm_thumb", "erm_index", "erm_middle", "erm_ring", "erm_little")
-
-
-class Hardware:
-    """What the app drives: I2C buses (by index), the Hall ADC, five PWMs (None = missing)."""
-
-    def __init__(self, buses, adc, pwms):
-        self.buses = buses
-        self.adc = adc
-        self.pwms = pwms
+_QUICK_CRASHES = const(3)  # crashes in a row that set a saved config aside
+_STABLE_S = const(5)  # seconds of looping after which a boot counts as good (config.boot_ok)
 
 
 def format_exc(e):
@@ -87,6 +78,7 @@ class App:
         self.cal_pinched = None
         self.loop_us = 0
         self.st = selftest.Result()
+        self.stable_loops = -1  # loops after which cfg.boot_ok() is called (-1: not armed)
         self._fusion_cfg = None
         self._imu_cfg = None
         self.imus = []
@@ -100,9 +92,11 @@ class App:
 
     # -- configuration ----------------------------------------------------
     def apply_config(self):
+        """Install cfg.data (already checked by Config, see glovefw.derive)."""
         c = self.cfg.data
-        self.period_us = 1000000 // c["loop_hz"]
-        self.wd_us = c["erm"]["watchdog_ms"] * 1000
+        d = Derived(c)
+        self.period_us = d.period_us
+        self.wd_us = d.wd_us
         f = c["fusion"]
         if f != self._fusion_cfg:
             if self.fusion is None:
@@ -110,24 +104,33 @@ class App:
             else:
                 self.fusion.configure(f)
             self._fusion_cfg = dict(f)
-        imus = c["imus"]
-        key = [(m["bus"], m["addr"]) for m in imus] + [f["imu_retry_loops"]]
-        if key != self._imu_cfg:
+        if d.imu_key != self._imu_cfg:
             buses = self.hw.buses
             nobus = NoBus()
             self.imus = []
-            for m in imus:
+            for m in c["imus"]:
                 b = buses[m["bus"]] if m["bus"] < len(buses) else None
                 self.imus.append(JY61P(b if b is not None else nobus, m["addr"], m["name"], f["imu_retry_loops"]))
-            self._imu_cfg = key
-        h = c["hall"]
-        self.hall.n = h["oversample"]
-        self.hall.min_uv = h["min_uv"]
-        self.hall.max_uv = h["max_uv"]
-        self.pinch.set_thresholds(h["h_low_uv"], h["h_high_uv"])
-        self.pinch.beta = int(h["lowpass_beta"] * 32768 + 0.5)
+            self._imu_cfg = d.imu_key
+        self.hall.n = d.hall_n
+        self.hall.min_uv = d.hall_min
+        self.hall.max_uv = d.hall_max
+        self.pinch.set_thresholds(d.h_low, d.h_high)
+        self.pinch.beta = d.pinch_beta
         self.erm.set_gains(c["erm"]["gain"])
         self.erm.set_max_total(c["erm"]["max_total_duty"])
+
+    def _log_config_errors(self):
+        for line in self.cfg.load_errors:
+            self.link.send_log(30, line)
+        self.cfg.load_errors = []
+
+    def set_config_aside(self, why):
+        """The saved config made the loop crash: defaults (Hall calibration kept), file renamed, LOG."""
+        self.cfg.set_aside(why)
+        self._fusion_cfg = None
+        self.apply_config()
+        self._log_config_errors()
 
     # -- boot and self-test -------------------------------------------------
     def self_test(self, reason):
@@ -146,12 +149,13 @@ class App:
         )
         return st
 
-    def boot(self):
+    def boot(self, stable_s=_STABLE_S):
+        """Motors off, the config's LOG lines, the boot self-test; arms cfg.boot_ok() after stable_s."""
         self.erm.all_off()
-        if self.cfg.load_error:
-            self.link.send_log(30, self.cfg.load_error)
-        st = self.self_test(STATUS_BOOT)
+        self._log_config_errors()
+        st = self.self_test(wire.STATUS_BOOT)
         self.last_t = ticks_us()
+        self.stable_loops = self.loops + stable_s * self.cfg.data["loop_hz"]
         return st
 
     # -- one loop iteration (allocation-free) -------------------------------
@@ -188,15 +192,17 @@ class App:
         if self.zero_seq >= 0 and fu.zero_left == 0:
             link.send_ack(wire.MSG_ZERO, self.zero_seq, OK, fu.zero_n)
             self.zero_seq = -1
+        if self.loops == self.stable_loops:
+            self.cfg.boot_ok()  # once per boot: the saved config survived a few seconds of looping
         flags = 0
         if self.wd_tripped:
-            flags |= FLAG_WATCHDOG
+            flags |= wire.FLAG_WATCHDOG
         if fu.zero_left > 0 or self.cal_left > 0:
-            flags |= FLAG_CALIBRATING
+            flags |= wire.FLAG_CALIBRATING
         if self.restarts:
-            flags |= FLAG_RESTARTED
+            flags |= wire.FLAG_RESTARTED
         if not hall.ok:
-            flags |= FLAG_HALL_RANGE
+            flags |= wire.FLAG_HALL_RANGE
         self.flags = flags
         b = fu.bend_e4
         d = self.erm.out_u16  # applied duty: after the gain and the USB power cap
@@ -251,14 +257,14 @@ class App:
             if not (self.imu_ok & 1):
                 link.send_ack(t, seq, FAILED, 0)  # no hand IMU: nothing to zero against
             elif self.fusion.zero_left > 0:
-                link.send_ack(t, seq, RES_BUSY, 0)
+                link.send_ack(t, seq, wire.RESULT_BUSY, 0)
             else:
                 self.fusion.start_zero()
                 self.zero_seq = seq  # ACK when the averaging is done
         elif t == wire.MSG_CALIBRATE:
             self._calibrate(seq, link.cmd_u8(0))
         elif t == wire.MSG_SELFTEST:
-            self.self_test(STATUS_REQUEST)
+            self.self_test(wire.STATUS_REQUEST)
         elif t == wire.MSG_REPL:
             magic = link.cmd_u16(0) | (link.cmd_u16(2) << 16)
             if magic == wire.REPL_MAGIC:
@@ -268,7 +274,7 @@ class App:
             else:
                 link.send_ack(t, seq, BAD_ARGUMENT, 0)
         else:
-            link.send_ack(t, seq, RES_UNKNOWN_COMMAND, 0)
+            link.send_ack(t, seq, wire.RESULT_UNKNOWN_COMMAND, 0)
 
     def _config_get(self, seq):
         link = self.link
@@ -291,14 +297,22 @@ class App:
         link = self.link
         try:
             text = link.cmd_text()
-            key = self.cfg.set_text(text)
-        except ConfigError as e:
-            link.send_config_value(seq, e.code, e.msg[: wire.CONFIG_VALUE_TEXT_MAX])
-            return
         except (UnicodeError, ValueError):
             link.send_config_value(seq, BAD_ARGUMENT, "text is not UTF-8")
             return
-        self.apply_config()
+        before = self.cfg.data
+        try:
+            key = self.cfg.set_text(text)
+            self.apply_config()
+        except ConfigError as e:
+            link.send_config_value(seq, e.code, e.msg[: wire.CONFIG_VALUE_TEXT_MAX])
+            return
+        except Exception as e:  # a check that missed something: the old config stays in force
+            self.cfg.data = before
+            self._fusion_cfg = None
+            self.apply_config()
+            link.send_config_value(seq, FAILED, ("not applied (%s: %s)" % (type(e).__name__, e))[:200])
+            return
         out = self.cfg.get_text(key)
         if len(out) > wire.CONFIG_VALUE_TEXT_MAX:
             out = key + "=..."
@@ -307,14 +321,14 @@ class App:
     def _calibrate(self, seq, step):
         link = self.link
         mt = wire.MSG_CALIBRATE
-        if step == 0:
+        if step == wire.CAL_CANCEL:
             self.cal_left = 0
             self.cal_seq = -1
             self.cal_open = self.cal_pinched = None
             link.send_ack(mt, seq, OK, 0)
-        elif step == 1 or step == 2:
+        elif step == wire.CAL_OPEN or step == wire.CAL_PINCHED:
             if self.cal_left > 0:
-                link.send_ack(mt, seq, RES_BUSY, 0)
+                link.send_ack(mt, seq, wire.RESULT_BUSY, 0)
                 return
             n = self.cfg.data["hall"]["cal_samples"]
             self.cal_step = step
@@ -322,9 +336,9 @@ class App:
             self.cal_left = n
             self.cal_sum = 0
             self.cal_seq = seq
-        elif step == 3:
+        elif step == wire.CAL_APPLY:
             if self.cal_left > 0:
-                link.send_ack(mt, seq, RES_BUSY, 0)
+                link.send_ack(mt, seq, wire.RESULT_BUSY, 0)
                 return
             o = self.cal_open
             p = self.cal_pinched
@@ -334,10 +348,12 @@ class App:
                 return
             lo = int(o + h["cal_low_frac"] * (p - o))
             hi = int(o + h["cal_high_frac"] * (p - o))
+            before = self.cfg.data
             try:
                 self.cfg.set("hall.h_low_uv", lo)
                 self.cfg.set("hall.h_high_uv", hi)
             except ConfigError:
+                self.cfg.data = before  # both thresholds or neither
                 link.send_ack(mt, seq, FAILED, 0)
                 return
             self.apply_config()
@@ -356,7 +372,7 @@ class App:
         if self.cal_left == 0:
             n = self.cal_n
             mean = (self.cal_sum + n // 2) // n
-            if self.cal_step == 1:
+            if self.cal_step == wire.CAL_OPEN:
                 self.cal_open = mean
             else:
                 self.cal_pinched = mean
@@ -397,7 +413,8 @@ class App:
         KeyboardInterrupt (mpremote's Ctrl-C) is not caught: motors off, then it
         propagates so the REPL comes back.
         """
-        quick = 0
+        quick = 0  # crashes in a row (less than 10 s of looping between two)
+        crash_loops = 0
         try:
             while not self.stop:
                 try:
@@ -406,33 +423,22 @@ class App:
                     self.erm.all_off()
                     self.wd_tripped = True
                     self.restarts += 1
+                    if self.loops - crash_loops > 10 * self.cfg.data["loop_hz"]:
+                        quick = 0
+                    crash_loops = self.loops
                     quick += 1
                     try:
                         head = "loop crashed, restarting: %s: %s\n" % (type(e).__name__, e)
                         tb = format_exc(e)
                         room = wire.LOG_TEXT_MAX - len(head)
                         self.link.send_log(40, (head + (tb[-room:] if room > 0 else ""))[: wire.LOG_TEXT_MAX])
-                        self.self_test(STATUS_RESTART)
+                        if quick == _QUICK_CRASHES and self.cfg.from_file:
+                            # crashing again and again on a saved config: run on the defaults instead
+                            self.set_config_aside("the loop crashed %d times: %s" % (quick, type(e).__name__))
+                        self.self_test(wire.STATUS_RESTART)
                     except Exception:
                         pass
                     sleep_us(100000 if quick < 5 else 1000000)
                     self.last_t = ticks_us()
         finally:
             self.erm.all_off()
-
-
-def main():
-    """Entry point on the glove (main.py): config, hardware, link, boot self-test, loop."""
-    from glovefw import board
-    from glovefw.link import stdio_link
-
-    if board.boot_button_held():
-        print("glovefw: BOOT held at start-up, staying in the REPL")
-        return
-    cfg = Config("/config.json")
-    cfg.load()
-    hw = board.build(cfg.data)
-    app = App(hw, stdio_link(), cfg)
-    app.boot()
-    app.run()
-    return app

@@ -1,12 +1,21 @@
-# Real hardware for the app, built from the config (only imported on the glove).
-import machine
+# The hardware the app drives: `Hardware` (what App takes), and build(), which
+# makes it from machine.I2C/ADC/PWM on the glove. `machine` is imported only in
+# the functions that need it, so the sim and the tests use Hardware on CPython.
+from glovefw import wire
 
-from glovefw.app import Hardware
 
-ERM_PINS = ("erm_thumb", "erm_index", "erm_middle", "erm_ring", "erm_little")
+class Hardware:
+    """What the app drives: I2C buses (by index), the Hall ADC, five PWMs (None = missing)."""
+
+    def __init__(self, buses, adc, pwms):
+        self.buses = buses
+        self.adc = adc
+        self.pwms = pwms
 
 
 def build(cfg):
+    import machine
+
     pins = cfg["pins"]
     i2c = cfg["i2c"]
     used = [m["bus"] for m in cfg["imus"]]
@@ -32,11 +41,13 @@ def build(cfg):
     except Exception:
         adc = _NoAdc()  # reads 0 uV: Hall out of range (hall_ok 0, flag bit3)
     pwms = []
-    for name in ERM_PINS:
+    for name in wire.ERM_NAMES:
         try:
             pwms.append(
                 machine.PWM(
-                    machine.Pin(pins[name]["gpio"], machine.Pin.OUT), freq=cfg["erm"]["pwm_freq_hz"], duty_u16=0
+                    machine.Pin(pins["erm_" + name]["gpio"], machine.Pin.OUT),
+                    freq=cfg["erm"]["pwm_freq_hz"],
+                    duty_u16=0,
                 )
             )
         except Exception:
@@ -52,6 +63,8 @@ class _NoAdc:
 def boot_button_held():
     """BOOT (GPIO0) held low at start-up: skip the app and stay in the REPL."""
     try:
+        import machine
+
         return machine.Pin(0, machine.Pin.IN, machine.Pin.PULL_UP).value() == 0
     except Exception:
         return False

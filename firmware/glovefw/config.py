@@ -1,20 +1,40 @@
 # Glove configuration: DEFAULTS (defaults.py) merged with /config.json,
-# dotted-key get/set with validation, and save. Runs outside the hot loop
-# (floats and allocation are fine here).
+# dotted-key get/set with validation, crash-safe save. Runs outside the hot
+# loop (floats and allocation are fine here).
+#
+# A value is accepted only if the loop can hold what it derives from it: its
+# type, its range (RANGES), the rules between keys (validate) and then a trial
+# build of everything the loop derives from the config (glovefw.derive.check:
+# it must not raise and must yield small ints only). So a value such as
+# fusion.bias_time_constant_s=1e-320, inside its range but overflowing the
+# derived gain, is refused with a result code instead of crashing the loop.
+#
+# Files: a bad key in /config.json costs only that key (the others, Hall
+# calibration included, are kept, and each bad key is reported); save() writes
+# a temporary file and renames it over the old one, and load() finishes or
+# undoes a save a power cut interrupted, so the file is always the old or the
+# new one. A saved config that still fails at boot is set aside
+# (/config.json.bad) by main.py, never a boot loop.
 import json
 
+from glovefw import wire
 from glovefw.defaults import DEFAULTS
 
-OK = 0
-BAD_ARGUMENT = 1
-UNKNOWN_KEY = 2
-FAILED = 3
+MAX_FILE_BYTES = 16384  # several times DEFAULTS; a larger file is not a config
+MAX_LOG_KEYS = 6  # bad keys reported one LOG line each, then a count
 
-# (min, max) per dotted key; "*" matches any list index.
+# GPIOs a config may use on the ESP32-S3: not 0 (BOOT strap, read at start-up),
+# 19/20 (USB D-/D+: the link itself), 26..37 (SPI flash and octal PSRAM),
+# 45/46 (strapping). Hall needs an ADC1 channel (GPIO1..10).
+_GPIO_OK = (1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15, 16, 17, 18, 21, 38, 39, 40, 41, 42, 43, 44, 47, 48)
+_ADC1 = (1, 2, 3, 4, 5, 6, 7, 8, 9, 10)
+
+# (min, max) per dotted key; "*" matches any list index. A key without a row
+# only needs its type (strings: printable ASCII, at most 32 characters).
 RANGES = {
     "version": (1, 1),
     "loop_hz": (10, 200),
-    "pins.*.gpio": (0, 48),
+    "pins.*.gpio": (1, 48),
     "i2c.freq_hz": (10000, 1000000),
     "i2c.timeout_us": (100, 100000),
     "imus.*.bus": (0, 1),
@@ -55,13 +75,26 @@ RANGES = {
     "hall.oversample": (1, 64),
     "hall.min_uv": (0, 3600000),
     "hall.max_uv": (0, 3600000),
-    "hall.cal_samples": (1, 1000),
+    # the capture sums cal_samples readings of up to 3.6 V in uV: 256 keep it a small int
+    "hall.cal_samples": (1, 256),
     "hall.cal_low_frac": (0.0, 1.0),
     "hall.cal_high_frac": (0.0, 1.0),
     "hall.cal_min_span_uv": (1000, 3600000),
 }
-IMU_NAMES = ("hand", "thumb", "index", "middle", "ring", "little")
 READ_ONLY = ("version",)
+# (high, low) pairs whose derived ramps need high > low
+_PAIRS = (
+    ("fusion.acc_mag_tol_high_g", "fusion.acc_mag_tol_low_g"),
+    ("fusion.rate_high_dps", "fusion.rate_low_dps"),
+    ("fusion.hand_rate_high_dps", "fusion.hand_rate_low_dps"),
+    ("fusion.hand_accel_high_dps2", "fusion.hand_accel_low_dps2"),
+    ("fusion.rate_accel_high_dps2", "fusion.rate_accel_low_dps2"),
+    ("fusion.proj_high_g", "fusion.proj_low_g"),
+    ("fusion.rot_proj_high_g", "fusion.rot_proj_low_g"),
+    ("hall.max_uv", "hall.min_uv"),
+)
+# The user's Hall calibration: kept whenever the rest of a saved config is dropped.
+HALL_CAL_KEYS = ("hall.h_low_uv", "hall.h_high_uv")
 
 
 class ConfigError(ValueError):
@@ -72,24 +105,12 @@ class ConfigError(ValueError):
 
 
 def deep_copy(v):
+    """Copy of a config tree (only ever called on trees shaped like DEFAULTS)."""
     if isinstance(v, dict):
         return {k: deep_copy(x) for k, x in v.items()}
     if isinstance(v, list):
         return [deep_copy(x) for x in v]
     return v
-
-
-def merge(base, over, where=""):
-    """Values of `over` replace those of `base` where the key exists in base; returns base."""
-    for k, v in over.items():
-        key = where + k
-        if k not in base:
-            raise ConfigError(UNKNOWN_KEY, "unknown key " + key)
-        if isinstance(base[k], dict) and isinstance(v, dict):
-            merge(base[k], v, key + ".")
-        else:
-            base[k] = v
-    return base
 
 
 def _range_for(path):
@@ -108,87 +129,117 @@ def _range_for(path):
     return None
 
 
-def _is_num(v):
-    return isinstance(v, (int, float)) and not isinstance(v, bool)
+def _short(v):
+    """repr() of a value, cut short: a crafted value must not flood a reply or a LOG line."""
+    try:
+        r = repr(v) if isinstance(v, (int, float, bool, str)) or v is None else type(v).__name__
+    except Exception:
+        r = "?"
+    return r if len(r) <= 24 else r[:21] + "..."
 
 
-def _check(ref, v, path):
+def _check_leaf(ref, v, path):
+    """Type and range of one value against the DEFAULTS value `ref`; returns the value to store.
+
+    Never recurses into `v` (a hostile file may nest deeply): containers are
+    only accepted where DEFAULTS has one, and walked by DEFAULTS' shape.
+    """
     if isinstance(ref, bool):
         if not isinstance(v, bool):
-            raise ConfigError(BAD_ARGUMENT, path + ": expected true/false")
-        return
-    if isinstance(ref, dict):
-        if not isinstance(v, dict):
-            raise ConfigError(BAD_ARGUMENT, path + ": expected an object")
-        for k in ref:
-            if k not in v:
-                raise ConfigError(BAD_ARGUMENT, path + "." + k + ": missing")
-            _check(ref[k], v[k], path + "." + k)
-        for k in v:
-            if k not in ref:
-                raise ConfigError(UNKNOWN_KEY, path + "." + k + ": unknown key")
-        return
-    if isinstance(ref, list):
-        if not isinstance(v, list) or len(v) != len(ref):
-            raise ConfigError(BAD_ARGUMENT, "%s: expected a list of %d" % (path, len(ref)))
-        for i in range(len(ref)):
-            _check(ref[i], v[i], path + "." + str(i))
-        return
+            raise ConfigError(wire.RESULT_BAD_ARGUMENT, path + ": expected true/false")
+        return v
     if isinstance(ref, str):
         if not isinstance(v, str) or len(v) > 32:
-            raise ConfigError(BAD_ARGUMENT, path + ": expected a string of at most 32 characters")
-        return
+            raise ConfigError(wire.RESULT_BAD_ARGUMENT, path + ": expected a string of at most 32 characters")
+        for ch in v:
+            if not " " <= ch <= "~":  # VERSION carries it as one byte per character
+                raise ConfigError(wire.RESULT_BAD_ARGUMENT, path + ": printable ASCII only")
+        return v
     if isinstance(ref, int):
         if not isinstance(v, int) or isinstance(v, bool):
-            raise ConfigError(BAD_ARGUMENT, path + ": expected an integer")
+            raise ConfigError(wire.RESULT_BAD_ARGUMENT, path + ": expected an integer, got " + _short(v))
     elif isinstance(ref, float):
-        if not _is_num(v):
-            raise ConfigError(BAD_ARGUMENT, path + ": expected a number")
+        if not isinstance(v, (int, float)) or isinstance(v, bool):
+            raise ConfigError(wire.RESULT_BAD_ARGUMENT, path + ": expected a number, got " + _short(v))
+    else:
+        raise ConfigError(wire.RESULT_BAD_ARGUMENT, path + ": unsupported value")
     rng = _range_for(path)
+    # "not (lo <= v <= hi)" also refuses NaN; the range comes before float(), so a huge int cannot overflow it
     if rng is not None and not (rng[0] <= v <= rng[1]):
-        raise ConfigError(BAD_ARGUMENT, "%s: %r outside %r..%r" % (path, v, rng[0], rng[1]))
+        raise ConfigError(wire.RESULT_BAD_ARGUMENT, "%s: %s outside %r..%r" % (path, _short(v), rng[0], rng[1]))
+    if isinstance(ref, float):
+        v = float(v)
+        if v != v or v in (float("inf"), float("-inf")):
+            raise ConfigError(wire.RESULT_BAD_ARGUMENT, path + ": must be a finite number")
+    return v
+
+
+def _check_tree(ref, v, path):
+    """A whole subtree (CONFIG_SET of e.g. "erm" or "imus.2"); returns the checked copy."""
+    if isinstance(ref, dict):
+        if not isinstance(v, dict):
+            raise ConfigError(wire.RESULT_BAD_ARGUMENT, path + ": expected an object")
+        for k in v:
+            if k not in ref:
+                raise ConfigError(wire.RESULT_UNKNOWN_KEY, path + "." + str(k) + ": unknown key")
+        out = {}
+        for k in ref:
+            if k not in v:
+                raise ConfigError(wire.RESULT_BAD_ARGUMENT, path + "." + k + ": missing")
+            out[k] = _check_tree(ref[k], v[k], path + "." + k)
+        return out
+    if isinstance(ref, list):
+        if not isinstance(v, list) or len(v) != len(ref):
+            raise ConfigError(wire.RESULT_BAD_ARGUMENT, "%s: expected a list of %d" % (path, len(ref)))
+        return [_check_tree(ref[i], v[i], path + "." + str(i)) for i in range(len(ref))]
+    return _check_leaf(ref, v, path)
+
+
+def _get(cfg, dotted):
+    node = cfg
+    for p in dotted.split("."):
+        node = node[int(p)] if isinstance(node, list) else node[p]
+    return node
 
 
 def validate(cfg):
-    """Raise ConfigError (with a result code) unless cfg is a complete valid config."""
-    for k in DEFAULTS:
-        if k not in cfg:
-            raise ConfigError(BAD_ARGUMENT, k + ": missing")
-        _check(DEFAULTS[k], cfg[k], k)
-    for k in cfg:
-        if k not in DEFAULTS:
-            raise ConfigError(UNKNOWN_KEY, k + ": unknown key")
+    """Rules between keys of a complete config (each value already checked). Raises ConfigError."""
+    bad = wire.RESULT_BAD_ARGUMENT
     seen = []
     for i, imu in enumerate(cfg["imus"]):
-        if imu["name"] != IMU_NAMES[i]:
-            raise ConfigError(BAD_ARGUMENT, "imus.%d.name: must be %s" % (i, IMU_NAMES[i]))
+        if imu["name"] != wire.IMU_NAMES[i]:
+            raise ConfigError(bad, "imus.%d.name: must be %s" % (i, wire.IMU_NAMES[i]))
         key = (imu["bus"], imu["addr"])
         if key in seen:
-            raise ConfigError(BAD_ARGUMENT, "imus.%d: bus %d address 0x%02x is used twice" % (i, key[0], key[1]))
+            raise ConfigError(bad, "imus.%d: bus %d address 0x%02x is used twice" % (i, key[0], key[1]))
         seen.append(key)
-    f = cfg["fusion"]
-    if f["acc_mag_tol_high_g"] <= f["acc_mag_tol_low_g"]:
-        raise ConfigError(BAD_ARGUMENT, "fusion.acc_mag_tol_high_g must exceed acc_mag_tol_low_g")
-    if f["rate_high_dps"] <= f["rate_low_dps"]:
-        raise ConfigError(BAD_ARGUMENT, "fusion.rate_high_dps must exceed rate_low_dps")
-    if f["hand_rate_high_dps"] <= f["hand_rate_low_dps"]:
-        raise ConfigError(BAD_ARGUMENT, "fusion.hand_rate_high_dps must exceed hand_rate_low_dps")
-    for a in ("hand_accel", "rate_accel"):
-        if f[a + "_high_dps2"] <= f[a + "_low_dps2"]:
-            raise ConfigError(BAD_ARGUMENT, "fusion.%s_high_dps2 must exceed %s_low_dps2" % (a, a))
-    if f["proj_high_g"] <= f["proj_low_g"]:
-        raise ConfigError(BAD_ARGUMENT, "fusion.proj_high_g must exceed proj_low_g")
-    if f["rot_proj_high_g"] <= f["rot_proj_low_g"]:
-        raise ConfigError(BAD_ARGUMENT, "fusion.rot_proj_high_g must exceed rot_proj_low_g")
+    for hi, lo in _PAIRS:
+        if _get(cfg, hi) <= _get(cfg, lo):
+            raise ConfigError(bad, "%s must exceed %s" % (hi, lo))
     h = cfg["hall"]
     if h["h_low_uv"] == h["h_high_uv"]:
-        raise ConfigError(BAD_ARGUMENT, "hall.h_low_uv and hall.h_high_uv must differ")
-    if h["max_uv"] <= h["min_uv"]:
-        raise ConfigError(BAD_ARGUMENT, "hall.max_uv must exceed hall.min_uv")
-    gpios = [p["gpio"] for p in cfg["pins"].values()]
-    for g in gpios:
-        if gpios.count(g) > 1:
-            raise ConfigError(BAD_ARGUMENT, "pins: GPIO %d is assigned twice" % g)
+        raise ConfigError(bad, "hall.h_low_uv and hall.h_high_uv must differ")
+    gpios = []
+    for name, p in cfg["pins"].items():
+        g = p["gpio"]
+        if g not in _GPIO_OK:
+            raise ConfigError(
+                bad, "pins.%s.gpio: GPIO %d is reserved on the ESP32-S3 (boot, USB, flash/PSRAM)" % (name, g)
+            )
+        if g in gpios:
+            raise ConfigError(bad, "pins: GPIO %d is assigned twice" % g)
+        gpios.append(g)
+    if cfg["pins"]["hall"]["gpio"] not in _ADC1:
+        raise ConfigError(bad, "pins.hall.gpio: the Hall sensor needs an ADC1 pin (GPIO1..10)")
+    return cfg
+
+
+def check(cfg):
+    """validate() and the trial build of what the loop derives from cfg (glovefw.derive)."""
+    validate(cfg)
+    from glovefw import derive  # late: derive builds the loop's objects, which import this module
+
+    derive.check(cfg)
     return cfg
 
 
@@ -200,50 +251,276 @@ def _walk(cfg, key):
         last = i == len(parts) - 1
         if isinstance(node, dict):
             if p not in node:
-                raise ConfigError(UNKNOWN_KEY, "unknown key " + key)
+                break
             if last:
                 return node, p
             node = node[p]
         elif isinstance(node, list):
-            try:
-                j = int(p)
-            except ValueError:
-                raise ConfigError(UNKNOWN_KEY, "unknown key " + key)
+            j = int(p) if p.isdigit() and len(p) < 4 else -1
             if not 0 <= j < len(node):
-                raise ConfigError(UNKNOWN_KEY, "unknown key " + key)
+                break
             if last:
                 return node, j
             node = node[j]
         else:
-            raise ConfigError(UNKNOWN_KEY, "unknown key " + key)
-    raise ConfigError(UNKNOWN_KEY, "unknown key " + key)
+            break
+    raise ConfigError(wire.RESULT_UNKNOWN_KEY, "unknown key " + key[:64])
+
+
+def _leaves(ref, saved, path, out, errors):
+    """Dotted (key, value) pairs of a saved tree, walked along DEFAULTS (`ref`): unknown keys and
+    wrong shapes go to `errors`. Recursion depth is that of DEFAULTS, whatever the file holds."""
+    if isinstance(ref, dict):
+        if not isinstance(saved, dict):
+            errors.append((path or "config", "expected an object"))
+            return
+        for k, v in saved.items():
+            key = path + "." + str(k) if path else str(k)
+            if k not in ref:
+                errors.append((key[:64], "unknown key"))
+            else:
+                _leaves(ref[k], v, key, out, errors)
+    elif isinstance(ref, list):
+        if not isinstance(saved, list) or len(saved) != len(ref):
+            errors.append((path, "expected a list of %d" % len(ref)))
+            return
+        for i in range(len(ref)):
+            _leaves(ref[i], saved[i], path + "." + str(i), out, errors)
+    else:
+        out.append((path, saved))
+
+
+class _Fs:
+    """The filesystem calls Config makes (tests inject a fake that cuts power mid-save)."""
+
+    def open(self, path, mode):
+        return open(path, mode)
+
+    def rename(self, a, b):
+        import os
+
+        os.rename(a, b)
+
+    def remove(self, path):
+        import os
+
+        os.remove(path)
+
+    def size(self, path):
+        """Bytes in the file, or -1 if it does not exist."""
+        import os
+
+        try:
+            return os.stat(path)[6]
+        except OSError:
+            return -1
 
 
 class Config:
-    def __init__(self, path="/config.json"):
+    def __init__(self, path="/config.json", fs=None):
         self.path = path
+        self.fs = fs or _Fs()
         self.data = deep_copy(DEFAULTS)
-        self.load_error = None
+        self.load_errors = []  # LOG lines about the saved file (boot sends them)
+        self.from_file = False  # data holds values read from the saved file
+        self._boot_pending = False
+
+    @property
+    def load_error(self):
+        return "; ".join(self.load_errors) if self.load_errors else None
+
+    def _note(self, text):
+        self.load_errors.append(text[:200])
+
+    # -- loading -------------------------------------------------------------
+    def _quietly(self, fn, *args):
+        try:
+            fn(*args)
+            return True
+        except OSError:
+            return False
+
+    def _read_json(self, path):
+        """The parsed file, or None if absent; raises ValueError naming the problem."""
+        fs = self.fs
+        n = fs.size(path)
+        if n < 0:
+            return None
+        if n > MAX_FILE_BYTES:
+            raise ValueError("%d bytes, more than a config (%d)" % (n, MAX_FILE_BYTES))
+        try:
+            with fs.open(path, "rb") as f:
+                raw = f.read(MAX_FILE_BYTES + 1)
+            return json.loads(raw.decode())
+        except OSError:
+            raise
+        except Exception as e:  # UnicodeError, ValueError, and recursion (RuntimeError on MicroPython)
+            raise ValueError("not valid JSON (%s)" % type(e).__name__)
+
+    def recover(self):
+        """Finish or undo a save that a power cut interrupted (see save())."""
+        p = self.path
+        tmp = p + ".tmp"
+        old = p + ".old"
+        fs = self.fs
+        if fs.size(p) >= 0:
+            # the committed file exists: a leftover tmp is an unfinished (or unused) new one
+            self._quietly(fs.remove, tmp)
+            self._quietly(fs.remove, old)
+            return
+        try:
+            complete = isinstance(self._read_json(tmp), dict)
+        except (OSError, ValueError):
+            complete = False
+        if complete:
+            fs.rename(tmp, p)  # it was fully written before the old file was moved aside
+            self._quietly(fs.remove, old)
+        else:
+            self._quietly(fs.remove, tmp)
+            if fs.size(old) >= 0:
+                fs.rename(old, p)
 
     def load(self):
-        """Merge the saved file over DEFAULTS; a bad file is reported and ignored."""
-        try:
-            with open(self.path) as f:
-                saved = json.load(f)
-        except OSError:
-            return False  # no saved config: DEFAULTS
-        except ValueError as e:
-            self.load_error = "config file %s is not valid JSON (%s); using defaults" % (self.path, e)
-            return False
-        try:
-            cand = merge(deep_copy(DEFAULTS), saved)
-            validate(cand)
-        except ConfigError as e:
-            self.load_error = "config file %s rejected (%s); using defaults" % (self.path, e.msg)
-            return False
-        self.data = cand
-        return True
+        """Merge the saved file over DEFAULTS, key by key; returns True if any saved value is in use.
 
+        Never raises on the file's contents: an unreadable file leaves DEFAULTS;
+        each bad key is dropped and reported in load_errors, the rest are kept.
+        """
+        self.load_errors = []
+        try:
+            self.recover()
+            saved = self._read_json(self.path)
+        except (OSError, ValueError) as e:
+            self._note("config file %s unusable (%s); using defaults" % (self.path, e))
+            return False
+        if saved is None:
+            return False
+        pairs = []
+        errors = []
+        _leaves(DEFAULTS, saved, "", pairs, errors)
+        cand = deep_copy(DEFAULTS)
+        try:
+            for key, v in pairs:  # fast path: the whole file at once
+                c, i = _walk(cand, key)
+                c[i] = _check_leaf(c[i], v, key)
+            check(cand)
+            self.data = cand
+        except ConfigError:
+            self.data = self._merge_key_by_key(pairs, errors)
+        except Exception as e:  # a derive bug must not stop the glove from booting
+            errors.append(("config", type(e).__name__))
+            self.data = self._merge_key_by_key(pairs, errors)
+        self.from_file = self.data != DEFAULTS
+        for key, why in errors[:MAX_LOG_KEYS]:
+            self._note("config file %s: %s: %s; key ignored, the other keys kept" % (self.path, key, why))
+        if len(errors) > MAX_LOG_KEYS:
+            self._note("config file %s: %d more bad keys ignored" % (self.path, len(errors) - MAX_LOG_KEYS))
+        return self.from_file
+
+    def _merge_key_by_key(self, pairs, errors):
+        """Keep every saved value that DEFAULTS plus the values kept so far accept.
+
+        Passes repeat while one succeeds, so a pair rule (high > low) whose two
+        keys changed together is met whatever their order in the file.
+        """
+        data = deep_copy(DEFAULTS)
+        todo = list(pairs)
+        why = {}
+        progress = True
+        while todo and progress:
+            progress = False
+            left = []
+            for key, v in todo:
+                try:
+                    data = self._with(data, key, v)
+                    progress = True
+                except ConfigError as e:
+                    why[key] = e.msg
+                    left.append((key, v))
+                except Exception as e:
+                    why[key] = type(e).__name__
+                    left.append((key, v))
+            todo = left
+        for key, _ in todo:
+            errors.append((key, why.get(key, "refused")))
+        return data
+
+    def _with(self, data, key, value):
+        """A checked copy of `data` with `key` set to `value`; raises ConfigError."""
+        cand = deep_copy(data)
+        c, i = _walk(cand, key)
+        c[i] = _check_tree(c[i], value, key)
+        try:
+            check(cand)
+        except ConfigError as e:
+            if e.msg.startswith(key):
+                raise
+            raise ConfigError(e.code, key + "=" + _short(value) + " refused: " + e.msg)
+        return cand
+
+    def reset_to_defaults(self, keep=HALL_CAL_KEYS):
+        """DEFAULTS plus the `keep` keys of the current data where DEFAULTS accepts them."""
+        data = deep_copy(DEFAULTS)
+        for key in keep:
+            try:
+                c, i = _walk(self.data, key)
+                data = self._with(data, key, c[i])
+            except Exception:
+                pass
+        self.data = data
+        self.from_file = False
+
+    def set_aside(self, why):
+        """The saved file failed at boot or in the loop: rename it to <path>.bad (for the user to look at),
+        go back to DEFAULTS keeping the Hall calibration, and say so (returned and in load_errors)."""
+        bad = self.path + ".bad"
+        self._quietly(self.fs.remove, bad)
+        moved = self._quietly(self.fs.rename, self.path, bad)
+        self.reset_to_defaults()
+        msg = "config file %s %s (%s); running on defaults with the Hall calibration kept" % (
+            self.path,
+            "set aside as " + bad if moved else "could not be set aside",
+            why[:80],
+        )
+        self._note(msg)
+        return msg
+
+    # -- boot guard ----------------------------------------------------------------
+    def boot_begin(self, max_failed=2):
+        """Count this boot against the saved config (main.py). When `max_failed` boots in a row
+        never reached boot_ok() (the glove reset or hung during start-up: a boot loop), the saved
+        file is set aside instead. Returns the set-aside message, or None."""
+        self._boot_pending = False
+        if not self.from_file:
+            return None  # only a saved config can make every boot fail
+        p = self.path + ".boots"
+        n = 0
+        try:
+            with self.fs.open(p, "rb") as f:
+                n = int(f.read(8).decode() or "0")
+        except Exception:  # absent or unreadable: no failed boot counted
+            n = 0
+        if n >= max_failed:
+            self._quietly(self.fs.remove, p)
+            return self.set_aside("%d boots in a row did not reach a stable loop" % n)
+        try:
+            f = self.fs.open(p, "w")
+            try:
+                f.write(str(n + 1))
+            finally:
+                f.close()
+            self._boot_pending = True
+        except OSError:
+            pass
+        return None
+
+    def boot_ok(self):
+        """This boot looped for a while on the saved config: forget the failed-boot count (App calls it once)."""
+        if self._boot_pending:
+            self._boot_pending = False
+            self._quietly(self.fs.remove, self.path + ".boots")
+
+    # -- get / set -------------------------------------------------------------
     def get(self, key):
         if key == "" or key == "*":
             return self.data
@@ -255,38 +532,52 @@ class Config:
         return key + "=" + json.dumps(self.get(key))
 
     def set_text(self, text):
-        """Apply "key=<json value>"; returns the key. Raises ConfigError; config unchanged then."""
+        """Apply "key=<json value>"; returns the key. Raises ConfigError only; config unchanged then."""
         eq = text.find("=")
         if eq <= 0:
-            raise ConfigError(BAD_ARGUMENT, "expected key=<json value>")
+            raise ConfigError(wire.RESULT_BAD_ARGUMENT, "expected key=<json value>")
         key = text[:eq].strip()
         try:
             value = json.loads(text[eq + 1 :])
-        except ValueError:
-            raise ConfigError(BAD_ARGUMENT, key + ": value is not valid JSON")
+        except Exception:  # ValueError, or recursion on a deeply nested value
+            raise ConfigError(wire.RESULT_BAD_ARGUMENT, key[:64] + ": value is not valid JSON")
         self.set(key, value)
         return key
 
     def set(self, key, value):
         if key in READ_ONLY:
-            raise ConfigError(BAD_ARGUMENT, key + " is read-only")
-        cand = deep_copy(self.data)
-        c, i = _walk(cand, key)
-        old = c[i]
-        if isinstance(old, float) and isinstance(value, int) and not isinstance(value, bool):
-            value = float(value)
-        c[i] = value
-        validate(cand)
-        self.data = cand
+            raise ConfigError(wire.RESULT_BAD_ARGUMENT, key + " is read-only")
+        if key == "" or key == "*":
+            raise ConfigError(wire.RESULT_BAD_ARGUMENT, "set one key (or one section), not the whole config")
+        self.data = self._with(self.data, key, value)
 
+    # -- saving ------------------------------------------------------------------
     def save(self):
-        tmp = self.path + ".tmp"
-        with open(tmp, "w") as f:
-            json.dump(self.data, f)
-        import os
+        """Write the config so that a power cut at any moment leaves the old or the new file.
 
+        1. the new file is written completely as <path>.tmp;
+        2. it is renamed over <path> (atomic on LittleFS, the ESP32's filesystem, and on POSIX).
+        A filesystem that cannot rename onto an existing file (FAT) takes the old file aside
+        first (<path>.old), then renames, then removes it. load() -> recover() completes
+        any of these steps after a cut.
+        """
+        fs = self.fs
+        p = self.path
+        tmp = p + ".tmp"
+        text = json.dumps(self.data)
+        f = fs.open(tmp, "w")
         try:
-            os.remove(self.path)
+            f.write(text)
+        finally:
+            f.close()
+        try:
+            fs.rename(tmp, p)
+            return
         except OSError:
-            pass
-        os.rename(tmp, self.path)
+            if fs.size(p) < 0:
+                raise
+        old = p + ".old"
+        self._quietly(fs.remove, old)
+        fs.rename(p, old)
+        fs.rename(tmp, p)
+        self._quietly(fs.remove, old)

@@ -3,7 +3,9 @@
 # Device -> host: 0x00, COBS(frame), 0x00. The leading 0x00 ends any REPL
 # text (banner, traceback) printed before the frame, so the host loses no
 # frame to it.
-# Host -> device: COBS(frame) with 0x03 and ESC escaped, then 0x00. Because no
+# Host -> device: 0x00, COBS(frame) with 0x03 and ESC escaped, 0x00 (the
+# leading 0x00 since protocol 1.1: it ends line noise received since the last
+# delimiter; a frame without it is still accepted, see protocol/README.md). Because no
 # valid host frame contains 0x03, MicroPython's Ctrl-C handling stays on:
 # mpremote can always interrupt a streaming glove, and no command can
 # interrupt it by accident.
@@ -77,7 +79,11 @@ def cobs_encode(src, n, dst, start):
 
 
 def cobs_decode(buf, n):
-    """Decode COBS in place: buf[0:n] -> buf[0:m]; returns m, or -1 if malformed."""
+    """Decode COBS in place: buf[0:n] -> buf[0:m]; returns m, or -1 if malformed.
+
+    Any 0x00 in the input is malformed (COBS output never contains one), as the
+    host's decoder says: an escaped 0x00 (ESC 0x20) cannot smuggle one in.
+    """
     r = 0
     w = 0
     while r < n:
@@ -89,7 +95,10 @@ def cobs_decode(buf, n):
         if end > n:
             return -1
         while r < end:
-            buf[w] = buf[r]
+            b = buf[r]
+            if b == 0:
+                return -1
+            buf[w] = b
             w += 1
             r += 1
         if code != 0xFF and r < n:

@@ -12,7 +12,7 @@ except ImportError:
 from struct import pack_into
 
 PROTO_MAJOR = const(1)
-PROTO_MINOR = const(0)
+PROTO_MINOR = const(1)
 HEADER_LEN = const(4)
 CRC_LEN = const(2)
 MAX_FRAME = const(240)
@@ -21,6 +21,50 @@ ESC_XOR = const(32)
 CRC_INIT = const(65535)
 CRC_POLY = const(4129)
 REPL_MAGIC = const(558649426)
+
+# enum result (values): ACK.result and CONFIG_VALUE.result
+RESULT_OK = const(0)
+RESULT_BAD_ARGUMENT = const(1)
+RESULT_UNKNOWN_KEY = const(2)
+RESULT_FAILED = const(3)
+RESULT_BUSY = const(4)
+RESULT_UNKNOWN_COMMAND = const(5)
+
+# enum state_flag (bits): STATE.flags bits
+FLAG_WATCHDOG = const(1)
+FLAG_CALIBRATING = const(2)
+FLAG_RESTARTED = const(4)
+FLAG_HALL_RANGE = const(8)
+
+# enum status_reason (values): STATUS.reason
+STATUS_BOOT = const(0)
+STATUS_REQUEST = const(1)
+STATUS_RESTART = const(2)
+
+# enum calibrate_step (values): CALIBRATE.step
+CAL_CANCEL = const(0)
+CAL_OPEN = const(1)
+CAL_PINCHED = const(2)
+CAL_APPLY = const(3)
+
+# enum imu (order): bit i of STATE.imu_ok, STATUS.imu_present and STATUS.imu_sane; index in the config's imus list
+IMU_HAND = const(0)
+IMU_THUMB = const(1)
+IMU_INDEX = const(2)
+IMU_MIDDLE = const(3)
+IMU_RING = const(4)
+IMU_LITTLE = const(5)
+IMU_NAMES = ('hand', 'thumb', 'index', 'middle', 'ring', 'little')
+IMU_ALL = const(63)
+
+# enum erm (order): bit i of STATUS.erm_ok; order of the HAPTICS and STATE ERM fields and of erm.gain
+ERM_THUMB = const(0)
+ERM_INDEX = const(1)
+ERM_MIDDLE = const(2)
+ERM_RING = const(3)
+ERM_LITTLE = const(4)
+ERM_NAMES = ('thumb', 'index', 'middle', 'ring', 'little')
+ERM_ALL = const(31)
 
 MSG_STATE = const(1)
 MSG_STATUS = const(2)

@@ -1,6 +1,7 @@
 # A complete emulated glove: fake buses/ADC/PWMs fed by the hand model and the
 # real firmware App on top. Used by the firmware tests, the twin and the bench.
-from glovefw.app import App, Hardware
+from glovefw.app import App
+from glovefw.board import Hardware
 from glovefw.compat import ticks_diff
 from glovefw.config import Config
 from glovefw_sim.fakes import FakeADC, FakeI2C, FakeJY61P, FakePWM

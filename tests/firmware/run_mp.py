@@ -66,6 +66,8 @@ def compile_tree(out: Path, precompile: bool = True) -> Path:
                 )
             else:
                 shutil.copy2(src, dst)
+    # firmware/main.py as the glove runs it (source); importable as `main` (it only runs main() as __main__)
+    shutil.copy2(FIRMWARE / "main.py", out / "main.py")
     for src in sorted(MP_DIR.rglob("*.py")):
         dst = out / src.relative_to(MP_DIR)
         dst.parent.mkdir(parents=True, exist_ok=True)

@@ -36,7 +36,8 @@ def test_every_message_round_trips_through_its_wire_framing(m):
     wire = codec.frame_device(frame) if msg.dir == "device_to_host" else codec.frame_host(frame)
     if msg.dir == "host_to_device":
         assert 0x03 not in wire  # never a Ctrl-C for the MicroPython REPL
-        frame2 = cobs.decode(codec.unescape(wire[:-1]))
+        assert wire[0] == 0 and wire[-1] == 0  # 0x00 on both sides since protocol 1.1
+        frame2 = codec.unframe_host(wire)
         d = codec.unpack(frame2)
     else:
         [d] = codec.StreamDecoder().feed(wire)
@@ -58,7 +59,16 @@ def test_firmware_cobs_decoder_inverts_the_cobs_package(data):
     assert bytes(enc[:n]) == data
 
 
-@given(st.binary(max_size=300))
+@st.composite
+def _encodings_with_a_zero(draw):
+    """A valid COBS encoding with one byte set to 0x00: the case that used to be exempt
+    (a raw 0x00 is a delimiter, but an escaped one, ESC 0x20, reaches the firmware's decoder)."""
+    enc = bytearray(cobs.encode(draw(st.binary(max_size=300))))
+    enc[draw(st.integers(0, len(enc) - 1))] = 0
+    return bytes(enc)
+
+
+@given(st.binary(max_size=300) | _encodings_with_a_zero())
 def test_firmware_cobs_decoder_never_raises_and_agrees_on_validity(data):
     buf = bytearray(data)
     n = fw.cobs_decode(buf, len(buf))
@@ -67,9 +77,9 @@ def test_firmware_cobs_decoder_never_raises_and_agrees_on_validity(data):
     except cobs.DecodeError:
         ref = None
     if ref is None:
-        assert n == -1 or 0 in data  # zero bytes are delimiters, never inside a frame
+        assert n == -1, f"the firmware accepted {data.hex()} which the cobs package refuses"
     else:
-        assert bytes(buf[:n]) == ref
+        assert n >= 0 and bytes(buf[:n]) == ref
 
 
 @given(st.binary(max_size=300))

@@ -30,7 +30,8 @@ def test_golden_vector_decodes_to_clamped_values(v):
     wire = bytes.fromhex(v["wire_hex"])
     if v["dir"] == "host_to_device":
         assert 0x03 not in wire
-        frame = codec.cobs.decode(codec.unescape(wire[:-1]))
+        assert wire[0] == 0 and wire[-1] == 0  # leading and trailing delimiter (protocol 1.1)
+        frame = codec.unframe_host(wire)
     else:
         frame = codec.cobs.decode(wire[1:-1])
     d = codec.unpack(frame)

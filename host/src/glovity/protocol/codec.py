@@ -17,7 +17,18 @@ from collections.abc import Iterator
 
 from cobs import cobs
 
-from glovity.protocol.spec import PROTO_MAJOR, PROTO_MINOR, SPEC
+from glovity.protocol.spec import (
+    ERM_NAMES,
+    IMU_NAMES,
+    PROTO_MAJOR,
+    PROTO_MINOR,
+    RESULT_TEXT,
+    SPEC,
+    CalibrateStep,
+    Result,
+    StateFlag,
+    StatusReason,
+)
 
 _TYPES = {"u8": ("B", 1), "i8": ("b", 1), "u16": ("H", 2), "i16": ("h", 2), "u32": ("I", 4), "i32": ("i", 4)}
 HEADER = struct.Struct("<BBH")
@@ -29,6 +40,9 @@ ESC_XOR = SPEC["framing"]["escape"]["xor"]
 _CRC_INIT = SPEC["integrity"]["init"]
 CONSTANTS = dict(SPEC.get("constants", {}))
 WRAP_US = SPEC["time"]["wrap_period"]
+# Host frames start with a delimiter too since protocol 1.1: it ends any line noise
+# the glove received since the last 0x00, so noise never costs the next command.
+_H2D_LEAD = b"\x00" if SPEC["framing"]["leading_delimiter"]["host_to_device"] else b""
 
 
 class FrameError(ValueError):
@@ -196,8 +210,13 @@ def unescape(data: bytes) -> bytes:
 
 
 def frame_host(frame: bytes) -> bytes:
-    """Host -> device wire bytes: escape(COBS(frame)) + 0x00; never contains 0x03."""
-    return escape(cobs.encode(frame)) + b"\x00"
+    """Host -> device wire bytes: 0x00 + escape(COBS(frame)) + 0x00; never contains 0x03."""
+    return _H2D_LEAD + escape(cobs.encode(frame)) + b"\x00"
+
+
+def unframe_host(wire: bytes) -> bytes:
+    """The frame inside host -> device wire bytes (the inverse of frame_host; raises on bad COBS)."""
+    return cobs.decode(unescape(wire.strip(b"\x00")))
 
 
 def encode_command(name: str, seq: int, values: dict[str, Any] | None = None, text: str | bytes = "") -> bytes:
@@ -310,4 +329,12 @@ __all__ = [
     "unescape",
     "unwrap_ticks",
     "CONSTANTS",
+    "Result",
+    "RESULT_TEXT",
+    "StateFlag",
+    "StatusReason",
+    "CalibrateStep",
+    "IMU_NAMES",
+    "ERM_NAMES",
+    "unframe_host",
 ]

@@ -3,18 +3,78 @@
 Change the spec and run `make gen`; tests fail when this file drifts.
 """
 
+import enum
+
 PROTO_MAJOR = 1
-PROTO_MINOR = 0
+PROTO_MINOR = 1
+
+
+class Result(enum.IntEnum):
+    """ACK.result and CONFIG_VALUE.result"""
+
+    OK = 0
+    BAD_ARGUMENT = 1
+    UNKNOWN_KEY = 2
+    FAILED = 3
+    BUSY = 4
+    UNKNOWN_COMMAND = 5
+
+
+RESULT_TEXT = {Result.OK: 'ok', Result.BAD_ARGUMENT: 'bad argument', Result.UNKNOWN_KEY: 'unknown key', Result.FAILED: 'failed', Result.BUSY: 'busy', Result.UNKNOWN_COMMAND: 'unknown command'}
+
+
+class StateFlag(enum.IntFlag):
+    """STATE.flags bits"""
+
+    WATCHDOG = 1
+    CALIBRATING = 2
+    RESTARTED = 4
+    HALL_RANGE = 8
+
+
+FLAG_TEXT = {StateFlag.WATCHDOG: 'ERM watchdog tripped (no HAPTICS for erm.watchdog_ms)', StateFlag.CALIBRATING: 'ZERO or a Hall calibration capture is running', StateFlag.RESTARTED: 'the loop restarted after a crash since boot', StateFlag.HALL_RANGE: 'Hall reading outside hall.min_uv..max_uv'}
+
+
+class StatusReason(enum.IntEnum):
+    """STATUS.reason"""
+
+    BOOT = 0
+    REQUEST = 1
+    RESTART = 2
+
+
+STATUS_TEXT = {StatusReason.BOOT: 'boot', StatusReason.REQUEST: 'on request', StatusReason.RESTART: 'after a loop restart'}
+
+
+class CalibrateStep(enum.IntEnum):
+    """CALIBRATE.step"""
+
+    CANCEL = 0
+    OPEN = 1
+    PINCHED = 2
+    APPLY = 3
+
+
+CAL_TEXT = {CalibrateStep.CANCEL: 'cancel', CalibrateStep.OPEN: 'capture open', CalibrateStep.PINCHED: 'capture pinched', CalibrateStep.APPLY: 'derive and apply h_low/h_high'}
+
+# enum imu: bit i of STATE.imu_ok, STATUS.imu_present and STATUS.imu_sane; index in the config's imus list
+IMU_NAMES = ('hand', 'thumb', 'index', 'middle', 'ring', 'little')
+
+# enum erm: bit i of STATUS.erm_ok; order of the HAPTICS and STATE ERM fields and of erm.gain
+ERM_NAMES = ('thumb', 'index', 'middle', 'ring', 'little')
 
 SPEC = {'name': 'glovity-glove',
- 'version': {'major': 1, 'minor': 0},
+ 'version': {'major': 1, 'minor': 1},
  'framing': {'encoding': 'COBS',
              'delimiter': 0,
              'device_to_host': '0x00 + COBS(frame) + 0x00 (a leading delimiter ends any REPL text '
                                'printed before the frame)',
-             'host_to_device': 'COBS(frame), then every 0x03 and 0x1B byte replaced by 0x1B, byte '
-                               "^ 0x20, then 0x00. No host frame ever contains 0x03 (MicroPython's "
-                               'Ctrl-C)',
+             'host_to_device': '0x00 + ESCAPE(COBS(frame)) + 0x00, where ESCAPE replaces every '
+                               '0x03 and 0x1B byte by 0x1B, byte ^ 0x20. The leading 0x00 ends any '
+                               'line noise received since the last delimiter (since 1.1; the glove '
+                               'also accepts a frame without it). No host frame ever contains 0x03 '
+                               "(MicroPython's Ctrl-C)",
+             'leading_delimiter': {'device_to_host': True, 'host_to_device': True},
              'escape': {'byte': 27, 'xor': 32, 'escaped': [3, 27]},
              'max_frame_bytes': 240},
  'integrity': {'crc': 'CRC-16/CCITT-FALSE',
@@ -37,6 +97,58 @@ SPEC = {'name': 'glovity-glove',
           'unit': 'us',
           'wrap_period': 1073741824,
           'doc': 'ESP32 ticks_us wraps at 2**30 (~17.9 min); the host unwraps it'},
+ 'enums': {'result': {'kind': 'values',
+                      'prefix': 'RESULT',
+                      'doc': 'ACK.result and CONFIG_VALUE.result',
+                      'values': {'OK': 0,
+                                 'BAD_ARGUMENT': 1,
+                                 'UNKNOWN_KEY': 2,
+                                 'FAILED': 3,
+                                 'BUSY': 4,
+                                 'UNKNOWN_COMMAND': 5},
+                      'text': {'OK': 'ok',
+                               'BAD_ARGUMENT': 'bad argument',
+                               'UNKNOWN_KEY': 'unknown key',
+                               'FAILED': 'failed',
+                               'BUSY': 'busy',
+                               'UNKNOWN_COMMAND': 'unknown command'}},
+           'state_flag': {'kind': 'bits',
+                          'prefix': 'FLAG',
+                          'doc': 'STATE.flags bits',
+                          'values': {'WATCHDOG': 1,
+                                     'CALIBRATING': 2,
+                                     'RESTARTED': 4,
+                                     'HALL_RANGE': 8},
+                          'text': {'WATCHDOG': 'ERM watchdog tripped (no HAPTICS for '
+                                               'erm.watchdog_ms)',
+                                   'CALIBRATING': 'ZERO or a Hall calibration capture is running',
+                                   'RESTARTED': 'the loop restarted after a crash since boot',
+                                   'HALL_RANGE': 'Hall reading outside hall.min_uv..max_uv'}},
+           'status_reason': {'kind': 'values',
+                             'prefix': 'STATUS',
+                             'doc': 'STATUS.reason',
+                             'values': {'BOOT': 0, 'REQUEST': 1, 'RESTART': 2},
+                             'text': {'BOOT': 'boot',
+                                      'REQUEST': 'on request',
+                                      'RESTART': 'after a loop restart'}},
+           'calibrate_step': {'kind': 'values',
+                              'prefix': 'CAL',
+                              'doc': 'CALIBRATE.step',
+                              'values': {'CANCEL': 0, 'OPEN': 1, 'PINCHED': 2, 'APPLY': 3},
+                              'text': {'CANCEL': 'cancel',
+                                       'OPEN': 'capture open',
+                                       'PINCHED': 'capture pinched',
+                                       'APPLY': 'derive and apply h_low/h_high'}},
+           'imu': {'kind': 'order',
+                   'prefix': 'IMU',
+                   'doc': 'bit i of STATE.imu_ok, STATUS.imu_present and STATUS.imu_sane; index in '
+                          "the config's imus list",
+                   'values': ['hand', 'thumb', 'index', 'middle', 'ring', 'little']},
+           'erm': {'kind': 'order',
+                   'prefix': 'ERM',
+                   'doc': 'bit i of STATUS.erm_ok; order of the HAPTICS and STATE ERM fields and '
+                          'of erm.gain',
+                   'values': ['thumb', 'index', 'middle', 'ring', 'little']}},
  'messages': [{'name': 'STATE',
                'id': 1,
                'dir': 'device_to_host',
@@ -69,16 +181,16 @@ SPEC = {'name': 'glovity-glove',
                            'scale': 1,
                            'min': 0,
                            'max': 63,
-                           'doc': 'bit i set: IMU i healthy; order hand, thumb, index, middle, '
-                                  'ring, little'},
+                           'enum': 'imu',
+                           'doc': 'bit i set: IMU i healthy (enum imu)'},
                           {'name': 'flags',
                            'type': 'u8',
                            'unit': 'bitmask',
                            'scale': 1,
                            'min': 0,
                            'max': 255,
-                           'doc': 'bit0 ERM watchdog tripped, bit1 calibrating, bit2 loop '
-                                  'restarted after a crash, bit3 Hall out of range'},
+                           'enum': 'state_flag',
+                           'doc': 'bitmask of enum state_flag'},
                           {'name': 'bend_index',
                            'type': 'i16',
                            'unit': 'deg',
@@ -185,21 +297,24 @@ SPEC = {'name': 'glovity-glove',
                            'scale': 1,
                            'min': 0,
                            'max': 2,
-                           'doc': '0 boot, 1 on request, 2 after a loop restart'},
+                           'enum': 'status_reason',
+                           'doc': 'enum status_reason'},
                           {'name': 'imu_present',
                            'type': 'u8',
                            'unit': 'bitmask',
                            'scale': 1,
                            'min': 0,
                            'max': 63,
-                           'doc': 'IMU answered on I2C (order as imu_ok)'},
+                           'enum': 'imu',
+                           'doc': 'IMU answered on I2C (bits: enum imu)'},
                           {'name': 'imu_sane',
                            'type': 'u8',
                            'unit': 'bitmask',
                            'scale': 1,
                            'min': 0,
                            'max': 63,
-                           'doc': 'IMU at rest reads about 1 g and small rates'},
+                           'enum': 'imu',
+                           'doc': 'IMU at rest reads about 1 g and small rates (bits: enum imu)'},
                           {'name': 'hall_ok',
                            'type': 'u8',
                            'unit': 'bool',
@@ -220,7 +335,8 @@ SPEC = {'name': 'glovity-glove',
                            'scale': 1,
                            'min': 0,
                            'max': 31,
-                           'doc': 'ERM PWM channel configured (thumb..little)'},
+                           'enum': 'erm',
+                           'doc': 'ERM PWM channel configured (bits: enum erm)'},
                           {'name': 'loop_hz',
                            'type': 'u16',
                            'unit': 'Hz',
@@ -331,8 +447,8 @@ SPEC = {'name': 'glovity-glove',
                            'scale': 1,
                            'min': 0,
                            'max': 5,
-                           'doc': '0 ok, 1 bad argument, 2 unknown key, 3 failed, 4 busy, 5 '
-                                  'unknown command'},
+                           'enum': 'result',
+                           'doc': 'enum result'},
                           {'name': 'value',
                            'type': 'i32',
                            'unit': '1',
@@ -357,7 +473,8 @@ SPEC = {'name': 'glovity-glove',
                            'scale': 1,
                            'min': 0,
                            'max': 5,
-                           'doc': 'as ACK.result'},
+                           'enum': 'result',
+                           'doc': 'enum result'},
                           {'name': 'text',
                            'type': 'text',
                            'max_len': 200,
@@ -450,8 +567,8 @@ SPEC = {'name': 'glovity-glove',
                            'scale': 1,
                            'min': 0,
                            'max': 3,
-                           'doc': '1 capture open, 2 capture pinched, 3 derive and apply '
-                                  'h_low/h_high, 0 cancel'}]},
+                           'enum': 'calibrate_step',
+                           'doc': 'enum calibrate_step'}]},
               {'name': 'SELFTEST',
                'id': 72,
                'dir': 'host_to_device',
