@@ -55,3 +55,80 @@ def test_rig_demo_drives_both_paths_on_the_twins_and_leaves_them_safe(capsys):
     assert last["hand"]["writes"] > 50 and last["hand"]["fault"] is None
     assert last["wrench"]["samples"] > 100 and last["wrench"]["fault"] is None
     assert "hardware left safe" in out
+
+
+def test_selftest_exits_non_zero_naming_the_missing_imu(capsys):
+    with GloveTwin(motion="rest", missing_imus=("ring",)) as twin:
+        rc = main(["glove", "selftest", "--port", twin.path])
+        out, err = capsys.readouterr()
+        assert rc == 1
+        assert "ring:FAIL" in out and "hand:ok" in out
+        assert f"glove self-test on {twin.path} FAILED: IMU ring absent" in err
+        rc = main(["glove", "selftest", "--port", twin.path, "--json"])
+        rep = json.loads(capsys.readouterr().out)
+        assert rc == 1 and "IMU ring absent" in rep["failures"] and rep["imu_present"] == 0b101111
+
+
+def test_selftest_exits_zero_when_every_check_passes(capsys):
+    assert main(["glove", "selftest", "--twin"]) == 0
+    assert "FAILED" not in capsys.readouterr().err
+
+
+def test_calibrate_twin_runs_the_real_command_and_saves_the_span_the_poses_produced(capsys):
+    # Regression (issue 9): `glovity glove calibrate --twin` failed 3 of 3 tries: the twin's hand
+    # did not follow the poses. The twin's scripted user now holds each pose.
+    from glovity.devices.glove.twin import CALIBRATION_POSES as P
+    from glovity.paths.retarget import load_calibration
+
+    rc = main(["glove", "calibrate", "--twin", "--no-prompt", "--wait-s", "0.6", "--hold-s", "0.4"])
+    out, err = capsys.readouterr()
+    assert rc == 0, err
+    cal = load_calibration("glovity-glove")
+    assert cal is not None and "saved to" in err
+    assert json.loads(out.strip().splitlines()[-1])["fist_bend_deg"] == list(cal.fist_bend_deg)
+    for o, f, po, pf in zip(cal.open_bend_deg, cal.fist_bend_deg, P["open"]["bends_deg"], P["fist"]["bends_deg"]):
+        assert abs(o - po) < 3 and abs(f - pf) < 3, (o, f)
+    assert abs(cal.thumb_bend_open_deg - P["open"]["thumb_bend_deg"]) < 3
+    assert abs(cal.thumb_bend_closed_deg - P["thumb_flexed"]["thumb_bend_deg"]) < 4
+    span = P["thumb_opposed"]["thumb_rot_deg"] - P["open"]["thumb_rot_deg"]
+    assert abs((cal.thumb_rot_opposed_deg - cal.thumb_rot_open_deg) - span) < 8
+    assert cal.pinch_full == 1.0
+
+
+def test_config_value_that_is_not_json_is_one_line_exit_2_before_touching_the_glove(capsys):
+    rc = main(["glove", "config", "fusion.alpha_min", "notjson", "--port", "/dev/glovity-no-such-glove"])
+    err = capsys.readouterr().err
+    assert rc == 2 and len(err.strip().splitlines()) == 1
+    assert "glove config fusion.alpha_min: value 'notjson' is not JSON" in err
+
+
+def test_config_value_the_glove_refuses_is_exit_2_with_its_reason(capsys):
+    rc = main(["glove", "config", "fusion.bias_time_constant_s", "1e-320", "--twin"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "refused CONFIG_SET fusion.bias_time_constant_s=1e-320: bad argument" in err
+    assert "cannot derive" in err
+    assert main(["glove", "config", "fusion.nope", "1", "--twin"]) == 2
+    assert "unknown key fusion.nope" in capsys.readouterr().err
+
+
+def test_twin_glove_loop_hz_0_is_exit_2_naming_the_option_and_range(capsys):
+    rc = main(["twin", "glove", "--loop-hz", "0"])
+    err = capsys.readouterr().err
+    assert rc == 2 and err.strip() == "glovity: error: glove twin loop_hz: 0 is out of range (allowed: 10..200 Hz)"
+
+
+def test_glove_twin_constructor_refuses_bad_settings_naming_them():
+    import pytest
+
+    from glovity.errors import ConfigError
+
+    for kw, text in (
+        ({"loop_hz": 0}, "loop_hz: 0 is out of range (allowed: 10..200 Hz)"),
+        ({"loop_hz": float("nan")}, "loop_hz: must be a finite number"),
+        ({"loop_hz": 250}, "loop_hz: 250 is out of range"),
+        ({"motion": "dance"}, "motion: 'dance' is not one of"),
+        ({"missing_imus": ("wrist",)}, "missing_imus: 'wrist' is not one of"),
+    ):
+        with pytest.raises(ConfigError) as e:
+            GloveTwin(**kw)
+        assert text in str(e.value)

@@ -13,13 +13,10 @@ from contextlib import contextmanager
 from pathlib import Path
 
 
+from glovity.protocol.spec import ERM_NAMES as ERMS
+from glovity.protocol.spec import IMU_NAMES as IMUS
+
 FINGERS = ("index", "middle", "ring", "little")
-
-
-IMUS = ("hand", "thumb", "index", "middle", "ring", "little")
-
-
-ERMS = ("thumb", "index", "middle", "ring", "little")
 
 
 def add_port_args(p) -> None:
@@ -32,25 +29,42 @@ def add_port_args(p) -> None:
 
 
 @contextmanager
-def open_link(args, **cfg):
-    """GloveLink on --port, or on an in-process glove twin with --twin."""
+def open_glove(args, twin_motion: str = "demo", **cfg):
+    """(GloveLink, twin) on --port, or on an in-process glove twin with --twin (twin None otherwise).
+
+    A glove that was lost (or faulted) and had not come back when the command's
+    work ended makes the command fail with the link's message (exit 1).
+    """
     from glovity.devices.glove.link import GloveLink, GloveLinkConfig
+    from glovity.errors import DeviceError
 
     twin = None
     port = args.port
     if getattr(args, "twin", False):
         from glovity.devices.glove.twin import GloveTwin
 
-        twin = GloveTwin()
+        twin = GloveTwin(motion=twin_motion)
         port = twin.start()
-    link = GloveLink(GloveLinkConfig(port=port, **cfg))
     try:
-        link.connect()
-        yield link
+        link = GloveLink(GloveLinkConfig(port=port, **cfg))
+        try:
+            link.connect()
+            yield link, twin
+            snap = link.final_health
+            if snap.unrecovered:
+                raise DeviceError(f"{snap.message} (not recovered)")
+        finally:
+            link.close()
     finally:
-        link.close()
         if twin is not None:
             twin.stop()
+
+
+@contextmanager
+def open_link(args, **cfg):
+    """GloveLink on --port, or on an in-process glove twin with --twin."""
+    with open_glove(args, **cfg) as (link, _twin):
+        yield link
 
 
 def render_table(state, stats) -> str:
@@ -105,36 +119,84 @@ def monitor(link, duration_s: float | None, as_json: bool, out=None, refresh_s: 
     return link.stats
 
 
+def _health_line(link) -> str:
+    h = link.final_health
+    line = f"glove health {h.state.value}: lost {h.losses}x, recovered {h.recoveries}x, stale {h.stale_events}x"
+    return line + (f" (last problem: {h.last_problem})" if h.last_problem else "")
+
+
 def _cmd_monitor(args) -> int:
     with open_link(args) as link:
         stats = monitor(link, args.duration_s, args.json)
+        health = _health_line(link)
     if not args.json:
         print(f"\n{stats['states']} states at {stats['rate_hz']} Hz, drops {stats['drops']}, gaps {stats['gaps']}")
+        print(health)
     return 0
+
+
+def selftest_failures(rep: dict) -> list[str]:
+    """What a STATUS report says is broken (empty: every check passed)."""
+    bad = []
+    for key, what in (("imu_present", "absent"), ("imu_sane", "not sane at rest")):
+        missing = [n for i, n in enumerate(IMUS) if not int(rep[key]) >> i & 1]
+        if missing:
+            bad.append(f"IMU {', '.join(missing)} {what}")
+    if not rep["hall_ok"]:
+        bad.append(f"Hall sensor reads {rep['hall_uv']} uV, outside hall.min_uv..max_uv")
+    missing = [n for i, n in enumerate(ERMS) if not int(rep["erm_ok"]) >> i & 1]
+    if missing:
+        bad.append(f"ERM {', '.join(missing)} PWM not configured")
+    return bad
 
 
 def _cmd_selftest(args) -> int:
     with open_link(args) as link:
         rep = link.selftest()
+        port = link.port
+    bad = selftest_failures(rep)
     if args.json:
-        print(json.dumps(rep))
-        return 0 if rep["hall_ok"] and rep["imu_present"] == 63 else 1
-    for k, v in rep.items():
-        if k in ("imu_present", "imu_sane"):
-            v = ", ".join(f"{n}:{'ok' if int(v) >> i & 1 else 'FAIL'}" for i, n in enumerate(IMUS))
-        print(f"{k:12} {v}")
-    return 0 if rep["hall_ok"] and rep["imu_present"] == 63 else 1
+        print(json.dumps({**rep, "failures": bad}))
+    else:
+        for k, v in rep.items():
+            if k in ("imu_present", "imu_sane"):
+                v = ", ".join(f"{n}:{'ok' if int(v) >> i & 1 else 'FAIL'}" for i, n in enumerate(IMUS))
+            elif k == "erm_ok":
+                v = ", ".join(f"{n}:{'ok' if int(v) >> i & 1 else 'FAIL'}" for i, n in enumerate(ERMS))
+            print(f"{k:12} {v}")
+    if bad:
+        print(f"glovity: glove self-test on {port} FAILED: {'; '.join(bad)}", file=sys.stderr)
+        return 1
+    return 0
 
 
 def _cmd_config(args) -> int:
-    with open_link(args) as link:
-        if args.value is not None:
+    from glovity.devices.glove.link import CommandError
+
+    value = None
+    if args.value is not None:
+        try:
             value = json.loads(args.value)
-            got = link.config_set(args.key, value)
-            if args.save:
-                link.config_save()
-        else:
-            got = link.config_get(args.key)
+        except ValueError:
+            print(
+                f"glovity: error: glove config {args.key}: value {args.value!r} is not JSON "
+                '(e.g. 250, 0.97, true, "text", [1, 0.5, 1, 1, 1]); quote a string as \'"text"\'',
+                file=sys.stderr,
+            )
+            return 2
+    try:
+        with open_link(args) as link:
+            if args.value is not None:
+                got = link.config_set(args.key, value)
+                if args.save:
+                    link.config_save()
+            else:
+                got = link.config_get(args.key)
+    except CommandError as exc:
+        if not exc.bad_input:
+            raise
+        print(f"glovity: error: {exc}", file=sys.stderr)
+        return 2
     print(json.dumps({args.key: got}))
     return 0
 
@@ -176,12 +238,16 @@ def _cmd_calibrate(args) -> int:
     from glovity.paths.retarget import CALIBRATION_STEPS, save_calibration
 
     def before_step(step, text):
-        if args.no_prompt:
+        if twin is not None:
+            # the twin's scripted user holds each pose; wait until the glove's estimate has settled on it
+            twin.hold_calibration_pose(step)
+            time.sleep(args.wait_s if args.no_prompt else 0.6)
+        elif args.no_prompt:
             time.sleep(args.wait_s)
         else:
             input("    press Enter when you hold the pose... ")
 
-    with open_link(args) as link:
+    with open_glove(args, twin_motion="rest") as (link, twin):
         glove_id = args.glove_id or link.glove_id
         print(
             f"calibrating glove {glove_id!r} on {link.port}: {len(CALIBRATION_STEPS)} poses, {args.hold_s:.1f} s each",
@@ -244,6 +310,8 @@ def _calibrate_hall(args) -> int:
 
 
 def _cmd_haptics_test(args) -> int:
+    from glovity.errors import DeviceError
+
     off = (0.0,) * 5
     with open_link(args) as link:
         try:
@@ -258,8 +326,23 @@ def _cmd_haptics_test(args) -> int:
                 link.send_haptics(off)
                 time.sleep(args.gap_s)
         finally:
-            link.send_haptics(off)
-    print("all ERMs off")
+            try:
+                link.send_haptics(off)
+            except DeviceError:
+                pass  # the glove is gone: its 200 ms watchdog stops the motors; the error is raised above
+        # "off" is what the glove reports applying, not what was sent
+        deadline = time.monotonic() + 1.0
+        state = None
+        while time.monotonic() < deadline:
+            state = link.wait_state(0.2)
+            if state is not None and not any(state.erm_duty):
+                break
+        if state is None or any(state.erm_duty):
+            raise DeviceError(
+                f"glove on {link.port}: the ERMs were not reported off within 1 s "
+                f"(applied duties {state.erm_duty if state else 'unknown'}); unplug the glove"
+            )
+    print("all ERMs off (applied duties read back from the glove: 0)")
     return 0
 
 

@@ -9,6 +9,11 @@ writes frames to, and reads commands from, a pseudo-terminal, so GloveLink
 
     with GloveTwin(motion="pinch", loop_hz=200) as twin:
         link = GloveLink(GloveLinkConfig(port=twin.path))
+
+Faults (the shared twin model, devices/twinport.py): `use_stable_path()` before
+start, then `unplug()` / `replug()` (the glove comes back rebooted: a fresh
+firmware boot on the same path), `stall(True)` (the glove stops sending while
+its loop runs), `inject_garbage(n)`; `set_imu_fault()` for one IMU.
 """
 
 from __future__ import annotations
@@ -22,7 +27,9 @@ import threading
 from pathlib import Path
 from collections.abc import Callable
 
+from glovity.config import check_number
 from glovity.devices.twinport import Twin
+from glovity.errors import ConfigError
 
 log = logging.getLogger(__name__)
 
@@ -41,12 +48,15 @@ def _import_firmware():
 
 
 class _PtyTx:
-    """Link tx: frames go to the pty master (dropped, like USB, when nobody reads)."""
+    """Link tx: frames go to the pty master (dropped, like USB, when nobody reads, and while stalled)."""
 
     def __init__(self, port):
         self.port = port
+        self.stalled = False
 
     def write(self, mv) -> int:
+        if self.stalled:
+            return len(mv)
         return self.port.write(mv)
 
 
@@ -134,8 +144,20 @@ class GloveTwin(Twin):
         config_path: str | None = None,
     ):
         super().__init__()
-        if not 10 <= int(loop_hz) <= 200:
-            raise ValueError(f"glove twin loop_hz must be 10..200, got {loop_hz}")
+        if isinstance(loop_hz, bool) or not isinstance(loop_hz, (int, float)):
+            raise ConfigError(f"glove twin loop_hz: expected a number, got {loop_hz!r}")
+        check_number(loop_hz, "glove twin loop_hz", 10, 200, "Hz")
+        if loop_hz != int(loop_hz):
+            raise ConfigError(f"glove twin loop_hz: {loop_hz!r} is not a whole number of Hz (allowed: 10..200 Hz)")
+        if isinstance(motion, str):
+            names = _motion_names()
+            if motion not in names:
+                raise ConfigError(f"glove twin motion: {motion!r} is not one of {', '.join(names)}")
+        elif not callable(motion):
+            raise ConfigError(f"glove twin motion: expected a motion name or a callable, got {motion!r}")
+        unknown = [n for n in missing_imus if n not in IMU_NAMES]
+        if unknown:
+            raise ConfigError(f"glove twin missing_imus: {unknown[0]!r} is not one of {', '.join(IMU_NAMES)}")
         self.motion = motion
         self.loop_hz = int(loop_hz)
         self.seed = seed
@@ -145,6 +167,9 @@ class GloveTwin(Twin):
         self.rig = None
         self._tmp: tempfile.TemporaryDirectory | None = None
         self._fw_thread: threading.Thread | None = None
+        self._tx: _PtyTx | None = None
+        self._cfg_path: str | None = None
+        self.boots = 0  # firmware boots: 1 after start(), +1 per replug()
 
     def settings(self) -> dict:
         return {
@@ -158,33 +183,63 @@ class GloveTwin(Twin):
         if self._fw_thread is not None:
             return self.path
         _import_firmware()
+        self.port.open()
+        self._point_link()
+        if self.config_path is None:
+            self._tmp = tempfile.TemporaryDirectory(prefix="glovity-glove-twin-")
+            self._cfg_path = os.path.join(self._tmp.name, "config.json")
+        else:
+            self._cfg_path = self.config_path
+        self._boot()
+        return self.path
+
+    def _boot(self) -> None:
+        """Power on: the firmware loads its saved config and boots (as main.py does on the glove)."""
         from glovefw.config import Config
         from glovefw.link import Link
         from glovefw_sim.rig import Rig
 
-        self.port.open()
-        if self.config_path is None:
-            self._tmp = tempfile.TemporaryDirectory(prefix="glovity-glove-twin-")
-            path = os.path.join(self._tmp.name, "config.json")
-        else:
-            path = self.config_path
-        cfg = Config(path)
+        cfg = Config(self._cfg_path)
         cfg.load()
         cfg.data["loop_hz"] = self.loop_hz
-        link = Link(_PtyTx(self.port), _PtyRx(self.port))
+        stalled = self._tx.stalled if self._tx is not None else False
+        self._tx = _PtyTx(self.port)
+        self._tx.stalled = stalled
+        link = Link(self._tx, _PtyRx(self.port))
+        motion = self.motion
+        if self.rig is not None:  # a reboot keeps the hand where it is
+            motion = self.rig.model.motion
         self.rig = Rig(
             link,
-            motion=self.motion,
+            motion=motion,
             seed=self.seed,
             noise=self.noise,
             cfg=cfg,
             collect=False,
             missing=self.missing_imus,
         )
+        self.boots += 1
         self._stop.clear()
         self._fw_thread = threading.Thread(target=self._firmware, name="twin-glove-firmware", daemon=True)
         self._fw_thread.start()
-        return self.path
+
+    def _halt(self) -> None:
+        if self.rig is not None:
+            self.rig.app.stop = True
+        if self._fw_thread is not None:
+            self._fw_thread.join(timeout=2.0)
+            self._fw_thread = None
+
+    def on_replug(self) -> None:
+        """A glove plugged back in has rebooted: its firmware starts again (sequence numbers from 0)."""
+        self._stop.set()
+        self._halt()
+        self._boot()
+
+    def stall(self, on: bool = True) -> None:
+        """The glove stops sending (its loop keeps running) until stall(False)."""
+        if self._tx is not None:
+            self._tx.stalled = bool(on)
 
     def _firmware(self) -> None:
         app = self.rig.app
@@ -198,12 +253,19 @@ class GloveTwin(Twin):
 
     def stop(self) -> None:
         self._stop.set()
-        if self.rig is not None:
-            self.rig.app.stop = True
-        if self._fw_thread is not None:
-            self._fw_thread.join(timeout=2.0)
-            self._fw_thread = None
+        self._halt()
         self.port.close()
+        if self._link_path is not None:
+            for path in (self._link_path, self._link_path + ".new"):
+                try:
+                    os.unlink(path)
+                except OSError:
+                    pass
+            if self._link_dir is not None:
+                try:
+                    os.rmdir(self._link_dir)
+                except OSError:
+                    pass
         if self._tmp is not None:
             self._tmp.cleanup()
             self._tmp = None
@@ -267,8 +329,34 @@ class GloveTwin(Twin):
 
     def set_imu_fault(self, name: str, fault: str | None) -> None:
         """Inject an IMU fault: "timeout", "nodev" or None (healthy)."""
-        names = ("hand", "thumb", "index", "middle", "ring", "little")
-        self._need().imus[names.index(name)].fail = fault
+        self._need().imus[IMU_NAMES.index(name)].fail = fault
+
+    def hold_calibration_pose(self, step: str, ramp_s: float = 0.3) -> None:
+        """The scripted user of `glovity glove calibrate --twin`: hold the pose a calibration step asks for."""
+        if step not in CALIBRATION_POSES:
+            raise ValueError(f"unknown calibration step {step!r}; steps are {', '.join(CALIBRATION_POSES)}")
+        self.set_pose(ramp_s, **CALIBRATION_POSES[step])
+
+
+def _motion_names() -> list[str]:
+    """The scripted motions of the hand model (glovefw_sim.handmodel.MOTIONS)."""
+    _import_firmware()
+    from glovefw_sim.handmodel import MOTIONS
+
+    return sorted(MOTIONS)
+
+
+IMU_NAMES = ("hand", "thumb", "index", "middle", "ring", "little")
+
+# What the twin's hand does for each step of the retargeting calibration (paths.retarget
+# CALIBRATION_STEPS): true joint angles in degrees, pinch as the magnet distance in mm.
+CALIBRATION_POSES = {
+    "open": dict(bends_deg=[5.0] * 4, thumb_bend_deg=5.0, thumb_rot_deg=5.0, pinch_mm=40.0),
+    "fist": dict(bends_deg=[90.0] * 4, thumb_bend_deg=10.0, thumb_rot_deg=5.0, pinch_mm=40.0),
+    "thumb_flexed": dict(bends_deg=[5.0] * 4, thumb_bend_deg=55.0, thumb_rot_deg=10.0, pinch_mm=40.0),
+    "thumb_opposed": dict(bends_deg=[5.0] * 4, thumb_bend_deg=20.0, thumb_rot_deg=60.0, pinch_mm=40.0),
+    "pinch": dict(bends_deg=[45.0, 5.0, 5.0, 5.0], thumb_bend_deg=35.0, thumb_rot_deg=40.0, pinch_mm=0.0),
+}
 
 
 def load_trace(path: str):
