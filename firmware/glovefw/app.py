@@ -153,7 +153,7 @@ class App:
         """Motors off, the config's LOG lines, the boot self-test; arms cfg.boot_ok() after stable_s."""
         self.erm.all_off()
         self._log_config_errors()
-        st = self.self_test(wire.STATUS_BOOT)
+        st = self.self_test(wire.REASON_BOOT)
         self.last_t = ticks_us()
         self.stable_loops = self.loops + stable_s * self.cfg.data["loop_hz"]
         return st
@@ -264,7 +264,7 @@ class App:
         elif t == wire.MSG_CALIBRATE:
             self._calibrate(seq, link.cmd_u8(0))
         elif t == wire.MSG_SELFTEST:
-            self.self_test(wire.STATUS_REQUEST)
+            self.self_test(wire.REASON_REQUEST)
         elif t == wire.MSG_REPL:
             magic = link.cmd_u16(0) | (link.cmd_u16(2) << 16)
             if magic == wire.REPL_MAGIC:
@@ -435,7 +435,7 @@ class App:
                         if quick == _QUICK_CRASHES and self.cfg.from_file:
                             # crashing again and again on a saved config: run on the defaults instead
                             self.set_config_aside("the loop crashed %d times: %s" % (quick, type(e).__name__))
-                        self.self_test(wire.STATUS_RESTART)
+                        self.self_test(wire.REASON_RESTART)
                     except Exception:
                         pass
                     sleep_us(100000 if quick < 5 else 1000000)

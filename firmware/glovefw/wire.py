@@ -37,9 +37,9 @@ FLAG_RESTARTED = const(4)
 FLAG_HALL_RANGE = const(8)
 
 # enum status_reason (values): STATUS.reason
-STATUS_BOOT = const(0)
-STATUS_REQUEST = const(1)
-STATUS_RESTART = const(2)
+REASON_BOOT = const(0)
+REASON_REQUEST = const(1)
+REASON_RESTART = const(2)
 
 # enum calibrate_step (values): CALIBRATE.step
 CAL_CANCEL = const(0)

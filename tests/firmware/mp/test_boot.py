@@ -74,7 +74,7 @@ def test_start_up_that_raises_on_a_saved_config_sets_it_aside_and_boots_on_defau
     frames = decode_frames(tx.data)
     logs = _logs(tx)
     assert any("set aside" in line and "OSError" in line for line in logs), logs
-    assert [wire.get_status_reason(f) for t, f in frames if t == wire.MSG_STATUS] == [wire.STATUS_BOOT]
+    assert [wire.get_status_reason(f) for t, f in frames if t == wire.MSG_STATUS] == [wire.REASON_BOOT]
     # and the next boot, with the file set aside, is a plain one
     app2 = entry.main(tmp, board=FakeBoard(), link=Link(BufferTx(), QueueRx()), run=False)
     assert app2.cfg.get("hall.h_low_uv") == DEFAULTS["hall"]["h_low_uv"] and not app2.cfg.load_errors

@@ -43,7 +43,7 @@ class StatusReason(enum.IntEnum):
     RESTART = 2
 
 
-STATUS_TEXT = {StatusReason.BOOT: 'boot', StatusReason.REQUEST: 'on request', StatusReason.RESTART: 'after a loop restart'}
+REASON_TEXT = {StatusReason.BOOT: 'boot', StatusReason.REQUEST: 'on request', StatusReason.RESTART: 'after a loop restart'}
 
 
 class CalibrateStep(enum.IntEnum):
@@ -125,7 +125,7 @@ SPEC = {'name': 'glovity-glove',
                                    'RESTARTED': 'the loop restarted after a crash since boot',
                                    'HALL_RANGE': 'Hall reading outside hall.min_uv..max_uv'}},
            'status_reason': {'kind': 'values',
-                             'prefix': 'STATUS',
+                             'prefix': 'REASON',
                              'doc': 'STATUS.reason',
                              'values': {'BOOT': 0, 'REQUEST': 1, 'RESTART': 2},
                              'text': {'BOOT': 'boot',
