@@ -79,12 +79,17 @@ flash: $(STAMP)
 	$(BIN)/esptool --chip esp32s3 $(ESPTOOL_PORT_ARGS) --baud 460800 --after $(ESPTOOL_AFTER) write-flash 0 "$(FIRMWARE)"
 	@echo "flashed; wait 2 s for the port to re-enumerate, then run: make deploy"
 
-MPREMOTE_CONNECT = $(if $(PORT),connect $(PORT),connect auto)
+# The glove's port: PORT= if given, else the one USB device with VID:PID 303a:4001
+# (firmware/tools/find_glove.py; none or several found: an error naming the fix).
+# MPREMOTE_OPTS goes after `connect PORT` (the deploy test passes `resume`).
+GLOVE_PORT = $(if $(PORT),'$(PORT)',"$$($(PY) firmware/tools/find_glove.py)")
+MPREMOTE_OPTS ?=
 deploy: firmware-build
-	$(BIN)/mpremote $(MPREMOTE_CONNECT) cp -r build/device/lib :. + cp build/device/main.py :main.py + reset
+	@port=$(GLOVE_PORT) && set -x && \
+	  $(BIN)/mpremote connect "$$port" $(MPREMOTE_OPTS) cp -r build/device/lib :. + cp build/device/main.py :main.py + reset
 
 repl: $(STAMP)
-	$(BIN)/mpremote $(MPREMOTE_CONNECT) repl --escape-non-printable
+	@port=$(GLOVE_PORT) && $(BIN)/mpremote connect "$$port" $(MPREMOTE_OPTS) repl --escape-non-printable
 
 bench: $(STAMP) $(NPM_STAMP)
 	@set -e; for b in tests/bench/bench_*.py; do echo "== $$b"; $(PY) $$b; done

@@ -1,20 +1,18 @@
 """The `make deploy` recipe against the MicroPython unix port behind a pty pair.
 
 A small bridge runs `micropython` with its stdin/stdout on one pty and hands
-mpremote the other one, like a USB CDC port. The deploy command line is taken
-from the Makefile itself (only $(BIN) and $(MPREMOTE_CONNECT) are filled in,
-the latter with `connect <pty> resume`: on the unix port mpremote's soft reset
+mpremote the other one, like a USB CDC port. The test runs `make deploy` itself
+with PORT=<pty> and MPREMOTE_OPTS=resume (on the unix port mpremote's soft reset
 would end the process). The last check is the one that matters on the glove:
 while the real firmware loop is streaming binary frames, mpremote takes over
-with no button press.
+with no button press. micropython and mpremote are hard dependencies (host[dev]):
+missing, the tests fail instead of skipping.
 """
 
 from __future__ import annotations
 
 import os
-import re
 import select
-import shlex
 import shutil
 import subprocess
 import sys
@@ -31,13 +29,14 @@ BIN = Path(sys.executable).parent
 MICROPYTHON = BIN / "micropython"
 MPREMOTE = BIN / "mpremote"
 
-pytestmark = [
-    pytest.mark.micropython,
-    pytest.mark.skipif(
-        not (MICROPYTHON.exists() and MPREMOTE.exists()),
-        reason="micropython/mpremote not installed (make test installs them)",
-    ),
-]
+pytestmark = [pytest.mark.micropython]
+
+
+@pytest.fixture(autouse=True)
+def _tools_installed():
+    # A hard dependency: `make test` installs both (host[dev]); missing means a broken install, not a skip.
+    missing = [str(p) for p in (MICROPYTHON, MPREMOTE) if not p.exists()]
+    assert not missing, f"{', '.join(missing)} missing: run `make setup` (it installs host[dev])"
 
 
 def _raw_with_isig(fd: int) -> None:
@@ -135,21 +134,15 @@ class PtyBridge:
                 pass
 
 
-def deploy_command_lines(port: str) -> list[list[str]]:
-    """The Makefile's deploy recipe, with $(BIN) and $(MPREMOTE_CONNECT) filled in."""
-    text = (REPO / "Makefile").read_text()
-    m = re.search(r"^deploy:.*\n((?:\t.*\n)+)", text, re.M)
-    assert m, "Makefile has no deploy recipe"
-    lines = []
-    for raw in m.group(1).splitlines():
-        line = raw.strip()
-        if "mpremote" not in line:
-            continue
-        line = line.replace("$(BIN)", str(BIN)).replace("$(MPREMOTE_CONNECT)", f"connect {port} resume")
-        assert "$(" not in line, f"unexpanded variable in deploy recipe: {line}"
-        lines.append(shlex.split(line))
-    assert lines, "deploy recipe runs no mpremote command"
-    return lines
+def make_deploy(port: str) -> subprocess.CompletedProcess:
+    """`make deploy` itself, on `port`; `resume` because the unix port would end on a soft reset."""
+    return subprocess.run(
+        ["make", "-s", "deploy", f"PORT={port}", "MPREMOTE_OPTS=resume"],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=180,
+    )
 
 
 def _stage_sim(dst: Path) -> None:
@@ -212,16 +205,13 @@ def glove(tmp_path):
 
 def test_deploy_recipe_copies_the_build_onto_a_streaming_glove_and_mpremote_takes_over(glove):
     bridge, dev = glove
-    build = subprocess.run(["make", "-s", "firmware-build"], cwd=REPO, capture_output=True, text=True, timeout=120)
-    assert build.returncode == 0, build.stdout + build.stderr
-
     _start_streaming(bridge)  # like main.py running on a powered glove
-    for cmd in deploy_command_lines(bridge.path):
-        r = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=90)
-        assert r.returncode == 0, f"{shlex.join(cmd)} failed:\n{r.stdout}\n{r.stderr}"
+    r = make_deploy(bridge.path)
+    assert r.returncode == 0, f"make deploy failed:\n{r.stdout}\n{r.stderr}"
+    assert f"connect {bridge.path} resume cp -r build/device/lib" in r.stderr  # the recipe's own line (set -x)
     built = sorted(p.name for p in (REPO / "build/device/lib/glovefw").glob("*.mpy"))
     got = sorted(p.name for p in (dev / "lib/glovefw").glob("*.mpy"))
-    assert got == built and "app.mpy" in got
+    assert got == built and "app.mpy" in got and "board.mpy" in got
     assert (dev / "main.py").read_text() == (REPO / "firmware/main.py").read_text()
 
     # The deployed .mpy files run: stream from them, then take over again.
@@ -271,3 +261,42 @@ def test_streaming_firmware_on_micropython_answers_host_commands(glove):
     assert got == {0x0303, 0x1234}
     assert duties == (255, 3)
     assert bridge.proc.poll() is None  # no frame interrupted or killed the firmware
+
+
+def test_make_deploy_and_repl_find_the_glove_by_its_usb_id_unless_port_is_given():
+    for target in ("deploy", "repl"):
+        auto = subprocess.run(["make", "-n", target], cwd=REPO, capture_output=True, text=True, timeout=60).stdout
+        assert "firmware/tools/find_glove.py" in auto and "connect auto" not in auto, auto
+        given = subprocess.run(
+            ["make", "-n", target, "PORT=/dev/ttyGLOVE"], cwd=REPO, capture_output=True, text=True, timeout=60
+        ).stdout
+        assert "port='/dev/ttyGLOVE'" in given and "find_glove" not in given, given
+
+
+def test_find_glove_picks_the_one_303a_4001_device_and_names_the_fix_otherwise(monkeypatch, capsys):
+    import importlib.util
+    from types import SimpleNamespace
+
+    import serial.tools.list_ports as lp
+
+    spec = importlib.util.spec_from_file_location("find_glove", REPO / "firmware/tools/find_glove.py")
+    fg = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(fg)
+
+    def dev(path, vid, pid, serial_number):
+        return SimpleNamespace(device=path, vid=vid, pid=pid, serial_number=serial_number)
+
+    u2d2 = dev("/dev/ttyUSB0", 0x0403, 0x6014, "FT1")
+    glove = dev("/dev/ttyACM0", 0x303A, 0x4001, "G1")
+    cases = [
+        ([u2d2, glove], 0, "/dev/ttyACM0"),
+        ([u2d2], 2, "no glove found: no USB serial port with VID:PID 303a:4001"),
+        ([glove, dev("/dev/ttyACM1", 0x303A, 0x4001, "G2")], 2, "more than one adapter could be the glove"),
+    ]
+    for ports, rc, text in cases:
+        monkeypatch.setattr(lp, "comports", lambda ports=ports: ports)
+        assert fg.main() == rc
+        out, err = capsys.readouterr()
+        assert text in (out if rc == 0 else err)
+        if rc:
+            assert "make deploy PORT=/dev/ttyACM0" in err and len(err.strip().splitlines()) == 1
