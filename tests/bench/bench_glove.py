@@ -287,21 +287,8 @@ def stream(duration_s):
 
 
 def _stats(link):
-    """GloveLink.stats, or its counters directly when stats races the reader thread."""
-    for _ in range(5):
-        try:
-            return link.stats
-        except RuntimeError:  # GloveLink.stats iterates deques the reader thread appends to
-            time.sleep(0.01)
-    dec = link._decoder
-    st = link._stats
-    return {
-        "drops": dec.dropped,
-        "crc_errors": dict(dec.errors)["crc"],
-        "gaps": st.gaps,
-        "missing_frames": st.missing_frames,
-        "states": st.states,
-    }
+    """GloveLink.stats: one consistent copy, taken under the link's lock (public API only)."""
+    return link.stats
 
 
 MP_SNIPPET = r"""

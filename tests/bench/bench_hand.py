@@ -146,7 +146,7 @@ def main() -> int:
             lat = list(bus.latencies_s)
             wait = list(bus.bus_wait_s)
             during = list(bus.bus_wait_during)
-            offsets = list(link._stats.offsets) if link else []
+            offsets = link.arrival_offsets() if link else []
             writes, forces, hap = st["writes"] - w0, st["force_reads"] - f0, path.haptics_sent - h0
             if synth:
                 synth.stop()
