@@ -16,7 +16,7 @@ from glovefw import wire
 from glovefw import filters as F
 from glovefw import selftest
 from glovefw.compat import const, sleep_ms, sleep_us, ticks_add, ticks_diff, ticks_us
-from glovefw.config import Config, ConfigError
+from glovefw.config import Config, ConfigError, deep_copy
 from glovefw.derive import Derived
 from glovefw.erm import Erm
 from glovefw.fusion import Fusion
@@ -300,7 +300,7 @@ class App:
         except (UnicodeError, ValueError):
             link.send_config_value(seq, BAD_ARGUMENT, "text is not UTF-8")
             return
-        before = self.cfg.data
+        before = deep_copy(self.cfg.data)
         try:
             key = self.cfg.set_text(text)
             self.apply_config()
@@ -348,7 +348,7 @@ class App:
                 return
             lo = int(o + h["cal_low_frac"] * (p - o))
             hi = int(o + h["cal_high_frac"] * (p - o))
-            before = self.cfg.data
+            before = deep_copy(self.cfg.data)
             try:
                 self.cfg.set("hall.h_low_uv", lo)
                 self.cfg.set("hall.h_high_uv", hi)

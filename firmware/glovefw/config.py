@@ -105,18 +105,27 @@ class ConfigError(ValueError):
 
 
 def deep_copy(v):
-    """Copy of a config tree (only ever called on trees shaped like DEFAULTS)."""
+    """Copy of a config tree (only ever called on trees shaped like DEFAULTS); scalars are shared."""
     if isinstance(v, dict):
-        return {k: deep_copy(x) for k, x in v.items()}
+        return {k: (deep_copy(x) if isinstance(x, (dict, list)) else x) for k, x in v.items()}
     if isinstance(v, list):
-        return [deep_copy(x) for x in v]
+        return [(deep_copy(x) if isinstance(x, (dict, list)) else x) for x in v]
     return v
 
 
+_WILD = []  # (pattern parts, range) of the RANGES keys with a "*", built on first use
+
+
 def _range_for(path):
+    rng = RANGES.get(path)
+    if rng is not None:
+        return rng
+    if not _WILD:
+        for pat, r in RANGES.items():
+            if "*" in pat:
+                _WILD.append((pat.split("."), r))
     parts = path.split(".")
-    for pat, rng in RANGES.items():
-        pp = pat.split(".")
+    for pp, r in _WILD:
         if len(pp) != len(parts):
             continue
         ok = True
@@ -125,7 +134,7 @@ def _range_for(path):
                 ok = False
                 break
         if ok:
-            return rng
+            return r
     return None
 
 
@@ -268,7 +277,8 @@ def _walk(cfg, key):
 
 
 def _leaves(ref, saved, path, out, errors):
-    """Dotted (key, value) pairs of a saved tree, walked along DEFAULTS (`ref`): unknown keys and
+    """(container, index, dotted key, saved value) of every leaf of a saved tree, walked along `ref`
+    (a tree shaped like DEFAULTS; container[index] is the leaf's place in it). Unknown keys and
     wrong shapes go to `errors`. Recursion depth is that of DEFAULTS, whatever the file holds."""
     if isinstance(ref, dict):
         if not isinstance(saved, dict):
@@ -278,16 +288,20 @@ def _leaves(ref, saved, path, out, errors):
             key = path + "." + str(k) if path else str(k)
             if k not in ref:
                 errors.append((key[:64], "unknown key"))
-            else:
+            elif isinstance(ref[k], (dict, list)):
                 _leaves(ref[k], v, key, out, errors)
-    elif isinstance(ref, list):
+            else:
+                out.append((ref, k, key, v))
+    else:  # a list
         if not isinstance(saved, list) or len(saved) != len(ref):
             errors.append((path, "expected a list of %d" % len(ref)))
             return
         for i in range(len(ref)):
-            _leaves(ref[i], saved[i], path + "." + str(i), out, errors)
-    else:
-        out.append((path, saved))
+            key = path + "." + str(i)
+            if isinstance(ref[i], (dict, list)):
+                _leaves(ref[i], saved[i], key, out, errors)
+            else:
+                out.append((ref, i, key, saved[i]))
 
 
 class _Fs:
@@ -397,19 +411,20 @@ class Config:
             return False
         pairs = []
         errors = []
-        _leaves(DEFAULTS, saved, "", pairs, errors)
         cand = deep_copy(DEFAULTS)
+        _leaves(cand, saved, "", pairs, errors)
         try:
-            for key, v in pairs:  # fast path: the whole file at once
-                c, i = _walk(cand, key)
+            if errors:
+                raise ConfigError(wire.RESULT_UNKNOWN_KEY, "")
+            for c, i, key, v in pairs:  # fast path: the whole file at once
                 c[i] = _check_leaf(c[i], v, key)
             check(cand)
             self.data = cand
         except ConfigError:
-            self.data = self._merge_key_by_key(pairs, errors)
+            self.data = self._merge_key_by_key(saved, errors)
         except Exception as e:  # a derive bug must not stop the glove from booting
             errors.append(("config", type(e).__name__))
-            self.data = self._merge_key_by_key(pairs, errors)
+            self.data = self._merge_key_by_key(saved, errors)
         self.from_file = self.data != DEFAULTS
         for key, why in errors[:MAX_LOG_KEYS]:
             self._note("config file %s: %s: %s; key ignored, the other keys kept" % (self.path, key, why))
@@ -417,22 +432,31 @@ class Config:
             self._note("config file %s: %d more bad keys ignored" % (self.path, len(errors) - MAX_LOG_KEYS))
         return self.from_file
 
-    def _merge_key_by_key(self, pairs, errors):
+    def _merge_key_by_key(self, saved, errors):
         """Keep every saved value that DEFAULTS plus the values kept so far accept.
 
         Passes repeat while one succeeds, so a pair rule (high > low) whose two
         keys changed together is met whatever their order in the file.
         """
         data = deep_copy(DEFAULTS)
-        todo = list(pairs)
+        pairs = []
+        _leaves(data, saved, "", pairs, [])  # the shape errors are in `errors` already
+        todo = []
         why = {}
+        for c, i, key, v in pairs:  # a value equal to the default changes nothing; a bad type or range: no trial
+            try:
+                if _check_leaf(c[i], v, key) == c[i]:
+                    continue
+                todo.append((key, v))
+            except ConfigError as e:
+                errors.append((key, e.msg))
         progress = True
         while todo and progress:
             progress = False
             left = []
             for key, v in todo:
                 try:
-                    data = self._with(data, key, v)
+                    self._set_checked(data, key, v)
                     progress = True
                 except ConfigError as e:
                     why[key] = e.msg
@@ -445,18 +469,23 @@ class Config:
             errors.append((key, why.get(key, "refused")))
         return data
 
-    def _with(self, data, key, value):
-        """A checked copy of `data` with `key` set to `value`; raises ConfigError."""
-        cand = deep_copy(data)
-        c, i = _walk(cand, key)
-        c[i] = _check_tree(c[i], value, key)
+    def _set_checked(self, data, key, value):
+        """Set `key` to `value` in `data` if the result passes check(); else `data` is left as it was
+        and ConfigError raised. (In place: no copy of the whole config per key.)"""
+        c, i = _walk(data, key)
+        new = _check_tree(c[i], value, key)
+        old = c[i]
+        c[i] = new
         try:
-            check(cand)
+            check(data)
         except ConfigError as e:
+            c[i] = old
             if e.msg.startswith(key):
                 raise
             raise ConfigError(e.code, key + "=" + _short(value) + " refused: " + e.msg)
-        return cand
+        except BaseException:
+            c[i] = old
+            raise
 
     def reset_to_defaults(self, keep=HALL_CAL_KEYS):
         """DEFAULTS plus the `keep` keys of the current data where DEFAULTS accepts them."""
@@ -464,7 +493,7 @@ class Config:
         for key in keep:
             try:
                 c, i = _walk(self.data, key)
-                data = self._with(data, key, c[i])
+                self._set_checked(data, key, c[i])
             except Exception:
                 pass
         self.data = data
@@ -549,7 +578,7 @@ class Config:
             raise ConfigError(wire.RESULT_BAD_ARGUMENT, key + " is read-only")
         if key == "" or key == "*":
             raise ConfigError(wire.RESULT_BAD_ARGUMENT, "set one key (or one section), not the whole config")
-        self.data = self._with(self.data, key, value)
+        self._set_checked(self.data, key, value)
 
     # -- saving ------------------------------------------------------------------
     def save(self):

@@ -16,6 +16,7 @@ from glovefw.fusion import Fusion
 
 _SMALL = 1 << 30
 _MAX_DEPTH = 4
+_INF = float("inf")
 _E_MAX = 1800000  # the largest wrapped angle error a complementary filter corrects (1e-4 deg)
 
 
@@ -38,24 +39,38 @@ class Derived:
 
 def _holds(v, where, depth):
     """None if every number reachable from v fits the loop, else a description of the first that does not."""
-    if isinstance(v, bool):
-        return None
-    if isinstance(v, int):
+    tv = type(v)
+    if tv is int:
         return None if -_SMALL <= v < _SMALL else "%s = %s exceeds the loop's small ints" % (where, _num(v))
-    if isinstance(v, float):
-        return None if v == v and v not in (float("inf"), float("-inf")) else where + " is not finite"
-    if depth >= _MAX_DEPTH:
+    if tv is float:
+        return None if v == v and v not in (_INF, -_INF) else where + " is not finite"
+    if isinstance(v, bool) or v is None or isinstance(v, str) or depth >= _MAX_DEPTH:
         return None
     if isinstance(v, (list, tuple)):
-        for i in range(len(v)):
-            r = _holds(v[i], where, depth + 1)
+        if not v:
+            return None
+        if type(v[0]) is int:  # a buffer of ints: its extremes decide (and min/max run at C speed)
+            try:
+                lo = min(v)
+                hi = max(v)
+            except TypeError:
+                lo = hi = None
+            if type(lo) is int and type(hi) is int:
+                if -_SMALL <= lo and hi < _SMALL:
+                    return None
+                return "%s = %s exceeds the loop's small ints" % (where, _num(hi if hi >= _SMALL else lo))
+        for x in v:
+            r = _holds(x, where, depth + 1)
             if r:
                 return r
         return None
     d = getattr(v, "__dict__", None)
     if d:
         for k in d:
-            r = _holds(d[k], where + "." + k, depth + 1)
+            x = d[k]
+            if type(x) is int and -_SMALL <= x < _SMALL:
+                continue  # the common case, without a call
+            r = _holds(x, where + "." + k, depth + 1)
             if r:
                 return r
     return None
@@ -77,19 +92,24 @@ def _products(fusion):
     return None
 
 
-def build(cfg):
-    """The objects the loop would run with (raises what building them raises)."""
+def build(cfg, fusion=True):
+    """The objects the loop would run with (raises what building them raises); fusion=False skips the Fusion."""
     d = Derived(cfg)
-    fusion = Fusion(cfg["fusion"])
+    fu = Fusion(cfg["fusion"]) if fusion else None
     pinch = F.Pinch(d.h_low, d.h_high, d.pinch_beta)
     erm = Erm([None] * len(wire.ERM_NAMES), cfg["erm"]["gain"], cfg["erm"]["max_total_duty"])
-    return d, fusion, pinch, erm
+    return d, fu, pinch, erm
+
+
+_fusion_ok = [None]  # the last "fusion" section that passed: CONFIG_SET of another key skips its trial
 
 
 def check(cfg):
     """Raise ConfigError(BAD_ARGUMENT) unless the loop can run on cfg."""
+    f = cfg["fusion"]
+    new_fusion = f != _fusion_ok[0]
     try:
-        objs = build(cfg)
+        objs = build(cfg, new_fusion)
     except ConfigError:
         raise
     except Exception as e:  # OverflowError, ZeroDivisionError, ValueError... from a derived value
@@ -97,9 +117,13 @@ def check(cfg):
             wire.RESULT_BAD_ARGUMENT, "the loop cannot derive its parameters from it (%s: %s)" % (type(e).__name__, e)
         )
     for name, o in zip(("config", "fusion", "pinch", "erm"), objs):
+        if o is None:
+            continue
         r = _holds(o, name, 0)
         if r:
             raise ConfigError(wire.RESULT_BAD_ARGUMENT, r)
-    r = _products(objs[1])
-    if r:
-        raise ConfigError(wire.RESULT_BAD_ARGUMENT, r)
+    if new_fusion:
+        r = _products(objs[1])
+        if r:
+            raise ConfigError(wire.RESULT_BAD_ARGUMENT, r)
+        _fusion_ok[0] = dict(f)

@@ -98,8 +98,14 @@ def run(
     hang_s: float = 0.5,
     max_len: int = 512,
     progress: Callable[[str], None] | None = None,
+    whole: bool = False,
+    make: Callable[[random.Random, Sequence[bytes], int], tuple[bytes, list[bytes]]] | None = None,
 ) -> FuzzResult:
     """Feed `n_inputs` generated streams to `feed(chunk) -> outputs`.
+
+    `whole=True` feeds each input in one call (entry points that take a whole
+    file or a whole command, not a stream). `make(rng, valid, max_len)` replaces
+    `make_input` (e.g. to add structured mutations; it may call make_input).
 
     `reset()` restores a fresh decoder between inputs (None: keep state across
     inputs, which also tests recovery). `is_valid_output(out, good_frames)`
@@ -111,12 +117,12 @@ def run(
     t_start = time.perf_counter()
     step = max(1, n_inputs // 20)
     for k in range(n_inputs):
-        data, good = make_input(rng, valid, max_len)
+        data, good = (make or make_input)(rng, valid, max_len)
         if reset is not None:
             reset()
         t0 = time.perf_counter()
         try:
-            for c in chunks(rng, data):
+            for c in [data] if whole else chunks(rng, data):
                 for out in feed(c) or ():
                     if is_valid_output is None or is_valid_output(out, good):
                         res.accepted_good += 1
