@@ -37,6 +37,7 @@ def _glove_only(args) -> int:
                 file=sys.stderr,
             )
             stats = monitor(link, args.duration_s, args.json)
+            health = link.final_health
     finally:
         twin.stop()
     print()
@@ -46,7 +47,10 @@ def _glove_only(args) -> int:
     print(f"  drops       {stats['drops']} (crc errors {stats['crc_errors']})")
     print(f"  gaps        {stats['gaps']} ({stats['missing_frames']} frames missing)")
     print(f"  jitter p99  {stats['latency_ms_p99']} ms above the best arrival")
-    return 0 if stats["states"] > 0 and stats["drops"] == 0 else 1
+    print(f"  health      {health.state.value} (lost {health.losses}x, recovered {health.recoveries}x)")
+    if health.unrecovered:
+        print(f"glovity: {health.message} (not recovered)", file=sys.stderr)
+    return 0 if stats["states"] > 0 and stats["drops"] == 0 and not health.unrecovered else 1
 
 
 def _rig(args) -> int:
@@ -93,8 +97,11 @@ def _rig(args) -> int:
         f"stale events {w['stale_events']}"
     )
     print("  hardware left safe: ERMs off, servos at neutral with torque off, twins stopped")
+    if g["health"] in ("lost", "fault"):
+        print(f"glovity: the glove ended {g['health']}: {rig.glove.final_health.message}", file=sys.stderr)
     ok = (
-        g["states"] > 0
+        g["health"] not in ("lost", "fault")
+        and g["states"] > 0
         and g["drops"] == 0
         and (h["writes"] or 0) > 0
         and w["samples"] > 0

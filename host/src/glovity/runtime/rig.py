@@ -149,7 +149,7 @@ class Rig:
         w = self.wrench_path.stats()
         state = self.glove.latest()
         return {
-            "glove": {k: g[k] for k in ("port", "rate_hz", "states", "drops", "crc_errors", "gaps", "stale")},
+            "glove": {k: g[k] for k in ("port", "rate_hz", "states", "drops", "crc_errors", "gaps", "stale", "health")},
             "glove_state": None if state is None else state.as_dict(),
             "hand": {
                 "port": self.twins["rh56"].port,
