@@ -262,43 +262,29 @@ def _cmd_calibrate(args) -> int:
 
 
 def _calibrate_hall(args) -> int:
-    import time
-
-    from glovity.devices.glove.link import GloveLink, GloveLinkConfig
-
-    twin = None
-    port = args.port
-    if args.twin:
-        from glovity.devices.glove.twin import GloveTwin
-
-        twin = GloveTwin(motion="rest")  # its scripted hand follows the prompts
-        port = twin.start()
+    from glovity.devices.glove.link import CALIBRATE
 
     def step(prompt: str, closure: float) -> None:
         if args.yes or twin is not None:
             print(prompt)
         else:
             input(prompt + " Press Enter when ready. ")
-        if twin is not None:
+        if twin is not None:  # its scripted hand follows the prompts
             twin.hold_pinch(closure)
             time.sleep(0.5)  # the scripted hand moves there in 0.3 s
 
-    try:
-        with GloveLink(GloveLinkConfig(port=port)) as link:
-            step("1/2: open your hand fully (thumb away from the index finger) and hold it still.", 0.0)
-            open_uv = link.calibrate_hall(1)
-            print(f"   open hand reads {open_uv} uV")
-            step("2/2: press the thumb pad firmly against the index fingertip and hold.", 1.0)
-            pinched_uv = link.calibrate_hall(2)
-            print(f"   pinch reads {pinched_uv} uV")
-            link.calibrate_hall(3)
-            lo = link.config_get("hall.h_low_uv")
-            hi = link.config_get("hall.h_high_uv")
-            if args.save:
-                link.config_save()
-    finally:
-        if twin is not None:
-            twin.stop()
+    with open_glove(args, twin_motion="rest") as (link, twin):
+        step("1/2: open your hand fully (thumb away from the index finger) and hold it still.", 0.0)
+        open_uv = link.calibrate_hall(CALIBRATE.OPEN)
+        print(f"   open hand reads {open_uv} uV")
+        step("2/2: press the thumb pad firmly against the index fingertip and hold.", 1.0)
+        pinched_uv = link.calibrate_hall(CALIBRATE.PINCHED)
+        print(f"   pinch reads {pinched_uv} uV")
+        link.calibrate_hall(CALIBRATE.APPLY)
+        lo = link.config_get("hall.h_low_uv")
+        hi = link.config_get("hall.h_high_uv")
+        if args.save:
+            link.config_save()
     print(
         json.dumps(
             {"open_uv": open_uv, "pinched_uv": pinched_uv, "h_low_uv": lo, "h_high_uv": hi, "saved": bool(args.save)}

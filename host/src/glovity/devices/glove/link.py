@@ -53,6 +53,7 @@ FINGERS = ("index", "middle", "ring", "little")
 IMUS = codec.IMU_NAMES  # hand, thumb, index, middle, ring, little (bit order of imu_ok)
 ERMS = codec.ERM_NAMES  # thumb, index, middle, ring, little
 RESULTS = {int(k): v for k, v in codec.RESULT_TEXT.items()}
+CALIBRATE = codec.CalibrateStep  # CALIBRATE steps: OPEN, PINCHED, APPLY, CANCEL
 MAX_PENDING = 64  # outstanding commands at once (each waits for its own reply)
 
 _STATE = codec.MESSAGES["STATE"]
