@@ -252,6 +252,17 @@ def check(cfg):
     return cfg
 
 
+def _index(p):
+    """A list index written in ASCII digits (at most 3), else -1. (str.isdigit() also accepts
+    digits such as '\u00b9' that int() refuses: the fuzzing benchmark found that one.)"""
+    if not 0 < len(p) < 4:
+        return -1
+    for ch in p:
+        if not "0" <= ch <= "9":
+            return -1
+    return int(p)
+
+
 def _walk(cfg, key):
     """(container, index) of a dotted key; raises ConfigError(UNKNOWN_KEY)."""
     parts = key.split(".")
@@ -265,7 +276,7 @@ def _walk(cfg, key):
                 return node, p
             node = node[p]
         elif isinstance(node, list):
-            j = int(p) if p.isdigit() and len(p) < 4 else -1
+            j = _index(p)
             if not 0 <= j < len(node):
                 break
             if last:

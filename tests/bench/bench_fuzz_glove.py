@@ -308,7 +308,7 @@ def _valid_configs(rng: random.Random) -> list[bytes]:
 
 def _structured_config(rng: random.Random, valid, max_len):
     """A config file changed at the JSON level: a leaf set to a nasty value, an unknown key, a wrong shape."""
-    if rng.random() < 0.5:
+    if rng.random() < 0.7:
         return fuzzlib.make_input(rng, valid, max_len)
     d = json.loads(rng.choice(valid))
     for _ in range(rng.randrange(1, 4)):

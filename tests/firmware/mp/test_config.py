@@ -75,6 +75,10 @@ def test_invalid_values_are_refused_and_config_unchanged():
     assert _code(c.set_text, "pins.hall.gpio=2") == BAD_ARGUMENT  # GPIO used twice
     assert _code(c.set_text, "fusion.bogus=1") == UNKNOWN_KEY
     assert _code(c.set_text, "imus.9.addr=81") == UNKNOWN_KEY
+    # Regression (found by bench_fuzz_glove.py): a superscript digit passed str.isdigit(), then int() raised
+    assert _code(c.set_text, "imus.\u00b9.addr=1") == UNKNOWN_KEY
+    assert _code(c.set_text, "imus.-1.addr=81") == UNKNOWN_KEY
+    assert _code(c.get, "erm.gain.0001") == UNKNOWN_KEY
     assert _code(c.set_text, "version=2") == BAD_ARGUMENT
     assert c.get_text("fusion") == before
 
