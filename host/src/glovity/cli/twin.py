@@ -24,7 +24,14 @@ def _twin_glove(args) -> int:
         except (OSError, ValueError) as exc:
             print(f"glovity: cannot replay {args.trace}: {exc}", file=sys.stderr)
             return 2
-    return serve_forever(GloveTwin(motion=motion, loop_hz=args.loop_hz, seed=args.seed))
+    from glovity.errors import ConfigError
+
+    try:
+        twin = GloveTwin(motion=motion, loop_hz=args.loop_hz, seed=args.seed)
+    except ConfigError as exc:  # bad input: names the setting, the value and the range (exit 2)
+        print(f"glovity: error: {exc}", file=sys.stderr)
+        return 2
+    return serve_forever(twin)
 
 
 def _twin_rh56(args) -> int:
