@@ -70,8 +70,10 @@ def test_selftest_exits_non_zero_naming_the_missing_imu(capsys):
 
 
 def test_selftest_exits_zero_when_every_check_passes(capsys):
-    assert main(["glove", "selftest", "--twin"]) == 0
+    with GloveTwin(motion="rest") as twin:
+        assert main(["glove", "selftest", "--port", twin.path]) == 0
     assert "FAILED" not in capsys.readouterr().err
+    assert main(["glove", "selftest", "--twin"]) == 0  # --twin holds its hand still for the self-test
 
 
 def test_calibrate_twin_runs_the_real_command_and_saves_the_span_the_poses_produced(capsys):

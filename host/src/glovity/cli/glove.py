@@ -151,7 +151,8 @@ def selftest_failures(rep: dict) -> list[str]:
 
 
 def _cmd_selftest(args) -> int:
-    with open_link(args) as link:
+    # a self-test checks the IMUs at rest (|w| < 200 deg/s): the twin's hand holds still for it
+    with open_glove(args, twin_motion="rest") as (link, _twin):
         rep = link.selftest()
         port = link.port
     bad = selftest_failures(rep)
