@@ -80,10 +80,13 @@ def test_corrupt_frames_are_dropped_counted_and_never_delivered(glove):
 def test_glove_with_another_major_version_is_refused_with_the_fix(glove):
     glove.answer_ping = False
     glove.major_override = 2
+    link = GloveLink(GloveLinkConfig(port=glove.path, handshake_timeout_s=1.0))
     with pytest.raises(ProtocolVersionError) as e:
-        GloveLink(GloveLinkConfig(port=glove.path, handshake_timeout_s=1.0)).connect()
+        link.connect()
     msg = str(e.value)
     assert "protocol major 2" in msg and "host speaks 1." in msg and "make deploy" in msg and glove.path in msg
+    h = link.final_health  # reported through the fault model as a FAULT, with the same message
+    assert h.state.value == "fault" and h.unrecovered and h.message == msg and h.losses == 0
 
 
 def test_haptics_reach_the_firmware_clamped(glove):
