@@ -113,7 +113,7 @@ class GloveLinkConfig:
     handshake: bool = True  # PING/VERSION before streaming is trusted
     handshake_timeout_s: float = bounded(2.0, 0.05, 60.0, "s")
     reconnect: bool = True
-    reconnect_interval_s: float = bounded(0.5, 0.01, 10.0, "s")
+    reconnect_interval_s: float = bounded(0.2, 0.01, 10.0, "s")  # a failed reopen is one cheap open() call
     # no STATE for this long = stale; bounded above so a typo cannot switch the staleness watch off
     stale_after_s: float = bounded(0.1, 0.005, 2.0, "s")
     command_timeout_s: float = bounded(1.0, 0.05, 60.0, "s")
