@@ -162,7 +162,12 @@ def test_glove_link_config_refuses_values_that_switch_the_staleness_watch_off():
 
 
 def _unplug_after(twin, delay_s, replug_after_s=None):
+    """Unplug `delay_s` after the client's first command reached the glove (its handshake: it is
+    connected by then, however slowly the command started), and replug after `replug_after_s`."""
+
     def run():
+        first = twin.rig.app.link
+        wait_for(lambda: first.rx_frames >= 1, 30.0)
         time.sleep(delay_s)
         twin.unplug()
         if replug_after_s is not None:
