@@ -2,10 +2,10 @@
 """Precompile the glove firmware for the ESP32-S3.
 
 Every module of firmware/glovefw/ is compiled with `mpy-cross -march=xtensawin`
-into <out>/lib/glovefw/<name>.mpy, and firmware/main.py (the two-line
-launcher, which must stay source: the board looks it up by name) is copied to
-<out>/main.py. `make firmware-build` and `make deploy` run this; deploy then
-copies <out>/lib and <out>/main.py with mpremote.
+into <out>/lib/glovefw/<name>.mpy, and firmware/main.py (the entry point:
+config, board, link, App; it must stay source, the board runs main.py by name)
+is copied to <out>/main.py. `make firmware-build` and `make deploy` run this;
+deploy then copies <out>/lib and <out>/main.py with mpremote.
 
 --native additionally compiles the integer hot path (filters.py, fusion.py)
 with `-X emit=native` (Xtensa machine code, roughly twice as fast as
