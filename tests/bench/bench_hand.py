@@ -27,7 +27,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "host" / "src"))
 
-from glovity.devices.rh56.driver import RH56, HandBus, HandBusConfig, RH56Config  # noqa: E402
+from glovity.devices.rh56.bus import HandBus, HandBusConfig  # noqa: E402
+from glovity.devices.rh56.driver import RH56, RH56Config  # noqa: E402
 from glovity.devices.rh56.twin import RH56Twin, VirtualObject  # noqa: E402
 from glovity.paths.hand_path import HandPath, HandPathConfig  # noqa: E402
 from glovity.paths.retarget import RetargetCalibration, Retargeter, load_profile  # noqa: E402

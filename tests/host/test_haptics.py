@@ -13,7 +13,8 @@ import pytest
 from hypothesis import given, strategies as st
 
 from glovity.config import from_mapping
-from glovity.devices.rh56.driver import RH56, HandBus, HandBusConfig, RH56Config
+from glovity.devices.rh56.bus import HandBus, HandBusConfig
+from glovity.devices.rh56.driver import RH56, RH56Config
 from glovity.devices.rh56.twin import RH56Twin, VirtualObject
 from glovity.errors import ConfigError
 from glovity.paths.hand_path import HandPath, HandPathConfig

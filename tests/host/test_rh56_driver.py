@@ -8,11 +8,9 @@ from hypothesis import strategies as st
 
 from glovity.config import from_mapping
 from glovity.devices.rh56 import codec as c
+from glovity.devices.rh56.bus import FrameClock, HandBus, HandBusConfig
 from glovity.devices.rh56.driver import (
     RH56,
-    FrameClock,
-    HandBus,
-    HandBusConfig,
     RH56ChecksumError,
     RH56Config,
     RH56Timeout,

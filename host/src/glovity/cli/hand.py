@@ -74,7 +74,8 @@ def render_hand(fb, extra: dict | None = None) -> str:
 
 def _cmd_run(args) -> int:
     from glovity import config as cfgmod
-    from glovity.devices.rh56.driver import RH56, HandBus
+    from glovity.devices.rh56.bus import HandBus
+    from glovity.devices.rh56.driver import RH56
     from glovity.devices.rh56.twin import RH56Twin
     from glovity.paths.hand_path import HandPath, HandPathConfig
     from glovity.paths.retarget import Retargeter, RetargetCalibration, load_calibration, load_profile
@@ -134,7 +135,8 @@ def _cmd_run(args) -> int:
 
 
 def _cmd_monitor(args) -> int:
-    from glovity.devices.rh56.driver import RH56, HandFeedback, RH56Error
+    from glovity.devices.rh56.bus import HandFeedback
+    from glovity.devices.rh56.driver import RH56, RH56Error
     from glovity.devices.rh56.twin import RH56Twin
 
     out = sys.stdout

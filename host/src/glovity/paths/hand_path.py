@@ -19,7 +19,7 @@ Safety:
   every ERM off; the glove firmware's own watchdog is the backstop if the
   host dies. With a stale glove the hand holds its last command;
 - ERROR bits on the hand make the bus hold the last safe command (see
-  `glovity.devices.rh56.driver.HandBus`);
+  `glovity.devices.rh56.bus.HandBus`);
 - `stop()` (also on error and Ctrl-C via the context manager) turns the ERMs
   off and stops the bus; the hand keeps its last position (opening it could
   drop what it holds).
@@ -32,7 +32,7 @@ import threading
 import time
 from dataclasses import dataclass, field
 
-from glovity.devices.rh56.driver import HandBus, HandBusConfig
+from glovity.devices.rh56.bus import HandBus, HandBusConfig
 from glovity.errors import ConfigError, GlovityError
 from glovity.paths.haptics import OFF, HapticsConfig, rh56_forces_to_erm
 from glovity.paths.retarget import Retargeter

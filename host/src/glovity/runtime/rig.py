@@ -83,7 +83,8 @@ class Rig:
         from glovity.devices.ft300 import FT300, FT300Config
         from glovity.devices.ft300.twin import FT300Twin, scripted_contact
         from glovity.devices.glove.link import GloveLink, GloveLinkConfig
-        from glovity.devices.rh56.driver import RH56, HandBus, RH56Config
+        from glovity.devices.rh56.bus import HandBus
+        from glovity.devices.rh56.driver import RH56, RH56Config
         from glovity.paths.hand_path import HandPath, HandPathConfig
         from glovity.paths.retarget import RetargetCalibration, Retargeter, load_calibration, load_profile
         from glovity.paths.wrench_filter import DynamicWindowFilter
