@@ -126,17 +126,22 @@ def _cmd_run(args) -> int:
         except KeyboardInterrupt:
             pass
         final = path.status()
+    # The path keeps the hand's health as it was when it stopped (the close above marks it CLOSED).
+    health = path.health()
+    summary = path.summary()
     if not args.json:
         print(
             f"\n{final['glove_frames']} glove frames, {final['bus_writes']} hand writes, "
             f"{final['bus_force_reads']} force reads, haptics {final['haptics_hz']} Hz"
         )
-    return 0
+    print(summary, file=sys.stderr if args.json else sys.stdout)
+    return 1 if health.unrecovered else 0
 
 
 def _cmd_monitor(args) -> int:
     from glovity.devices.rh56.bus import HandFeedback
     from glovity.devices.rh56.driver import RH56, RH56Error
+    from glovity.errors import DeviceNotFound
     from glovity.devices.rh56.twin import RH56Twin
 
     out = sys.stdout
@@ -153,10 +158,12 @@ def _cmd_monitor(args) -> int:
             while t_end is None or time.monotonic() < t_end:
                 t0 = time.monotonic()
                 try:
+                    if not hand.is_connected:
+                        hand.reopen()  # the port was lost: the same path, once it is back
                     angles, forces = hand.read_angles(), hand.read_forces()
                     status, error, temp = hand.read_status(), hand.read_error(), hand.read_temp()
                     fault = None
-                except RH56Error as exc:  # keep monitoring: a monitor shows faults, it does not die
+                except (RH56Error, DeviceNotFound) as exc:  # keep monitoring: a monitor shows faults, it does not die
                     fault = str(exc)
                     angles = forces = status = error = temp = None
                 if args.json:

@@ -13,16 +13,22 @@ Threads:
 
 Safety:
 - every hand command is clamped to the profile range (and again by the
-  driver to 0..1000); the first command is ramped by the bus (``bus.ramp_s``);
-- a stale glove (no frame for ``glove_stale_s``) or a lost/stale hand (no
-  force reading for ``hand_stale_s``, or too many failed transactions) turns
-  every ERM off; the glove firmware's own watchdog is the backstop if the
-  host dies. With a stale glove the hand holds its last command;
-- ERROR bits on the hand make the bus hold the last safe command (see
-  `glovity.devices.rh56.bus.HandBus`);
+  driver to 0..1000); the first command is ramped by the bus (``bus.ramp_s``),
+  and so is the first after the hand came back;
+- the hand path's safe state: the hand holds its last safe command and every
+  ERM is off. It is entered while the hand's health is not OK (a failed
+  transaction, the port lost, ERROR bits: see `glovity.devices.rh56.bus`): a
+  health change wakes the haptics thread, which sends all-off at once, so the
+  ERMs are off within a few ms of the fault being seen. A stale glove (no frame
+  for ``glove_stale_s``) or no RH56 force reading for ``hand_stale_s`` also
+  turns the ERMs off; the glove firmware's own 200 ms watchdog is the backstop
+  if the host dies. Nothing else (the glove link, other paths) is touched;
+- SPEED_SET and FORCE_SET are written at start and again whenever the hand
+  comes back (a power-cycled hand forgets them);
 - `stop()` (also on error and Ctrl-C via the context manager) turns the ERMs
   off and stops the bus; the hand keeps its last position (opening it could
-  drop what it holds).
+  drop what it holds). `final_health` keeps how the hand ended (read it after
+  stop: a hand lost and not recovered makes `glovity hand run` exit 1).
 """
 
 from __future__ import annotations
@@ -32,6 +38,8 @@ import threading
 import time
 from dataclasses import dataclass, field
 
+from glovity.config import bounded, check_fields
+from glovity.devices.health import HealthSnapshot, LinkState
 from glovity.devices.rh56.bus import HandBus, HandBusConfig
 from glovity.errors import ConfigError, GlovityError
 from glovity.paths.haptics import OFF, HapticsConfig, rh56_forces_to_erm
@@ -43,27 +51,30 @@ log = logging.getLogger(__name__)
 @dataclass
 class HandPathConfig:
     profile: str = "rh56_right"  # bundled hand profile name or a .json path
-    cutoff_hz: float = 10.0  # retargeting low-pass cutoff
-    haptics_rate_hz: float = 60.0  # ERM updates sent to the glove (>= 50)
-    glove_stale_s: float = 0.1  # no glove frame for this long: ERMs off
-    hand_stale_s: float = 0.2  # no RH56 force reading for this long: ERMs off
-    speed: int | None = 1000  # SPEED_SET written at start (None: leave the hand's)
-    force_threshold_g: int | None = None  # FORCE_SET written at start (None: leave the hand's)
+    cutoff_hz: float = bounded(10.0, 0.5, 100.0, "Hz")  # retargeting low-pass cutoff
+    haptics_rate_hz: float = bounded(60.0, 50.0, 1000.0, "Hz")  # ERM updates sent to the glove
+    glove_stale_s: float = bounded(0.1, 0.01, 1.0, "s")  # no glove frame for this long: ERMs off
+    hand_stale_s: float = bounded(0.2, 0.02, 1.0, "s")  # no RH56 force reading for this long: ERMs off
+    speed: int | None = bounded(1000, 1, 1000)  # SPEED_SET written at start (None: leave the hand's)
+    # FORCE_SET written at start (None: leave the hand's). The hand keeps it, so a bad value
+    # would outlive this run: it is refused, never clamped.
+    force_threshold_g: int | None = bounded(None, 1, 1000, "g")
     haptics: HapticsConfig = field(default_factory=HapticsConfig)
     bus: HandBusConfig = field(default_factory=HandBusConfig)
 
     def validate(self) -> None:
-        if self.haptics_rate_hz < 50.0 or self.haptics_rate_hz > 1000.0:
-            raise ConfigError(f"haptics_rate_hz: {self.haptics_rate_hz} out of 50..1000")
-        if self.glove_stale_s <= 0 or self.hand_stale_s <= 0:
-            raise ConfigError("glove_stale_s/hand_stale_s: must be > 0")
-        if self.cutoff_hz <= 0:
-            raise ConfigError("cutoff_hz: must be > 0")
+        check_fields(self)
         for name in ("haptics", "bus"):
             try:
                 getattr(self, name).validate()
             except ConfigError as exc:
                 raise ConfigError(f"{name}.{exc}") from exc
+        if self.force_threshold_g is not None and self.force_threshold_g <= self.haptics.dead_zone_g:
+            raise ConfigError(
+                f"force_threshold_g: {self.force_threshold_g} g is not above haptics.dead_zone_g "
+                f"({self.haptics.dead_zone_g:g} g): the fingers would stop before any force reaches the ERMs "
+                f"(allowed: {self.haptics.dead_zone_g:g} < force_threshold_g <= 1000 g, or null)"
+            )
 
     def __post_init__(self) -> None:
         self.validate()
@@ -88,17 +99,28 @@ class HandPath:
         self.haptics_sent = 0
         self.haptics_errors = 0
         self._t_start: float | None = None
+        self._wake = threading.Event()  # a health change: send the duty now
+        self._health = bus.health
+        self._health.add_listener(self._on_health)
+        self.bus.add_setup(self._write_settings)
+        self.final_health: HealthSnapshot | None = None
+        # When the ERMs were last sent off because the hand's health left OK: (health since_s, sent at)
+        self.last_safe: tuple[float, float] | None = None
+        self._unsafe_since: float | None = None
 
     # -- lifecycle ----------------------------------------------------------------
-    def start(self) -> None:
-        if self._running:
-            return
-        self.bus.start()
-        hand = self.bus.hand
+    def _write_settings(self, hand) -> None:
+        """Run by the bus at start and after every reconnect."""
         if self.config.speed is not None:
             hand.set_speed(self.config.speed)
         if self.config.force_threshold_g is not None:
             hand.set_force_threshold(self.config.force_threshold_g)
+
+    def start(self) -> None:
+        if self._running:
+            return
+        self.final_health = None
+        self.bus.start()
         self._running = True
         self._t_start = time.monotonic()
         if not self._listening:
@@ -115,10 +137,13 @@ class HandPath:
             remove(self._on_glove)
             self._listening = False
         self._stop.set()
+        self._wake.set()
         if self._thread is not None:
             self._thread.join(timeout=2.0)
             self._thread = None
         self._send(OFF)
+        if self.final_health is None:
+            self.final_health = self._health.snapshot()  # before close() turns it CLOSED
         self.bus.stop()
 
     def __enter__(self) -> HandPath:
@@ -142,9 +167,16 @@ class HandPath:
         self.bus.command(angles, state.t_host_s, state.t_device_s)
 
     # -- hand -> glove -----------------------------------------------------------
+    def _on_health(self, snap: HealthSnapshot) -> None:
+        # On the thread that changed the health (the bus or the glove reader): only wake ours.
+        self._wake.set()
+
     def duty_now(self, now_s: float | None = None) -> tuple[float, ...]:
-        """ERM duties to send now: from the newest forces, or all off if glove or hand is stale."""
+        """ERM duties to send now: from the newest forces, or all off if the glove is stale or
+        the hand is not OK (or its forces are older than ``hand_stale_s``)."""
         now = time.monotonic() if now_s is None else now_s
+        if self._health.state is not LinkState.OK:
+            return OFF
         if self.glove.is_stale(now, self.config.glove_stale_s):
             return OFF
         fb = self.bus.feedback()
@@ -168,17 +200,46 @@ class HandPath:
         period = 1.0 / self.config.haptics_rate_hz
         nxt = time.monotonic()
         while not self._stop.is_set():
-            self._send(self.duty_now())
+            self._wake.clear()
+            snap = self._health.snapshot()
+            duty = self.duty_now()
+            self._send(duty)
+            if snap.state is LinkState.OK:
+                self._unsafe_since = None
+            elif self._unsafe_since is None and self.last_duty == OFF:  # the first all-off of this episode
+                self._unsafe_since = snap.since_s
+                self.last_safe = (snap.since_s, time.monotonic())
             nxt += period
             delay = nxt - time.monotonic()
             if delay < -period:
                 nxt = time.monotonic()  # fell behind: do not burst
                 delay = 0.0
-            self._stop.wait(max(0.0, delay))
+            self._wake.wait(max(0.0, delay))
 
     # -- view ---------------------------------------------------------------------
+    def health(self) -> HealthSnapshot:
+        """The hand's health now (after stop(): as it was when the path stopped)."""
+        return self.final_health or self._health.snapshot()
+
+    def summary(self) -> str:
+        """One line on how the hand fared: lost/recovered counts, and whether it ended lost."""
+        h = self.health()
+        if h.unrecovered:
+            what = "LOST" if h.state is LinkState.LOST else "in FAULT"
+            return f"hand {what} at the end and not recovered: {h.message}"
+        if h.losses or h.faults or h.stale_events:
+            rec = self.bus.stats.get("last_recovery_s")
+            return (
+                f"hand ok at the end; lost {h.losses} time(s), recovered {h.recoveries} time(s)"
+                + (f" (last after {rec:.2f} s)" if rec is not None else "")
+                + f", {h.stale_events} failed-transaction episode(s), {h.faults} fault(s); last problem: "
+                f"{h.last_problem}"
+            )
+        return "hand ok throughout"
+
     def status(self) -> dict:
         fb = self.bus.feedback()
+        h = self.health()
         elapsed = time.monotonic() - self._t_start if self._t_start else 0.0
         return {
             "command": self.last_command,
@@ -191,6 +252,10 @@ class HandPath:
             "holding": fb.holding,
             "hand_lost": fb.lost,
             "fault": fb.fault,
+            "hand_health": h.state.value,
+            "hand_losses": h.losses,
+            "hand_recoveries": h.recoveries,
+            "hand_last_problem": h.last_problem,
             "glove_frames": self.glove_frames,
             "haptics_hz": round(self.haptics_sent / elapsed, 1) if elapsed else 0.0,
             "haptics_errors": self.haptics_errors,

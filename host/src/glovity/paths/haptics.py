@@ -15,6 +15,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from collections.abc import Sequence
 
+from glovity.config import bounded, check_fields
 from glovity.errors import ConfigError
 
 ERM_FINGERS = ("thumb", "index", "middle", "ring", "little")
@@ -23,14 +24,15 @@ OFF = (0.0, 0.0, 0.0, 0.0, 0.0)
 
 @dataclass
 class HapticsConfig:
-    dead_zone_g: float = 40.0  # below: no vibration (sensor noise, light touches)
-    saturation_g: float = 600.0  # at and above: max_duty
-    min_duty: float = 0.0  # duty just above the dead zone (raise it if the ERMs stall at low duty)
-    max_duty: float = 1.0
+    dead_zone_g: float = bounded(40.0, 0.0, 1500.0, "g")  # below: no vibration (sensor noise, light touches)
+    saturation_g: float = bounded(600.0, 1.0, 3000.0, "g")  # at and above: max_duty
+    # Duty just above the dead zone (raise it if the ERMs stall at low duty). Duties are
+    # fractions of full drive; the glove firmware's erm.max_total_duty caps the sum on top.
+    min_duty: float = bounded(0.0, 0.0, 1.0)
+    max_duty: float = bounded(1.0, 0.0, 1.0)
 
     def validate(self) -> None:
-        if self.dead_zone_g < 0:
-            raise ConfigError(f"dead_zone_g: must be >= 0, got {self.dead_zone_g}")
+        check_fields(self)
         if self.saturation_g <= self.dead_zone_g:
             raise ConfigError(f"saturation_g: {self.saturation_g} must exceed dead_zone_g {self.dead_zone_g}")
         if not 0.0 <= self.min_duty <= self.max_duty <= 1.0:

@@ -37,7 +37,7 @@ from typing import Literal
 from collections.abc import Sequence
 
 from glovity import storage
-from glovity.config import from_mapping, to_mapping
+from glovity.config import bounded, check_fields, from_mapping, to_mapping
 from glovity.errors import ConfigError
 
 CALIBRATION_KIND = "glove-retarget"
@@ -59,6 +59,7 @@ class DofProfile:
     direction: int  # -1: value falls from hi to lo as the human joint closes; +1: rises
 
     def validate(self) -> None:
+        check_fields(self)
         lo, hi = self.range
         if lo >= hi:
             raise ConfigError(f"range: lo {lo} must be below hi {hi}")
@@ -73,10 +74,13 @@ class HandProfile:
     pinch_pose: dict[str, int]  # DOF name -> value at which thumb and index tips touch
     description: str = ""
     device: str = "rh56"
-    value_min: int = 0  # what the device accepts
-    value_max: int = 1000
+    value_min: int = bounded(0, -32768, 32767)  # what the device accepts
+    value_max: int = bounded(1000, -32768, 32767)
 
     def validate(self) -> None:
+        check_fields(self)
+        if not self.dofs:
+            raise ConfigError("dofs: a hand profile needs at least one DOF")
         names = [d.name for d in self.dofs]
         if len(set(names)) != len(names):
             raise ConfigError(f"dofs: duplicate DOF names in {names}")
@@ -133,20 +137,25 @@ def load_profile(name_or_path: str) -> HandProfile:
 # ---------------------------------------------------------------------------
 
 
+# Glove angles are reported within +-180 deg; a calibration outside is a broken file.
+_DEG = (-180.0, 180.0, "deg")
+
+
 @dataclass
 class RetargetCalibration:
     glove_id: str = "default"
-    open_bend_deg: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)  # index..little
-    fist_bend_deg: tuple[float, float, float, float] = (90.0, 95.0, 95.0, 90.0)
-    thumb_bend_open_deg: float = 0.0
-    thumb_bend_closed_deg: float = 50.0
-    thumb_rot_open_deg: float = 0.0  # thumb alongside the index
-    thumb_rot_opposed_deg: float = 60.0  # thumb across the palm
-    pinch_start: float = 0.3  # pinch level where the override starts
-    pinch_full: float = 0.9  # pinch level where the pinch pose is reached (<= 1)
+    open_bend_deg: tuple[float, float, float, float] = bounded((0.0, 0.0, 0.0, 0.0), *_DEG)  # index..little
+    fist_bend_deg: tuple[float, float, float, float] = bounded((90.0, 95.0, 95.0, 90.0), *_DEG)
+    thumb_bend_open_deg: float = bounded(0.0, *_DEG)
+    thumb_bend_closed_deg: float = bounded(50.0, *_DEG)
+    thumb_rot_open_deg: float = bounded(0.0, *_DEG)  # thumb alongside the index
+    thumb_rot_opposed_deg: float = bounded(60.0, *_DEG)  # thumb across the palm
+    pinch_start: float = bounded(0.3, 0.0, 1.0)  # pinch level where the override starts
+    pinch_full: float = bounded(0.9, 0.0, 1.0)  # pinch level where the pinch pose is reached (<= 1)
     version: int = 1
 
     def validate(self) -> None:
+        check_fields(self)
         for i, (o, f) in enumerate(zip(self.open_bend_deg, self.fist_bend_deg)):
             if abs(f - o) < MIN_SPAN_DEG:
                 raise ConfigError(
@@ -269,8 +278,10 @@ class LowPass:
     """First-order low-pass per channel; alpha from the cutoff and each sample's dt."""
 
     def __init__(self, cutoff_hz: float = 10.0, reset_gap_s: float = 0.25):
-        if cutoff_hz <= 0:
-            raise ConfigError(f"cutoff_hz: must be > 0, got {cutoff_hz}")
+        if not (isinstance(cutoff_hz, (int, float)) and 0 < cutoff_hz <= 1000):  # also refuses NaN
+            raise ConfigError(f"cutoff_hz: {cutoff_hz!r} is out of range (allowed: 0 < cutoff_hz <= 1000 Hz)")
+        if not (isinstance(reset_gap_s, (int, float)) and 0 < reset_gap_s <= 10):
+            raise ConfigError(f"reset_gap_s: {reset_gap_s!r} is out of range (allowed: 0 < reset_gap_s <= 10 s)")
         self.cutoff_hz = cutoff_hz
         self.reset_gap_s = reset_gap_s
         self._y: list[float] | None = None

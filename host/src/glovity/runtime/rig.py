@@ -164,6 +164,9 @@ class Rig:
                 "writes": h.get("bus_writes"),
                 "fault": h["fault"],
                 "hand_lost": h["hand_lost"],
+                "health": h["hand_health"],
+                "losses": h["hand_losses"],
+                "recoveries": h["hand_recoveries"],
             },
             "wrench": {
                 "ft_port": self.ft.port,

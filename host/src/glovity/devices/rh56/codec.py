@@ -54,6 +54,10 @@ class Register:
     writable: bool = False
     lo: int = 0  # valid value range for writes
     hi: int = 1000
+    # Values a read reply may plausibly carry; a reply outside is dropped as corrupt
+    # (None: any value of the type). Wider than the manual's ranges on purpose: this only
+    # has to tell line noise that passed the 8-bit checksum from a hand's real readings.
+    plausible: tuple[int, int] | None = None
 
     @property
     def nbytes(self) -> int:
@@ -71,16 +75,17 @@ DEFAULT_SPEED_SET = Register("DEFAULT_SPEED_SET", 1032, N_DOF, 2, writable=True)
 DEFAULT_FORCE_SET = Register("DEFAULT_FORCE_SET", 1044, N_DOF, 2, writable=True, hi=1500)
 VOLTAGE = Register("VOLTAGE", 1472, 1, 2)
 POS_SET = Register("POS_SET", 1474, N_DOF, 2, signed=True, writable=True, lo=-1, hi=2000)
-ANGLE_SET = Register("ANGLE_SET", 1486, N_DOF, 2, signed=True, writable=True, lo=-1, hi=1000)
-FORCE_SET = Register("FORCE_SET", 1498, N_DOF, 2, signed=True, writable=True, lo=-1, hi=1000)
-SPEED_SET = Register("SPEED_SET", 1522, N_DOF, 2, signed=True, writable=True, lo=-1, hi=1000)
-POS_ACT = Register("POS_ACT", 1534, N_DOF, 2, signed=True)
-ANGLE_ACT = Register("ANGLE_ACT", 1546, N_DOF, 2, signed=True)
-FORCE_ACT = Register("FORCE_ACT", 1582, N_DOF, 2, signed=True)  # the ROS node casts to int16
-CURRENT = Register("CURRENT", 1594, N_DOF, 2, signed=True)
-ERROR = Register("ERROR", 1606, N_DOF, 1)
-STATUS = Register("STATUS", 1612, N_DOF, 1)
-TEMP = Register("TEMP", 1618, N_DOF, 1)
+ANGLE_SET = Register("ANGLE_SET", 1486, N_DOF, 2, signed=True, writable=True, lo=-1, hi=1000, plausible=(-1, 1000))
+FORCE_SET = Register("FORCE_SET", 1498, N_DOF, 2, signed=True, writable=True, lo=-1, hi=1000, plausible=(-1, 1500))
+SPEED_SET = Register("SPEED_SET", 1522, N_DOF, 2, signed=True, writable=True, lo=-1, hi=1000, plausible=(-1, 1000))
+POS_ACT = Register("POS_ACT", 1534, N_DOF, 2, signed=True, plausible=(-100, 2100))
+ANGLE_ACT = Register("ANGLE_ACT", 1546, N_DOF, 2, signed=True, plausible=(-50, 1050))
+# Signed (the ROS node casts to int16); 0..1000 g (thumb 1500) in the manual, negative with a sensor offset.
+FORCE_ACT = Register("FORCE_ACT", 1582, N_DOF, 2, signed=True, plausible=(-1500, 3000))
+CURRENT = Register("CURRENT", 1594, N_DOF, 2, signed=True, plausible=(-500, 2000))
+ERROR = Register("ERROR", 1606, N_DOF, 1)  # unknown bits are reported, not dropped
+STATUS = Register("STATUS", 1612, N_DOF, 1, plausible=(0, 7))
+TEMP = Register("TEMP", 1618, N_DOF, 1, plausible=(0, 150))
 
 REGISTERS: dict[str, Register] = {
     r.name: r
@@ -336,6 +341,88 @@ class FrameParser:
             self.frames += 1
             del buf[:total]
         return out
+
+
+@dataclass(frozen=True)
+class Expect:
+    """What the reply to the outstanding request must look like: the hand id, the command and
+    the register address of the request, a payload length in ``payload_len`` (inclusive), and
+    for reads of a known register, values within its plausible range."""
+
+    hand_id: int
+    cmd: int
+    addr: int
+    payload_len: tuple[int, int]
+    reg: Register | None = None
+    what: str = ""
+
+    @staticmethod
+    def read(hand_id: int, reg: Register) -> Expect:
+        return Expect(hand_id, CMD_READ, reg.addr, (reg.nbytes, reg.nbytes), reg, f"read {reg.name}")
+
+    @staticmethod
+    def ack(hand_id: int, addr: int, nbytes_written: int, ack_len: int | None = None, what: str = "") -> Expect:
+        """The write acknowledge. Its layout is UNCONFIRMED: with ``ack_len`` (total frame bytes)
+        its payload has exactly ``ack_len - 8`` bytes, otherwise 0 up to the bytes written (an echo)."""
+        if ack_len is not None:
+            n = max(0, ack_len - FRAME_OVERHEAD)
+            return Expect(hand_id, CMD_WRITE, addr, (n, n), None, what)
+        return Expect(hand_id, CMD_WRITE, addr, (0, max(1, nbytes_written)), None, what)
+
+    def mismatch(self, frame: Frame) -> str | None:
+        """Why `frame` does not answer this request ("id", "cmd", "addr", "length", "values"), or None."""
+        if frame.hand_id != self.hand_id:
+            return "id"
+        if frame.cmd != self.cmd:
+            return "cmd"
+        if frame.addr != self.addr:
+            return "addr"
+        lo, hi = self.payload_len
+        if not lo <= len(frame.payload) <= hi:
+            return "length"
+        reg = self.reg
+        if reg is not None and reg.plausible is not None:
+            vlo, vhi = reg.plausible
+            if any(not vlo <= v <= vhi for v in decode_values(reg, frame.payload)):
+                return "values"
+        return None
+
+
+class ReplyMatcher:
+    """The reply path of one transaction: parse the reply stream and return only the frame that
+    answers the outstanding request (`Expect`). Frames with a good checksum that answer something
+    else (another id, command, register or length, or impossible values: an 8-bit checksum passes
+    1 in 256 corrupt frames) are dropped and counted in `mismatched` by reason. Pure: no I/O, no clock.
+    """
+
+    def __init__(self, fixed_len: dict[int, int] | None = None):
+        self.parser = FrameParser(REPLY_HEADER, fixed_len=fixed_len)
+        self.expect: Expect | None = None
+        self.mismatched: dict[str, int] = {"id": 0, "cmd": 0, "addr": 0, "length": 0, "values": 0}
+        self.accepted = 0
+
+    def start(self, expect: Expect) -> None:
+        """A new request went out: forget the bytes of the previous one."""
+        self.parser.reset()
+        self.expect = expect
+
+    def feed(self, data: bytes | bytearray | memoryview) -> Frame | None:
+        """The reply, once it is complete; None until then (and after it, until the next start())."""
+        if self.expect is None:
+            return None
+        for frame in self.parser.feed(data):
+            reason = self.expect.mismatch(frame)
+            if reason is None:
+                self.expect = None
+                self.accepted += 1
+                return frame
+            self.mismatched[reason] += 1
+        return None
+
+    @property
+    def dropped(self) -> int:
+        """Frames with a good checksum that did not answer the request."""
+        return sum(self.mismatched.values())
 
 
 def parse_frame(data: bytes, header: bytes = REPLY_HEADER) -> Frame:

@@ -10,8 +10,14 @@ reaches FORCE_SET the actuator stops (STATUS 3 "force reached").
 
 Faults for tests: `inject_error` sets ERROR bits (the DOF stops, STATUS 7),
 `drop_replies(n)` swallows the next n replies, `corrupt_replies(n)` sends the
-next n with a wrong checksum. CLEAR_ERROR (1004) clears every bit except
-over-temperature, as the manual says.
+next n with a wrong checksum, `stall()` stops answering until `stall(False)`.
+CLEAR_ERROR (1004) clears every bit except over-temperature, as the manual says.
+From the twin harness: `unplug()` / `replug()` (the replugged hand is power-cycled:
+its *_SET registers are back at their defaults, the fingers stay where they were)
+and `inject_garbage(n)`.
+
+Constructor parameters are checked like a config: a bad one raises ConfigError
+naming the parameter and its allowed values.
 
 ``wire_time=True`` delays each reply by the time request and reply take on a
 real 115 200 bps line, so bus-rate figures measured on the twin are close to
@@ -28,6 +34,7 @@ from dataclasses import dataclass, field
 
 from glovity.devices.rh56 import codec as c
 from glovity.devices.twinport import Twin
+from glovity.errors import ConfigError
 
 log = logging.getLogger(__name__)
 
@@ -73,6 +80,8 @@ class RH56TwinStats:
     other_id: int = 0
     dropped_replies: int = 0
     corrupted_replies: int = 0
+    stalled_requests: int = 0  # requests left unanswered by stall()
+    power_cycles: int = 0  # replug() after unplug()
     write_log: list = field(default_factory=list)  # (t, addr, values) of the last writes
 
 
@@ -93,6 +102,7 @@ class RH56Twin(Twin):
         processing_s: float = 0.0,
         temperature_c: int = 35,
     ):
+        _check_params(hand_id, baud, ack_payload, baud_register, processing_s, temperature_c)
         super().__init__()
         self.hand_id = hand_id
         self.baud = baud
@@ -113,6 +123,7 @@ class RH56Twin(Twin):
         self._parser = c.FrameParser(c.REQUEST_HEADER)
         self._drop = 0
         self._corrupt = 0
+        self._stalled = False
         self._last_t: float | None = None
         self.stats = RH56TwinStats()
 
@@ -137,6 +148,29 @@ class RH56Twin(Twin):
         with self._lock:
             self._corrupt += n
 
+    # -- fault injection (besides the harness's unplug/replug/inject_garbage) -----------
+    def stall(self, on: bool = True) -> None:
+        """Stop answering (requests are still read and dropped) until stall(False)."""
+        with self._lock:
+            self._stalled = bool(on)
+
+    def on_replug(self) -> None:
+        """Power-cycled: the *_SET registers are back at their defaults and half-received bytes
+        are gone; the fingers stay where they were (a motor without power does not move)."""
+        with self._lock:
+            for i, d in enumerate(self._dofs):
+                d.actuator = d.angle
+                d.force_g = 0.0
+                d.error &= c.ERR_OVER_TEMP  # a hot motor is still hot
+                self._angle_set[i] = round(d.angle)
+            self._speed = [1000] * c.N_DOF
+            self._force_set = [1000] * c.N_DOF
+            self._drop = self._corrupt = 0
+            self._last_t = None
+            self._parser.reset()
+            self.stats.power_cycles += 1
+
+    # ------------------------------------------------------------------------------
     def angle_set(self) -> tuple[int, ...]:
         with self._lock:
             return tuple(self._angle_set)
@@ -212,6 +246,9 @@ class RH56Twin(Twin):
             if reply is None:
                 continue
             with self._lock:
+                if self._stalled:
+                    self.stats.stalled_requests += 1
+                    continue
                 if self._drop > 0:
                     self._drop -= 1
                     self.stats.dropped_replies += 1
@@ -309,3 +346,19 @@ class RH56Twin(Twin):
         if addr == c.HAND_ID.addr:
             self.hand_id = data[0]
         return True
+
+
+def _check_params(hand_id, baud, ack_payload, baud_register, processing_s, temperature_c) -> None:
+    """The twin's constructor checks (a bad value names the parameter and what is allowed)."""
+    if isinstance(hand_id, bool) or not isinstance(hand_id, int) or not 1 <= hand_id <= 254:
+        raise ConfigError(f"hand_id: {hand_id!r} is out of range (allowed: 1..254)")
+    if baud not in c.BAUD_CODES.values():
+        raise ConfigError(f"baud: {baud!r} is not one the RH56 supports ({', '.join(map(str, c.BAUD_CODES.values()))})")
+    if len(bytes(ack_payload)) > 0xFF - 3:
+        raise ConfigError(f"ack_payload: {len(bytes(ack_payload))} bytes do not fit one frame (allowed: 0..252)")
+    if baud_register not in (1001, 1002):
+        raise ConfigError(f"baud_register: {baud_register!r} must be 1001 or 1002")
+    if not (isinstance(processing_s, (int, float)) and 0.0 <= processing_s <= 1.0):
+        raise ConfigError(f"processing_s: {processing_s!r} is out of range (allowed: 0..1 s)")
+    if isinstance(temperature_c, bool) or not isinstance(temperature_c, int) or not 0 <= temperature_c <= 100:
+        raise ConfigError(f"temperature_c: {temperature_c!r} is out of range (allowed: 0..100 C)")
