@@ -1,33 +1,27 @@
-"""RH56 driver and bus scheduler against the RH56 twin over a real pseudo-terminal."""
+"""RH56 driver against the RH56 twin over a real pseudo-terminal: transactions, reply matching,
+exclusive port, device identification, faults of one transaction."""
 
-import time
+import math
+import struct
+from types import SimpleNamespace
 
 import pytest
-from hypothesis import given, settings
-from hypothesis import strategies as st
+from rh56_support import wait_for
 
 from glovity.config import from_mapping
+from glovity.devices import usb
+from glovity.devices.health import LinkState
 from glovity.devices.rh56 import codec as c
-from glovity.devices.rh56.bus import FrameClock, HandBus, HandBusConfig
 from glovity.devices.rh56.driver import (
     RH56,
     RH56ChecksumError,
     RH56Config,
+    RH56PortLost,
     RH56Timeout,
     RH56WriteRejected,
 )
 from glovity.devices.rh56.twin import RH56Twin, VirtualObject
-from glovity.errors import ConfigError, DeviceNotFound
-
-
-def wait_for(pred, timeout_s=3.0, period_s=0.01):
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        v = pred()
-        if v:
-            return v
-        time.sleep(period_s)
-    return pred()
+from glovity.errors import ConfigError, DeviceBusy, DeviceNotFound
 
 
 @pytest.fixture
@@ -58,14 +52,15 @@ def test_set_angles_clamps_out_of_range_commands(hand, twin):
 
 
 def test_fingers_move_toward_the_set_angle_at_the_set_speed(hand, twin):
+    # Regression (failed under load): the angle reads 0 a little before the motion ends, so
+    # STATUS could still say "grasping" (1); wait for both instead of sleeping.
     hand.set_speed([1000, 1000, 1000, 1000, 250, 1000])
     hand.set_angles([0] * 6)
-    time.sleep(0.3)
-    a = hand.read_angles()
-    # 1000 units in ~0.8 s at speed 1000: partly closed after 0.3 s, the slow thumb less so.
-    assert 0 < a[0] < 1000 and a[4] > a[0]
-    assert wait_for(lambda: hand.read_angles()[0] == 0, 2.0)
-    assert hand.read_status()[0] == 2
+    a = wait_for(lambda: (lambda v: v if v[0] < 1000 else None)(hand.read_angles()))
+    # 1000 units in ~0.8 s at speed 1000: under way, and the thumb at a quarter of the speed is behind.
+    assert a[0] < 1000 and a[4] > a[0]
+    assert wait_for(lambda: hand.read_angles()[0] == 0 and hand.read_status()[0] == 2)
+    assert hand.read_angles()[4] < 1000  # the slow thumb is moving too, later
 
 
 def test_cylinder_stops_the_fingers_and_force_rises_while_the_command_keeps_closing(hand, twin):
@@ -160,6 +155,12 @@ def test_fire_and_forget_writes_do_not_confuse_the_next_read(twin):
 
 
 def test_config_errors_name_the_field():
+    with pytest.raises(ConfigError, match=r"hand_id: 999 is out of range \(allowed: 1\.\.254\)"):
+        RH56Config(hand_id=999)
+    with pytest.raises(ConfigError, match=r"timeout_s: must be a finite number"):
+        from_mapping(RH56Config, {"timeout_s": float("nan")})
+    with pytest.raises(ConfigError, match=r"timeout_s: 30.0 is out of range \(allowed: 0\.005\.\.0\.5 s\)"):
+        from_mapping(RH56Config, {"timeout_s": 30})
     with pytest.raises(ConfigError, match="baud"):
         from_mapping(RH56Config, {"baud": 9600})
     with pytest.raises(ConfigError, match="ack_len"):
@@ -177,60 +178,104 @@ def test_no_adapter_found_says_what_to_do(monkeypatch):
         RH56(RH56Config()).connect()
 
 
-# -- bus scheduler ---------------------------------------------------------------
+def _usb(dev, vid, pid, serial):
+    return SimpleNamespace(device=dev, vid=vid, pid=pid, serial_number=serial)
 
 
-def test_bus_writes_every_cycle_and_interleaves_force_reads(hand, twin):
-    with HandBus(hand, HandBusConfig(ramp_s=0, idle_period_s=0.005)) as bus:
-        bus.command([700] * 6)
-        assert wait_for(lambda: bus.stats["force_reads"] >= 20)
-        s = bus.stats
-    assert twin.angle_set() == (700,) * 6
-    # One read per written cycle; forces take every other read.
-    assert s["writes"] >= 20
-    assert s["force_reads"] >= s["writes"] // 2 - 2
-    assert bus.feedback().forces_g == (0,) * 6
-    assert bus.feedback().status is not None and bus.feedback().error == (0,) * 6
+def test_without_a_port_the_hand_is_the_adapter_assigned_to_role_rh56_among_look_alike_ftdi_ones(twin, monkeypatch):
+    import serial.tools.list_ports as lp
+
+    # The full rig: the U2D2, the FT300's and the RH56's adapters all carry FTDI ids.
+    rig = [
+        _usb("/dev/ttyUSB0", 0x0403, 0x6014, "U2D2A"),
+        _usb("/dev/ttyUSB1", 0x0403, 0x6001, "FT300B"),
+        _usb(twin.path, 0x0403, 0x6001, "RH56C"),
+    ]
+    monkeypatch.setattr(lp, "comports", lambda: list(rig))
+    with pytest.raises(DeviceNotFound, match="more than one adapter could be the Inspire RH56.*ports --assign"):
+        RH56(RH56Config()).connect()
+    usb.save_assignments({"forearm": {"serial": "U2D2A"}, "ft300": {"serial": "FT300B"}, "rh56": {"serial": "RH56C"}})
+    with RH56(RH56Config()) as h:
+        assert h.port == twin.path and h.read_angles() == (1000,) * 6
 
 
-def test_bus_ramps_the_first_command_from_the_measured_angles(hand, twin):
-    with HandBus(hand, HandBusConfig(ramp_s=1.0)) as bus:
-        bus.command([0] * 6)
-        time.sleep(0.15)
-        early = twin.angle_set()[0]
-        assert wait_for(lambda: twin.angle_set() == (0,) * 6, 3.0)
-    assert 300 < early < 1000
+def test_a_second_opener_in_the_same_program_is_refused_and_the_first_keeps_working(hand, twin):
+    with pytest.raises(DeviceBusy, match=f"port {twin.path} is already open in this program"):
+        RH56(RH56Config(port=twin.path)).connect()
+    assert hand.read_angles() == (1000,) * 6
 
 
-def test_error_bits_make_the_bus_hold_the_last_safe_command_until_cleared(hand, twin):
-    with HandBus(hand, HandBusConfig(ramp_s=0, idle_period_s=0.005)) as bus:
-        bus.command([600] * 6)
-        assert wait_for(lambda: twin.angle_set() == (600,) * 6)
-        twin.inject_error(2, c.ERR_OVER_CURRENT)
-        assert wait_for(lambda: bus.feedback().holding)
-        fault = bus.feedback().fault
-        assert "over-current" in fault and twin.path in fault and "hand id 1" in fault
-        assert "clear" in fault
-        for _ in range(10):
-            bus.command([100] * 6)
-            time.sleep(0.01)
-        assert twin.angle_set() == (600,) * 6  # still the last safe command
-        bus.clear_fault()
-        assert wait_for(lambda: not bus.feedback().holding)
-        bus.command([100] * 6)
-        assert wait_for(lambda: twin.angle_set() == (100,) * 6)
+def test_settings_out_of_range_are_refused_naming_the_dof_and_never_clamped(hand, twin):
+    # Regression: force_threshold_g -5 was clamped to 0 and written: the hand kept it.
+    with pytest.raises(ConfigError, match=r"force_threshold_g\[little\]: -5 is out of range \(allowed: 1\.\.1000 g\)"):
+        hand.set_force_threshold(-5)
+    with pytest.raises(ConfigError, match=r"speed\[thumb_bend\]: nan is out of range"):
+        hand.set_speed([1000, 1000, 1000, 1000, math.nan, 1000])
+    with pytest.raises(ConfigError, match=r"speed\[little\]: 0 is out of range \(allowed: 1\.\.1000\)"):
+        hand.set_speed(0)
+    assert twin.stats.write_log == []  # nothing was written
 
 
-def test_bus_marks_the_hand_lost_after_consecutive_failures_and_recovers(hand, twin):
-    cfg = HandBusConfig(ramp_s=0, idle_period_s=0.005, max_consecutive_failures=3)
-    hand.config.timeout_s = 0.02
-    with HandBus(hand, cfg) as bus:
-        bus.command([800] * 6)
-        twin.drop_replies(8)
-        assert wait_for(lambda: bus.feedback().lost)
-        assert "no reply" in bus.feedback().fault
-        assert wait_for(lambda: not bus.feedback().lost)
-        assert bus.stats["RH56Timeout"] >= 3
+def test_a_nan_angle_leaves_that_dof_unchanged_and_the_others_follow(hand, twin):
+    assert hand.set_angles([500, math.nan, math.inf, 500, 500, 500]) == (500, -1, -1, 500, 500, 500)
+    assert twin.angle_set() == (500, 1000, 1000, 500, 500, 500)
+
+
+# -- replies are checked against the request that asked for them -----------------------
+
+
+class DecoyTwin(RH56Twin):
+    """Before each reply, sends a frame with a good checksum that answers something else."""
+
+    decoy: bytes = b""
+    replace = False  # True: the decoy instead of the reply
+
+    def send(self, data):
+        return super().send(self.decoy if self.replace else self.decoy + data)
+
+
+DECOYS = {
+    "id": c.build_reply(2, c.CMD_READ, c.ANGLE_ACT.addr, bytes(12)),
+    "cmd": c.build_reply(1, c.CMD_WRITE, c.ANGLE_ACT.addr, bytes(12)),
+    "addr": c.build_reply(1, c.CMD_READ, c.FORCE_ACT.addr, bytes(12)),
+    "length": c.build_reply(1, c.CMD_READ, c.ANGLE_ACT.addr, bytes(10)),
+    # right id, command, register and length, but an angle no hand reports (noise that passed the checksum)
+    "values": c.build_reply(1, c.CMD_READ, c.ANGLE_ACT.addr, struct.pack("<6h", 0, 0, 0, 0, 0, 30000)),
+}
+
+
+@pytest.mark.parametrize("reason", sorted(DECOYS))
+def test_a_reply_that_answers_another_request_is_dropped_and_counted_never_acted_on(reason):
+    with DecoyTwin(wire_time=False) as t:
+        with RH56(RH56Config(port=t.path)) as h:
+            t.set_object(None)
+            t.decoy = DECOYS[reason]
+            assert h.read_angles() == (1000,) * 6  # the real reply, after the decoy
+            assert h.counters[f"dropped_replies_{reason}"] == 1
+            t.replace = True
+            with pytest.raises(RH56Timeout, match="frame\\(s\\) that answer something else"):
+                h.read_angles()
+            assert h.counters[f"dropped_replies_{reason}"] == 2
+
+
+def test_the_port_vanishing_is_port_lost_naming_the_port_and_the_health_says_lost():
+    t2 = RH56Twin(wire_time=False)
+    t2.use_stable_path()
+    with t2:
+        h = RH56(RH56Config(port=t2.path))
+        h.connect()
+        assert h.health.state is LinkState.OK
+        t2.unplug()
+        with pytest.raises(RH56PortLost, match=f"on {t2.path}.*unplugged") as ei:
+            h.read_angles()
+        assert not h.is_connected
+        snap = h.health.snapshot()
+        assert snap.state is LinkState.LOST and snap.message == str(ei.value) and snap.port == t2.path
+        t2.replug()
+        assert h.reopen() == (0,) * 6 and h.health.state is LinkState.OK
+        assert h.read_angles() == (1000,) * 6
+        h.close()
+        assert h.health.state is LinkState.CLOSED
 
 
 def test_hand_monitor_cli_prints_one_json_object_per_poll(capsys):
@@ -262,137 +307,3 @@ def test_twin_rh56_cli_prints_port_baud_and_hand_id_then_serves():
     finally:
         proc.send_signal(signal.SIGINT)
         assert proc.wait(timeout=10) == 0
-
-
-# -- read placement: FrameClock (injected times, no wall clock) ---------------------
-
-P = 0.010  # 100 Hz glove
-WRITE_END = 0.0028  # a write ends about 2.8 ms after the frame arrives
-READ_S = 0.0026
-
-
-def steady_clock(n=50, delay_s=0.0005, **kw):
-    """FrameClock fed n frames sampled on the grid and all delivered delay_s after sampling."""
-    fc = FrameClock(**kw)
-    for k in range(n):
-        fc.note_frame(k * P, 100.0 + k * P + delay_s)
-    return fc
-
-
-def test_next_frame_is_predicted_one_device_period_after_the_newest_plus_the_fastest_transport():
-    fc = FrameClock()
-    for k, extra in enumerate([0.0003, 0.0, 0.0012, 0.0005] * 10):
-        fc.note_frame(k * P, 100.0 + k * P + 0.0004 + extra)
-    assert fc.period_s == pytest.approx(P)
-    assert fc.offset_s == pytest.approx(100.0004)
-    assert fc.next_arrival_s() == pytest.approx(100.0 + 40 * P + 0.0004)
-
-
-def test_a_read_after_a_frame_that_came_late_is_deferred_because_the_next_one_comes_on_time():
-    fc = steady_clock()
-    # Frame 50 is held up 4.5 ms on the way in; frame 51 will still be sampled on time.
-    arrival = 100.0 + 50 * P + 0.0005 + 0.0045
-    fc.note_frame(50 * P, arrival)
-    assert fc.next_arrival_s() == pytest.approx(100.0 + 51 * P + 0.0005)
-    # The read would end 5.4 ms after the late arrival, past the next frame (5.5 ms, less margin).
-    # (Predicting from the arrivals, next = arrival + 10 ms, would have started it.)
-    assert not fc.read_fits(arrival + WRITE_END, READ_S)
-    # After an on-time frame the same read fits.
-    on_time = 100.0 + 51 * P + 0.0005
-    fc.note_frame(51 * P, on_time)
-    assert fc.read_fits(on_time + WRITE_END, READ_S)
-
-
-def test_a_late_glove_sample_does_not_shift_the_grid_the_next_sample_comes_on():
-    fc = steady_clock()
-    fc.note_frame(50 * P + 0.004, 100.0 + 50 * P + 0.004 + 0.0005)  # firmware loop 4 ms late
-    assert fc.next_arrival_s() == pytest.approx(100.0 + 51 * P + 0.0005)
-
-
-def test_read_fits_only_when_it_ends_margin_before_the_predicted_frame():
-    fc = steady_clock(margin_s=0.0003)
-    nxt = fc.next_arrival_s()
-    assert fc.read_fits(nxt - READ_S - 0.0003 - 1e-5, READ_S)
-    assert not fc.read_fits(nxt - READ_S - 0.0003 + 1e-5, READ_S)
-    assert not fc.read_fits(nxt + 0.001, READ_S)  # the frame is overdue: keep the bus free
-
-
-def test_frames_that_come_early_against_the_prediction_widen_the_margin():
-    fc = steady_clock(n=200)
-    nxt = fc.next_arrival_s()
-    assert fc.early_s == 0.0 and fc.read_fits(nxt - READ_S - 0.0004, READ_S)
-    # The glove's clock runs 3 % fast against the host's: each frame arrives 0.3 ms earlier
-    # than its device time and the fastest transport seen so far predict.
-    for k in range(200, 300):
-        fc.note_frame(k * P, 100.0 + 200 * P + (k - 200) * P * 0.97 + 0.0005)
-    assert fc.early_s == pytest.approx(0.0003, abs=1e-5)
-    nxt = fc.next_arrival_s()
-    assert not fc.read_fits(nxt - READ_S - 0.0004, READ_S)
-    assert fc.read_fits(nxt - READ_S - 0.0003 - 0.00031, READ_S)
-
-
-def test_unknown_timing_leaves_room_for_reads_and_a_device_clock_step_back_starts_over():
-    fc = FrameClock()
-    assert fc.read_fits(0.0, READ_S)
-    fc.note_frame(0.0, 5.0)
-    assert fc.next_arrival_s() is None  # one frame: no period yet
-    fc = steady_clock()
-    fc.note_frame(0.001, 200.0)  # the glove rebooted: its clock restarted
-    assert fc.next_arrival_s() is None and fc.read_fits(200.0, READ_S)
-
-
-@settings(max_examples=200, deadline=None)
-@given(delays=st.lists(st.floats(0.0, 0.008), min_size=10, max_size=300), next_extra=st.floats(0.0, 0.008))
-def test_a_frame_no_faster_than_the_transport_already_seen_never_arrives_before_its_prediction(delays, next_extra):
-    fc = FrameClock(window=1000)
-    for k, d in enumerate(delays):
-        fc.note_frame(k * P, 50.0 + k * P + d)
-    n = len(delays)
-    arrival = 50.0 + n * P + min(delays) + next_extra
-    assert fc.next_arrival_s() <= arrival + 1e-9
-
-
-def test_bus_learns_the_glove_period_from_the_device_clock_not_the_arrivals(hand, twin):
-    with HandBus(hand, HandBusConfig(ramp_s=0)) as bus:
-        for k in range(30):
-            # Arrivals bunch up irregularly; the device times are on a 5 ms grid.
-            bus.command([500] * 6, source_t_s=time.monotonic(), device_t_s=k * 0.005)
-            time.sleep(0.002 if k % 3 else 0.012)
-        assert wait_for(lambda: bus.clock.frames == 30)
-        assert bus.clock.period_s == pytest.approx(0.005)
-
-
-def test_bus_config_rejects_bad_read_margins_naming_the_field():
-    for field_, value in (("read_margin_s", -0.001), ("early_quantile", 1.5), ("clock_window", 2)):
-        with pytest.raises(ConfigError, match=field_):
-            HandBusConfig(**{field_: value}).validate()
-
-
-def test_a_command_to_an_idle_bus_is_written_on_the_callers_thread_before_it_returns(hand, twin):
-    with HandBus(hand, HandBusConfig(ramp_s=0, idle_period_s=1.0)) as bus:
-        bus.command([400] * 6)
-        assert wait_for(lambda: twin.angle_set() == (400,) * 6)
-        assert wait_for(lambda: bus._parked and not bus._claimed)  # read done, bus thread waiting
-        before = bus.stats.get("caller_writes", 0)
-        bus.command([300] * 6)
-        # No hand-off to the bus thread: the hand has the command when command() returns.
-        assert twin.angle_set() == (300,) * 6
-        assert bus.stats["caller_writes"] == before + 1
-        assert bus.feedback().commanded == (300,) * 6
-        # The bus thread still places the read after that write.
-        reads = bus.stats["hand_tx_frames"]
-        assert wait_for(lambda: bus.stats["hand_tx_frames"] > reads)
-
-
-def test_a_command_written_on_the_callers_thread_while_a_fault_holds_keeps_the_safe_command(hand, twin):
-    with HandBus(hand, HandBusConfig(ramp_s=0, idle_period_s=0.01)) as bus:
-        bus.command([600] * 6)
-        assert wait_for(lambda: twin.angle_set() == (600,) * 6)
-        twin.inject_error(1, c.ERR_STALL)
-        assert wait_for(lambda: bus.feedback().holding)
-        before = bus.stats.get("caller_writes", 0)
-        for _ in range(20):
-            wait_for(lambda: bus._parked and not bus._claimed, 0.5, 0.001)
-            bus.command([50] * 6)
-        assert bus.stats["caller_writes"] > before
-        assert twin.angle_set() == (600,) * 6

@@ -243,12 +243,13 @@ class RH56:
         with self._lock:
             if self._ser is None:
                 raise RH56Error(f"{self.where()}: not connected; call connect() first")
-            for _ in range(attempts):
+            for attempt in range(attempts):
+                if attempt:
+                    self._count("retries")
                 try:
                     return self._once(request, expect, wait_reply)
                 except (RH56Timeout, RH56ChecksumError) as exc:
                     last = exc
-                    self._count("retries")
                 except TRANSPORT_ERRORS as exc:
                     self._drop_port()
                     raise self._lost(exc, expect.what) from exc
