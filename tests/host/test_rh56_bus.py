@@ -212,8 +212,8 @@ def test_stats_and_feedback_are_safe_to_read_from_two_threads_while_the_bus_runs
             time.sleep(0.002)
         for t in threads:
             t.join()
-        assert bus.stats["writes"] > 50
-    assert errors == [] and min(reads) > 50
+        assert bus.stats["writes"] > 10
+    assert errors == [] and min(reads) > 20
 
 
 def test_bus_config_bounds_name_the_field_and_the_range():

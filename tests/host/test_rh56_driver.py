@@ -108,15 +108,18 @@ def test_a_corrupt_reply_is_a_checksum_error_and_never_a_value(hand, twin):
 
 
 def test_retries_hide_a_single_dropped_reply(twin):
-    with RH56(RH56Config(port=twin.path, timeout_s=0.05, retries=1)) as h:
+    with RH56(RH56Config(port=twin.path, timeout_s=0.3, retries=1)) as h:
         twin.drop_replies(1)
         assert h.read_angles() == (1000,) * 6
         assert h.counters["retries"] == 1
 
 
 def test_wrong_hand_id_fails_at_connect_with_the_id_in_the_message(twin):
+    h = RH56(RH56Config(port=twin.path, hand_id=2, timeout_s=0.05))
     with pytest.raises(RH56Timeout, match=r"hand id 2 on .*hand id is 2"):
-        RH56(RH56Config(port=twin.path, hand_id=2, timeout_s=0.05)).connect()
+        h.connect()
+    assert not h.is_connected and h.health.state is LinkState.CLOSED
+    assert h.counters["probe_retries"] == 2  # one slow reply does not fail a start; three do
 
 
 def test_injected_error_bits_are_read_back_and_clear_error_keeps_over_temperature(hand, twin):

@@ -97,13 +97,16 @@ class PtyPort:
                 pass
 
     def close(self) -> None:
-        for fd in (self._master, self._slave):
+        # Mark closed before the fds go, so the twin thread that finds its fd closed under it
+        # (unplug() from another thread) sees is_open False and does not take it for a crash.
+        fds = (self._master, self._slave)
+        self._master = self._slave = None
+        for fd in fds:
             if fd is not None:
                 try:
                     os.close(fd)
                 except OSError:
                     pass
-        self._master = self._slave = None
 
 
 class Twin:

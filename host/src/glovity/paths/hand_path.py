@@ -99,9 +99,11 @@ class HandPath:
         self.haptics_sent = 0
         self.haptics_errors = 0
         self._t_start: float | None = None
-        self._wake = threading.Event()  # a health change: send the duty now
+        self._wake = threading.Event()  # a health change: re-evaluate the duty now
+        # compute + send of a duty is atomic against the health listener's all-off, so a duty
+        # computed just before a fault cannot be sent after the all-off
+        self._send_lock = threading.Lock()
         self._health = bus.health
-        self._health.add_listener(self._on_health)
         self.bus.add_setup(self._write_settings)
         self.final_health: HealthSnapshot | None = None
         # When the ERMs were last sent off because the hand's health left OK: (health since_s, sent at)
@@ -120,7 +122,13 @@ class HandPath:
         if self._running:
             return
         self.final_health = None
-        self.bus.start()
+        self._unsafe_since = None
+        self._health.add_listener(self._on_health)
+        try:
+            self.bus.start()
+        except BaseException:
+            self._health.remove_listener(self._on_health)
+            raise
         self._running = True
         self._t_start = time.monotonic()
         if not self._listening:
@@ -136,12 +144,14 @@ class HandPath:
         if self._listening and remove is not None:
             remove(self._on_glove)
             self._listening = False
+        self._health.remove_listener(self._on_health)
         self._stop.set()
         self._wake.set()
         if self._thread is not None:
             self._thread.join(timeout=2.0)
             self._thread = None
-        self._send(OFF)
+        with self._send_lock:
+            self._send(OFF)
         if self.final_health is None:
             self.final_health = self._health.snapshot()  # before close() turns it CLOSED
         self.bus.stop()
@@ -168,8 +178,21 @@ class HandPath:
 
     # -- hand -> glove -----------------------------------------------------------
     def _on_health(self, snap: HealthSnapshot) -> None:
-        # On the thread that changed the health (the bus or the glove reader): only wake ours.
+        # On the thread that saw the fault (the bus thread, or the glove reader when its write
+        # failed): send all-off right here rather than wait for the haptics thread to be scheduled.
+        if snap.state is not LinkState.OK and self._running:
+            with self._send_lock:
+                self._send(OFF)
+                self._note_safe(snap)
         self._wake.set()
+
+    def _note_safe(self, snap: HealthSnapshot) -> None:
+        """Remember when the first all-off of a not-OK episode went out (called under _send_lock)."""
+        if snap.state is LinkState.OK:
+            self._unsafe_since = None
+        elif self._unsafe_since is None and self.last_duty == OFF:
+            self._unsafe_since = snap.since_s
+            self.last_safe = (snap.since_s, time.monotonic())
 
     def duty_now(self, now_s: float | None = None) -> tuple[float, ...]:
         """ERM duties to send now: from the newest forces, or all off if the glove is stale or
@@ -201,14 +224,10 @@ class HandPath:
         nxt = time.monotonic()
         while not self._stop.is_set():
             self._wake.clear()
-            snap = self._health.snapshot()
-            duty = self.duty_now()
-            self._send(duty)
-            if snap.state is LinkState.OK:
-                self._unsafe_since = None
-            elif self._unsafe_since is None and self.last_duty == OFF:  # the first all-off of this episode
-                self._unsafe_since = snap.since_s
-                self.last_safe = (snap.since_s, time.monotonic())
+            with self._send_lock:
+                snap = self._health.snapshot()
+                self._send(self.duty_now())
+                self._note_safe(snap)
             nxt += period
             delay = nxt - time.monotonic()
             if delay < -period:

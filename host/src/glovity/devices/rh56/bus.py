@@ -304,7 +304,7 @@ class HandBus:
             return
         if not self.hand.is_connected:
             self.hand.connect()
-        angles = self.hand.read_angles()
+        angles = self.hand.probe(self.hand.read_angles)
         for fn in self._setup:
             fn(self.hand)
         now = time.monotonic()

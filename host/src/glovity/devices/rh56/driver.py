@@ -152,7 +152,7 @@ class RH56:
         self.health.set_port(port)
         self._open()
         try:
-            errors = self.read_error()  # probe: the hand answers on this id and baud
+            errors = self.probe(self.read_error)  # the hand answers on this id and baud
         except RH56Error:
             self.close()
             raise
@@ -194,7 +194,7 @@ class RH56:
             self._drop_port()
         self._open()
         try:
-            errors = self.read_error()
+            errors = self.probe(self.read_error)
         except RH56Error:
             with self._lock:
                 self._drop_port()
@@ -202,6 +202,19 @@ class RH56:
         if mark_ok:
             self.health.ok()
         return errors
+
+    def probe(self, read, attempts: int = 3):
+        """`read()` with up to `attempts` tries on a timeout or bad checksum: for the first
+        transaction after opening, where one slow or garbled reply must not fail the start.
+        A port failure is never retried."""
+        for k in range(attempts):
+            try:
+                return read()
+            except (RH56Timeout, RH56ChecksumError):
+                if k == attempts - 1:
+                    raise
+                self._count("probe_retries")
+        raise AssertionError("unreachable")  # pragma: no cover
 
     def _drop_port(self) -> None:
         ser, self._ser = self._ser, None
