@@ -5,6 +5,7 @@ import json
 import time
 
 import pytest
+from rh56_support import wait_for
 
 from glovity.devices.glove.link import GloveLink, GloveLinkConfig
 from glovity.devices.glove.twin import GloveTwin
@@ -16,15 +17,6 @@ from glovity.paths.retarget import RetargetCalibration, Retargeter, load_calibra
 
 PROFILE = load_profile("rh56_right")
 POSE = (PROFILE.pinch_pose["index"], PROFILE.pinch_pose["thumb_bend"], PROFILE.pinch_pose["thumb_rotation"])
-
-
-def wait_for(pred, timeout_s=5.0):
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if pred():
-            return True
-        time.sleep(0.02)
-    return bool(pred())
 
 
 @pytest.fixture
@@ -64,7 +56,9 @@ def test_squeezing_the_card_drives_the_thumb_and_index_erms_on_the_glove_twin(ri
     # a card between thumb and index, touched before the pinch pose is reached
     hand_twin.set_object(VirtualObject.card(index=POSE[0] + 80, thumb_bend=POSE[1] + 80))
     glove_twin.hold_pinch(0.0)
-    time.sleep(0.3)
+    assert wait_for(lambda: hand_twin.angles()[3] > 800)  # open: the index is off the card
+    sent = path.haptics_sent
+    assert wait_for(lambda: path.haptics_sent >= sent + 10)  # 10 haptics updates with the hand open
     assert glove_twin.erm_duty() == [0.0] * 5
     glove_twin.hold_pinch(1.0)
     assert wait_for(lambda: glove_twin.erm_duty()[0] > 0.5 and glove_twin.erm_duty()[1] > 0.5)
@@ -99,9 +93,19 @@ def test_calibration_captured_from_the_glove_twin_round_trips_through_its_file()
     with GloveTwin(motion="rest") as glove_twin:
         with GloveLink(GloveLinkConfig(port=glove_twin.path)) as link:
 
+            def settled(pose):
+                st = link.latest()
+                if st is None:
+                    return False
+                want = [*pose["bends_deg"], pose["thumb_bend_deg"]]
+                got = [*st.bend_deg, st.thumb_bend_deg]
+                return max(abs(a - b) for a, b in zip(want, got)) < 3.0
+
             def before_step(step, text):
                 glove_twin.set_pose(**poses[step])
-                time.sleep(0.6)  # let the firmware's fusion settle on the new pose
+                # Let the firmware's fusion settle on the new pose (the span checks below judge
+                # the result if it does not within the deadline).
+                wait_for(lambda: settled(poses[step]), 3.0, 0.02)
 
             cal = run_calibration(link, link.glove_id, 0.3, before_step, log=lambda m: None)
     assert all(f > o + 20 for o, f in zip(cal.open_bend_deg, cal.fist_bend_deg))

@@ -5,12 +5,9 @@ the glove link's interface); the real RH56 driver talks to the RH56 twin on a
 pty. The end-to-end test with the glove twin is in test_hand_e2e.py.
 """
 
-import threading
-import time
-from dataclasses import dataclass
-
 import pytest
 from hypothesis import given, strategies as st
+from rh56_support import GloveStandIn, wait_for
 
 from glovity.config import from_mapping
 from glovity.devices.rh56.bus import HandBus, HandBusConfig
@@ -58,55 +55,13 @@ def test_haptics_config_errors_name_the_field():
         from_mapping(HapticsConfig, {"min_duty": 0.5, "max_duty": 0.4})
     with pytest.raises(ConfigError, match="haptics_rate_hz"):
         from_mapping(HandPathConfig, {"haptics_rate_hz": 20})
+    with pytest.raises(ConfigError, match=r"max_duty: 5\.0 is out of range \(allowed: 0\.\.1\)"):
+        from_mapping(HapticsConfig, {"max_duty": 5})
+    with pytest.raises(ConfigError, match=r"haptics\.dead_zone_g: must be a finite number"):
+        from_mapping(HandPathConfig, {"haptics": {"dead_zone_g": float("nan")}})
 
 
 # -- the path, with a glove stand-in ----------------------------------------------
-
-
-@dataclass(frozen=True)
-class State:
-    seq: int
-    t_device_s: float
-    t_host_s: float
-    bend_deg: tuple
-    thumb_bend_deg: float
-    thumb_rot_deg: float
-    pinch: float
-
-
-class GloveStandIn:
-    """Implements the GloveLink calls HandPath uses; records the duties sent."""
-
-    def __init__(self):
-        self.listeners = []
-        self.sent = []
-        self.last_t = None
-        self.lock = threading.Lock()
-
-    def add_listener(self, fn):
-        self.listeners.append(fn)
-
-    def send_haptics(self, duty):
-        with self.lock:
-            self.sent.append(tuple(duty))
-
-    def is_stale(self, now_s=None, max_age_s=0.1):
-        now = time.monotonic() if now_s is None else now_s
-        return self.last_t is None or now - self.last_t > max_age_s
-
-    def emit(self, seq, bend, pinch=0.0):
-        t = time.monotonic()
-        self.last_t = t
-        s = State(seq, seq * 0.01, t, (bend,) * 4, bend * 0.5, 0.0, pinch)
-        for fn in self.listeners:
-            fn(s)
-
-
-def wait_for(pred, timeout_s=3.0):
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline and not pred():
-        time.sleep(0.01)
-    return pred()
 
 
 @pytest.fixture
@@ -121,92 +76,89 @@ def rig():
             Retargeter(load_profile("rh56_right"), RetargetCalibration()),
             HandPathConfig(haptics=HapticsConfig(dead_zone_g=20, saturation_g=500)),
         )
-        with path:
-            yield twin, glove, path
-        hand.close()
+        try:
+            with path:
+                yield twin, glove, path
+        finally:
+            glove.pause()
+            hand.close()
 
 
-def feed(glove, bend, n, pinch=0.0, period_s=0.01):
-    for k in range(n):
-        glove.emit(k, bend, pinch)
-        time.sleep(period_s)
+def squeeze(twin, glove, path):
+    """Full fist on the cylinder until the four fingers' ERMs vibrate."""
+    glove.stream(90.0)
+    assert wait_for(lambda: all(d > 0.5 for d in path.last_duty[1:]))
 
 
 def test_squeezing_the_object_vibrates_the_fingers_that_touch_it(rig):
     twin, glove, path = rig
-    feed(glove, 90.0, 150)  # full fist for 1.5 s: the fingers close on the cylinder
-    duty = path.last_duty
+    squeeze(twin, glove, path)  # index, middle, ring, little squeeze the cylinder
     assert max(twin.forces_g()[:4]) > 0
-    assert all(d > 0.5 for d in duty[1:])  # index, middle, ring, little squeeze the cylinder
     assert twin.angles()[0] == 600
 
 
 def test_open_hand_in_free_air_keeps_the_erms_off(rig):
     twin, glove, path = rig
-    feed(glove, 0.0, 50)
+    glove.stream(0.0)
+    assert wait_for(lambda: path.haptics_sent >= 30 and path.bus.stats["force_reads"] >= 10)
     assert path.last_duty == OFF
-    assert glove.sent and all(d == OFF for d in glove.sent)
+    assert all(d == OFF for d in glove.duties())
 
 
 def test_a_stale_glove_turns_the_erms_off(rig):
     twin, glove, path = rig
-    feed(glove, 90.0, 150)
-    assert path.last_duty != OFF
-    # no more glove frames: within the stale budget the ERMs go off and stay off
+    squeeze(twin, glove, path)
+    glove.pause()  # no more glove frames: within the stale budget the ERMs go off and stay off
     assert wait_for(lambda: path.last_duty == OFF, 1.0)
     assert twin.angle_set() == path.last_command  # the hand holds its last command
 
 
 def test_losing_the_hand_turns_the_erms_off(rig):
     twin, glove, path = rig
-    feed(glove, 90.0, 150)
-    assert path.last_duty != OFF
+    squeeze(twin, glove, path)
     twin.drop_replies(10_000)
-    stop = threading.Event()
-
-    def keep_glove_alive():
-        k = 0
-        while not stop.is_set():
-            glove.emit(k, 90.0)
-            k += 1
-            time.sleep(0.01)
-
-    t = threading.Thread(target=keep_glove_alive)
-    t.start()
-    try:
-        assert wait_for(lambda: path.bus.feedback().lost and path.last_duty == OFF, 2.0)
-    finally:
-        stop.set()
-        t.join()
+    assert wait_for(lambda: path.bus.feedback().lost and path.last_duty == OFF, 2.0)
+    assert path.status()["hand_health"] == "lost" and twin.path in path.status()["fault"]
 
 
 def test_stopping_the_path_sends_erms_off_last(rig):
     twin, glove, path = rig
-    feed(glove, 90.0, 150)
+    squeeze(twin, glove, path)
     path.stop()
-    assert glove.sent[-1] == OFF
+    assert glove.duties()[-1] == OFF
 
 
 def test_hand_fault_holds_the_last_safe_command_while_the_glove_keeps_closing(rig):
     twin, glove, path = rig
-    feed(glove, 30.0, 60)
+    glove.stream(30.0)
+    assert wait_for(lambda: path.bus.feedback().commanded is not None and path.bus.stats["writes"] > 10)
     twin.inject_error(3, 0x01)  # index stall
     assert wait_for(lambda: path.bus.feedback().holding, 1.0)
     held = twin.angle_set()
-    feed(glove, 90.0, 40)
+    glove.stream(90.0)
+    writes = path.bus.stats["writes"]
+    assert wait_for(lambda: path.bus.stats["writes"] > writes + 20)
     assert twin.angle_set() == held
-    assert "stall" in path.status()["fault"]
+    assert "stall" in path.status()["fault"] and path.status()["hand_health"] == "fault"
+    assert path.last_duty == OFF  # the hand path's safe state: the ERMs are off too
 
 
 def test_full_pinch_from_the_glove_puts_the_hand_twin_exactly_in_the_pinch_pose(rig):
     twin, glove, path = rig
     twin.set_object(None)
-    feed(glove, 20.0, 150, pinch=1.0)  # fingers only lightly bent, but the Hall says tips touch
+    glove.stream(20.0, pinch=1.0)  # fingers only lightly bent, but the Hall says tips touch
     pose = load_profile("rh56_right").pinch_pose
-    assert wait_for(
-        lambda: (
-            tuple(round(a) for a in twin.angles()[3:]) == (pose["index"], pose["thumb_bend"], pose["thumb_rotation"])
-        ),
-        2.0,
-    )
-    assert twin.angle_set()[3:] == (pose["index"], pose["thumb_bend"], pose["thumb_rotation"])
+    want = (pose["index"], pose["thumb_bend"], pose["thumb_rotation"])
+    assert wait_for(lambda: tuple(round(a) for a in twin.angles()[3:]) == want)
+    assert twin.angle_set()[3:] == want
+
+
+def test_a_failed_transaction_turns_the_erms_off_at_once_and_they_come_back_when_the_hand_answers(rig):
+    twin, glove, path = rig
+    squeeze(twin, glove, path)
+    n = len(glove.duties())
+    twin.drop_replies(1)
+    assert wait_for(lambda: OFF in glove.duties()[n:])
+    assert path.last_safe is not None and path.last_safe[1] - path.last_safe[0] < 0.05
+    assert wait_for(lambda: path.health().state.value == "ok" and all(d > 0.5 for d in path.last_duty[1:]))
+    assert path.health().stale_events >= 1 and path.health().losses == 0
