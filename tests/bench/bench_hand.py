@@ -13,7 +13,16 @@ the real GloveLink; with --glove synthetic GloveState objects are fed to the
 path's listener at --glove-hz from a reader-like thread, t_host_s stamped just
 before the listener call (GloveLink decode time is then not included).
 
-    .venv/bin/python tests/bench/bench_hand.py [--duration-s 60] [--glove synthetic|twin]
+Then the faults (``--faults N`` rounds each; 0 skips): the RH56 twin's port vanishes and comes
+back (unplug/replug on a stable path), and it stalls and answers again. For each: fault -> the
+hand path's safe action (all-off sent to the glove), fault -> the glove's ERMs reported off (its
+STATE frames carry the applied duty; glove twin only), and the return -> the hand's health OK again.
+
+Targets (checked with targets.Report; exit 1 on a miss): p99 arrival -> ANGLE_SET bytes < 1 ms
+(issue 5; not met when both cores are saturated), hand writes >= 95 % of the glove rate, >= 40
+force reads/s, >= 55 haptics/s, fault -> safe <= 100 ms, return -> OK <= 1 s.
+
+    .venv/bin/python tests/bench/bench_hand.py [--duration-s 60] [--glove synthetic|twin] [--faults 5]
 """
 
 from __future__ import annotations
@@ -26,7 +35,11 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "host" / "src"))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+from targets import Report  # noqa: E402
+
+from glovity.devices.health import LinkState  # noqa: E402
 from glovity.devices.rh56.bus import HandBus, HandBusConfig  # noqa: E402
 from glovity.devices.rh56.driver import RH56, RH56Config  # noqa: E402
 from glovity.devices.rh56.twin import RH56Twin, VirtualObject  # noqa: E402
@@ -64,6 +77,7 @@ class SyntheticGlove:
 
     def send_haptics(self, duty):
         self.sent += 1
+        self.last_duty = tuple(duty)
 
     def is_stale(self, now_s=None, max_age_s=0.1):
         now = time.monotonic() if now_s is None else now_s
@@ -104,7 +118,9 @@ def main() -> int:
     ap.add_argument("--glove-hz", type=float, default=100.0, help="synthetic glove rate (firmware default 100)")
     ap.add_argument("--fill", action="store_true", help="extra reads between glove frames (fill_idle_reads)")
     ap.add_argument("--glove", choices=["auto", "synthetic", "twin"], default="auto")
+    ap.add_argument("--faults", type=int, default=5, help="rounds of each fault kind (0: none)")
     args = ap.parse_args()
+    rep = Report("hand path: glove -> RH56 (bench_hand)")
 
     mode = args.glove
     if mode == "auto":
@@ -115,7 +131,9 @@ def main() -> int:
         except ImportError:
             mode = "synthetic"
 
-    with RH56Twin(wire_time=True, obj=VirtualObject.cylinder()) as twin:
+    twin = RH56Twin(wire_time=True, obj=VirtualObject.cylinder())
+    twin.use_stable_path()  # so the port can vanish and come back under the same name
+    with twin:
         hand = RH56(RH56Config(port=twin.path))
         hand.connect()
         bus = HandBus(hand, HandBusConfig(ramp_s=0.2, fill_idle_reads=args.fill))
@@ -137,18 +155,17 @@ def main() -> int:
             if synth:
                 synth.start()
             time.sleep(0.5)  # warm-up: ramp, filter, interval estimate
-            bus.latencies_s.clear()
-            bus.bus_wait_s.clear()
-            bus.bus_wait_during.clear()
+            bus.clear_timing()
             w0, f0, h0, t0 = bus.stats["writes"], bus.stats["force_reads"], path.haptics_sent, time.monotonic()
             time.sleep(args.duration_s)
             st = bus.stats
             dt = time.monotonic() - t0
-            lat = list(bus.latencies_s)
-            wait = list(bus.bus_wait_s)
-            during = list(bus.bus_wait_during)
-            offsets = list(link._stats.offsets) if link else []
+            timing = bus.timing()
+            lat, wait, during = timing["latencies_s"], timing["bus_wait_s"], timing["bus_wait_during"]
+            glove_stats = link.stats if link else {}
+            glove_hz = glove_stats.get("rate_hz") if link else args.glove_hz
             writes, forces, hap = st["writes"] - w0, st["force_reads"] - f0, path.haptics_sent - h0
+            faults = measure_faults(twin, path, link, args.faults) if args.faults > 0 else {}
             if synth:
                 synth.stop()
         hand.close()
@@ -189,12 +206,11 @@ def main() -> int:
                 f"their wait p99 {pct(ws, 0.99) * 1e3:.3f} ms, > 1 ms: {slow / max(1, len(wait)) * 100:.1f} % "
                 f"of all frames"
             )
-    if offsets:
-        late = [o - min(offsets) for o in offsets]
+    if glove_stats:
         print(
             f"  glove frames' arrival after their device time, above the fastest (pty transport and "
-            f"reader thread; a reader busy writing shows here): p50 {pct(late, 0.5) * 1e3:.3f} ms  "
-            f"p99 {pct(late, 0.99) * 1e3:.3f} ms"
+            f"reader thread; a reader busy writing shows here): p50 {glove_stats['latency_ms_p50']} ms  "
+            f"p99 {glove_stats['latency_ms_p99']} ms"
         )
     print(f"  ANGLE_SET writes done on the glove reader's thread (bus idle): {st.get('caller_writes', 0)}")
     print(
@@ -217,7 +233,72 @@ def main() -> int:
         f"  glove frames that arrived while a bus transaction was in flight: {busy} "
         f"({busy / max(1, st['writes']) * 100:.1f} % of writes, whole run)"
     )
-    return 0
+    rep.check("arrival -> ANGLE_SET bytes p99", pct(lat, 0.99) * 1e3, "<", 1.0, "ms")
+    rep.figure("arrival -> ANGLE_SET bytes p50", round(pct(lat, 0.5) * 1e3, 3), "ms")
+    rep.figure("glove rate", glove_hz, "Hz")
+    rep.check("hand writes / glove rate", round(writes / dt / max(1e-9, glove_hz or 0.0), 3), ">=", 0.95)
+    rep.check("force reads", round(forces / dt, 1), ">=", 40.0, "/s")
+    rep.check("haptics to the glove", round(hap / dt, 1), ">=", 55.0, "/s")
+    for kind, r in faults.items():
+        print(
+            f"  fault '{kind}' x{len(r['safe'])}: fault -> all-off sent p50 {pct(r['safe'], 0.5) * 1e3:.1f} / max "
+            f"{max(r['safe']) * 1e3:.1f} ms; -> glove ERMs reported off max "
+            f"{max(r['erm_off']) * 1e3 if r['erm_off'] else float('nan'):.1f} ms; return -> OK p50 "
+            f"{pct(r['back'], 0.5) * 1e3:.0f} / max {max(r['back']) * 1e3:.0f} ms"
+        )
+        rep.check(f"{kind}: fault -> hand path safe (max)", round(max(r["safe"]) * 1e3, 1), "<=", 100.0, "ms")
+        if r["erm_off"]:
+            rep.figure(f"{kind}: fault -> glove ERMs reported off (max)", round(max(r["erm_off"]) * 1e3, 1), "ms")
+        rep.check(f"{kind}: return -> health OK (max)", round(max(r["back"]) * 1e3), "<=", 1000.0, "ms")
+        rep.check(f"{kind}: rounds that recovered", r["recovered"], "==", len(r["safe"]))
+    return rep.finish()
+
+
+def _wait(pred, timeout_s=5.0):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if pred():
+            return True
+        time.sleep(0.002)
+    return bool(pred())
+
+
+def measure_faults(twin, path, link, rounds: int) -> dict:
+    """Fault -> safe and return -> OK times for the port vanishing and for a stall."""
+    kinds = {"port vanishes": (twin.unplug, twin.replug), "stall": (twin.stall, lambda: twin.stall(False))}
+    out = {}
+    for kind, (inject, restore) in kinds.items():
+        r = {"safe": [], "erm_off": [], "back": [], "recovered": 0}
+        for _ in range(rounds):
+            if not _wait(lambda: path.health().state is LinkState.OK and path.bus.stats["force_reads"] > 0):
+                break
+            time.sleep(0.3)  # forces flowing again, ERMs at their squeezing duty
+            path.last_safe = None
+            t0 = time.monotonic()
+            inject()
+            _wait(lambda t0=t0: path.last_safe is not None and path.last_safe[1] >= t0, 2.0)
+            r["safe"].append((path.last_safe[1] - t0) if path.last_safe else float("inf"))
+            if link is not None:
+                seq0 = (link.latest().seq if link.latest() else -1) + 1
+                st = None
+
+                def off(seq0=seq0):
+                    nonlocal st
+                    st = link.latest()
+                    return st is not None and st.seq >= seq0 and not any(st.erm_duty)
+
+                if _wait(off, 2.0):
+                    r["erm_off"].append(st.t_host_s - t0)
+            time.sleep(0.4)  # the hand stays away a while
+            t1 = time.monotonic()
+            restore()
+            if _wait(lambda: path.health().state is LinkState.OK, 5.0):
+                r["back"].append(time.monotonic() - t1)
+                r["recovered"] += 1
+            else:
+                r["back"].append(float("inf"))
+        out[kind] = r
+    return out
 
 
 if __name__ == "__main__":
