@@ -173,3 +173,53 @@ def test_error_bits_and_status_codes_are_described_by_name():
 def test_wire_time_matches_the_timing_budget():
     assert c.wire_time_s(20, 115200) == pytest.approx(1.74e-3, abs=0.01e-3)
     assert c.wire_time_s(9, 115200) == pytest.approx(0.78e-3, abs=0.01e-3)
+
+
+# -- the reply path: a reply is acted on only when it answers the outstanding request ----------
+
+
+def _angles_reply(values, hand_id=1):
+    return c.build_reply(hand_id, c.CMD_READ, c.ANGLE_ACT.addr, c.encode_values(c.ANGLE_ACT, values))
+
+
+@given(
+    before=st.binary(max_size=80),
+    after=st.binary(max_size=80),
+    values=st.lists(st.integers(0, 1000), min_size=6, max_size=6),
+    cut=st.integers(1, 19),
+)
+def test_the_matcher_returns_the_reply_to_the_request_through_garbage_and_any_split(before, after, values, cut):
+    m = c.ReplyMatcher()
+    m.start(c.Expect.read(1, c.ANGLE_ACT))
+    reply = _angles_reply(values)
+    # Replies to other requests (another register, id, command, length) come first: never returned.
+    decoys = (
+        c.build_reply(1, c.CMD_READ, c.FORCE_ACT.addr, bytes(12))
+        + c.build_reply(7, c.CMD_READ, c.ANGLE_ACT.addr, bytes(12))
+        + c.build_reply(1, c.CMD_WRITE, c.ANGLE_ACT.addr, b"\x01")
+        + c.build_reply(1, c.CMD_READ, c.ANGLE_ACT.addr, bytes(10))
+    )
+    stream = decoys + before.replace(b"\x90\xeb", b"") + reply + after
+    i = len(decoys) + len(before.replace(b"\x90\xeb", b"")) + cut
+    got = [f for f in (m.feed(stream[:i]), m.feed(stream[i:])) if f is not None]
+    assert len(got) == 1 and c.decode_values(c.ANGLE_ACT, got[0].payload) == tuple(values)
+    assert m.mismatched["addr"] >= 1 and m.mismatched["id"] >= 1 and m.mismatched["cmd"] >= 1
+    assert m.mismatched["length"] >= 1
+    assert m.feed(reply) is None  # one reply per request: a second copy is not taken for the next one
+
+
+def test_a_reply_with_impossible_values_is_dropped_even_with_a_good_checksum():
+    m = c.ReplyMatcher()
+    m.start(c.Expect.read(1, c.STATUS))
+    assert m.feed(c.build_reply(1, c.CMD_READ, c.STATUS.addr, bytes([2, 2, 2, 2, 2, 200]))) is None
+    assert m.mismatched["values"] == 1
+    assert m.feed(c.build_reply(1, c.CMD_READ, c.STATUS.addr, bytes([2] * 6))).payload == bytes([2] * 6)
+
+
+def test_a_write_ack_is_matched_by_register_and_by_the_configured_length():
+    m = c.ReplyMatcher()
+    m.start(c.Expect.ack(1, c.ANGLE_SET.addr, 12, ack_len=9))
+    assert m.feed(c.build_reply(1, c.CMD_WRITE, c.FORCE_SET.addr, b"\x01")) is None  # another register's ack
+    assert m.feed(c.build_reply(1, c.CMD_WRITE, c.ANGLE_SET.addr, b"\x01\x00")) is None  # 10 bytes, not 9
+    assert m.feed(c.build_reply(1, c.CMD_WRITE, c.ANGLE_SET.addr, b"\x01")) is not None
+    assert m.mismatched["addr"] == 1 and m.mismatched["length"] == 1
