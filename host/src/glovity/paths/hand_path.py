@@ -180,10 +180,12 @@ class HandPath:
     def _on_health(self, snap: HealthSnapshot) -> None:
         # On the thread that saw the fault (the bus thread, or the glove reader when its write
         # failed): send all-off right here rather than wait for the haptics thread to be scheduled.
-        if snap.state is not LinkState.OK and self._running:
-            with self._send_lock:
+        if not self._running:
+            return
+        with self._send_lock:
+            if snap.state is not LinkState.OK:
                 self._send(OFF)
-                self._note_safe(snap)
+            self._note_safe(snap)  # also on OK: the next fault is a new episode at once
         self._wake.set()
 
     def _note_safe(self, snap: HealthSnapshot) -> None:

@@ -172,7 +172,7 @@ class RH56Twin(Twin):
 
     # -- fault injection (besides the harness's unplug/replug/inject_garbage) -----------
     def stall(self, on: bool = True) -> None:
-        """Stop answering (requests are still read and dropped) until stall(False)."""
+        """Hang until stall(False): requests are read and dropped, neither applied nor answered."""
         with self._lock:
             self._stalled = bool(on)
 
@@ -292,13 +292,16 @@ class RH56Twin(Twin):
                 self.stats.other_id += 1
                 continue
             req_len = len(frame.payload) + c.FRAME_OVERHEAD
+            with self._lock:
+                stalled = self._stalled
+                if stalled:
+                    self.stats.stalled_requests += 1
+            if stalled:  # hung: the request is neither applied nor answered
+                continue
             reply = self._handle(frame, now_s)
             if reply is None:
                 continue
             with self._lock:
-                if self._stalled:
-                    self.stats.stalled_requests += 1
-                    continue
                 if self._drop > 0:
                     self._drop -= 1
                     self.stats.dropped_replies += 1
