@@ -276,8 +276,6 @@ class RH56:
             self._count("stale_bytes", len(ser.read(waiting)))
         m = self._matcher
         m.start(expect)
-        bad_before, dropped_before = m.parser.bad_checksums, m.parser.dropped_bytes
-        mismatched_before = dict(m.mismatched)
         try:
             ser.write(request)
         except Exception as exc:
@@ -290,6 +288,9 @@ class RH56:
                 f"USB-RS485 adapter is still connected"
             ) from exc
         self.last_tx_t_s = time.monotonic()
+        # Bookkeeping after the bytes are out (the latency of a write ends at ser.write).
+        bad_before, dropped_before = m.parser.bad_checksums, m.parser.dropped_bytes
+        mismatched_before = dict(m.mismatched)
         self._count("tx_frames")
         if not wait_reply:
             return None
