@@ -167,6 +167,15 @@ def test_shoulder_singularity_is_named_for_a_pose_just_off_it():
     assert np.allclose(k.ik(k.fk_pose(q), q), q, atol=1e-9)
 
 
+def test_regression_a_pose_exactly_on_the_shoulder_singularity_is_named_shoulder_not_unreachable():
+    # The rotation-vector round trip put the wrist centre 1e-12 m inside the d4 cylinder, beyond a
+    # relative tolerance of 1e-12 on r^2, so the pose was reported as out of reach.
+    q = on_shoulder_plane(2.875, 1.0, 1.0, -0.025390625, 0.0, 0.3046875, 0.3125, True)
+    with pytest.raises(k.IKError) as exc:
+        k.ik(k.fk_pose(q), q)
+    assert "shoulder" in exc.value.kinds
+
+
 def test_regression_folded_elbow_is_named_singular_not_answered_from_another_branch():
     # q3 = pi exactly: rounding put cos q3 a hair below -1, the branch was dropped as unreachable and
     # a far, non-singular branch was answered instead (the arm would have flipped)

@@ -281,8 +281,11 @@ def _ik_all(m, q6_hint, params) -> list:
     # Wrist centre (origin of frame 5): back off from the flange along its z axis.
     wx, wy, wz = px - d6 * ax, py - d6 * ay, pz - d6 * az
     r2 = wx * wx + wy * wy
-    if r2 < d4 * d4 * (1.0 - 1e-12):
-        return out  # inside the cylinder of radius d4 around the base axis: unreachable
+    # Inside the cylinder of radius d4 around the base axis: unreachable. The tolerance is in metres
+    # (1 nm): a pose that went through a rotation vector carries ~1e-12 m of rounding, and a wrist
+    # centre that close to the cylinder is on the shoulder singularity, which `ik` names as such.
+    if r2 < (d4 - 1e-9) ** 2:
+        return out
     psi = math.atan2(wy, wx)
     phi = math.atan2(math.sqrt(max(r2 - d4 * d4, 0.0)), d4)  # acos(d4 / r), accurate near r = d4
     for i1, sh in enumerate((1.0, -1.0)):
