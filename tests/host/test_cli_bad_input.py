@@ -133,8 +133,11 @@ def test_the_device_vanishing_mid_command_is_one_line_and_exit_1_with_the_traceb
 def test_a_calibration_prompt_without_stdin_is_one_line_and_exit_2(monkeypatch, capsys):
     import io
 
+    from glovity.devices.glove.twin import GloveTwin
+
     monkeypatch.setattr("sys.stdin", io.StringIO(""))  # stdin closed: input() raises EOFError
-    assert main(["glove", "calibrate", "--twin", "--hold-s", "0.05"]) == 2
+    with GloveTwin(motion="rest") as twin:  # a glove on a port: the command asks the wearer to hold each pose
+        assert main(["glove", "calibrate", "--port", twin.path, "--hold-s", "0.05"]) == 2
     err = capsys.readouterr().err
     assert "Traceback" not in err
     assert err.strip().splitlines()[-1] == (

@@ -1,6 +1,7 @@
 """One convention across commands (issue 10): exit codes, -v anywhere, Ctrl-C and SIGTERM exit 130 with the
 devices left safe, no traceback without -v, `--yes`, `--dry-run` changes nothing, one name for the display
-rate, ANSI only on a terminal, each warning once, self-test exit code, preview takes the run file."""
+rate, ANSI only on a terminal, each warning once, preview takes the run file. (The self-test's exit code is
+pinned in test_glove_cli.py.)"""
 
 import json
 import logging
@@ -227,25 +228,6 @@ def test_live_views_into_a_pipe_have_no_screen_control_and_each_warning_once(cap
     assert "\x1b" not in out and "rate" in out
     lines = [ln for ln in err.splitlines() if ln.strip()]
     assert len(lines) == len(set(lines)), err
-
-
-def test_glove_selftest_exits_1_naming_the_failed_check(monkeypatch, capsys):
-    from glovity.devices.glove import twin as gtwin
-
-    def twin_with(**settings):
-        class Twin(gtwin.GloveTwin):  # a hand at rest: the demo motion can swing it past the sanity limits
-            def __init__(self, *a, **kw):
-                super().__init__(*a, **{**kw, "motion": "rest", **settings})
-
-        return Twin
-
-    monkeypatch.setattr(gtwin, "GloveTwin", twin_with())
-    assert main(["glove", "selftest", "--twin", "--json"]) == 0
-    assert json.loads(capsys.readouterr().out)["failed"] == []
-    monkeypatch.setattr(gtwin, "GloveTwin", twin_with(missing_imus=("thumb",)))
-    assert main(["glove", "selftest", "--twin"]) == 1
-    err = capsys.readouterr().err
-    assert "self-test FAILED" in err and "imu_present (thumb)" in err
 
 
 def test_wrench_preview_takes_every_file_wrench_run_takes(tmp_path, capsys):

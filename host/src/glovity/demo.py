@@ -44,6 +44,7 @@ def _glove_only(args) -> int:
                 file=sys.stderr,
             )
             stats = monitor(link, args.duration_s, args.json, refresh_s=1.0 / args.print_hz)
+            health = link.final_health
     finally:
         twin.stop()
     print()
@@ -53,7 +54,8 @@ def _glove_only(args) -> int:
     print(f"  drops       {stats['drops']} (crc errors {stats['crc_errors']})")
     print(f"  gaps        {stats['gaps']} ({stats['missing_frames']} frames missing)")
     print(f"  jitter p99  {stats['latency_ms_p99']} ms above the best arrival")
-    problems = []
+    print(f"  health      {health.state.value} (lost {health.losses}x, recovered {health.recoveries}x)")
+    problems = [f"{health.message} (not recovered)"] if health.unrecovered else []
     if not stats["states"]:
         problems.append(f"glove on {port}: no state frame arrived")
     if stats["drops"]:

@@ -12,16 +12,13 @@ import time
 from contextlib import contextmanager
 from pathlib import Path
 
+
 from glovity.cli import _args as A
 from glovity.cli._view import show
+from glovity.protocol.spec import ERM_NAMES as ERMS
+from glovity.protocol.spec import IMU_NAMES as IMUS
 
 FINGERS = ("index", "middle", "ring", "little")
-
-
-IMUS = ("hand", "thumb", "index", "middle", "ring", "little")
-
-
-ERMS = ("thumb", "index", "middle", "ring", "little")
 
 
 def add_port_args(p) -> None:
@@ -36,30 +33,42 @@ def add_port_args(p) -> None:
 
 
 @contextmanager
-def open_link(args, **cfg):
-    """GloveLink on --port, or on an in-process glove twin with --twin."""
+def open_glove(args, twin_motion: str = "demo", **cfg):
+    """(GloveLink, twin) on --port, or on an in-process glove twin with --twin (twin None otherwise).
+
+    A glove that was lost (or faulted) and had not come back when the command's
+    work ended makes the command fail with the link's message (exit 1).
+    """
     from glovity.devices.glove.link import GloveLink, GloveLinkConfig
+    from glovity.errors import DeviceError
 
     twin = None
     port = args.port
     if getattr(args, "twin", False):
         from glovity.devices.glove.twin import GloveTwin
 
-        twin = GloveTwin()
+        twin = GloveTwin(motion=twin_motion)
         port = twin.start()
     try:
         link = GloveLink(A.config_from_flags(GloveLinkConfig, "glove", port=port, **cfg))
-    except BaseException:
-        if twin is not None:
-            twin.stop()
-        raise
-    try:
-        link.connect()
-        yield link
+        try:
+            link.connect()
+            yield link, twin
+            snap = link.final_health
+            if snap.unrecovered:
+                raise DeviceError(f"{snap.message} (not recovered)")
+        finally:
+            link.close()
     finally:
-        link.close()
         if twin is not None:
             twin.stop()
+
+
+@contextmanager
+def open_link(args, **cfg):
+    """GloveLink on --port, or on an in-process glove twin with --twin."""
+    with open_glove(args, **cfg) as (link, _twin):
+        yield link
 
 
 def render_table(state, stats) -> str:
@@ -115,40 +124,45 @@ def monitor(link, duration_s: float | None, as_json: bool, out=None, refresh_s: 
     return {**link.stats, "interrupted": interrupted}
 
 
-def _cmd_monitor(args) -> int:
-    from glovity.runtime.readback import unrecovered
+def _health_line(link) -> str:
+    h = link.final_health
+    line = f"glove health {h.state.value}: lost {h.losses}x, recovered {h.recoveries}x, stale {h.stale_events}x"
+    return line + (f" (last problem: {h.last_problem})" if h.last_problem else "")
 
-    with open_link(args) as link:
+
+def _cmd_monitor(args) -> int:
+    with open_link(args) as link:  # a glove lost and not back at the end: DeviceError, exit 1
         stats = monitor(link, args.duration_s, args.json, refresh_s=1.0 / args.print_hz)
-        problems = unrecovered(link)
+        health = _health_line(link)
     if not args.json:
         print(f"\n{stats['states']} states at {stats['rate_hz']} Hz, drops {stats['drops']}, gaps {stats['gaps']}")
-    return A.exit_code(problems, stats["interrupted"])
+        print(health)
+    return 130 if stats["interrupted"] else 0
 
 
 def selftest_failures(rep: dict) -> list[str]:
-    """The checks of a STATUS self-test report that failed, by name (empty: all passed)."""
-
-    def missing(mask_key: str, names) -> list[str]:
-        mask = int(rep.get(mask_key, 0))
-        return [n for i, n in enumerate(names) if not mask >> i & 1]
-
-    failed = [
-        f"{k} ({', '.join(bad)})"
-        for k, names in (("imu_present", IMUS), ("imu_sane", IMUS), ("erm_ok", ERMS))
-        if (bad := missing(k, names))
-    ]
-    if not rep.get("hall_ok"):
-        failed.append(f"hall_ok (reads {rep.get('hall_uv')} uV)")
-    return failed
+    """What a STATUS report says is broken (empty: every check passed)."""
+    bad = []
+    for key, what in (("imu_present", "absent"), ("imu_sane", "not sane at rest")):
+        missing = [n for i, n in enumerate(IMUS) if not int(rep[key]) >> i & 1]
+        if missing:
+            bad.append(f"IMU {', '.join(missing)} {what}")
+    if not rep["hall_ok"]:
+        bad.append(f"Hall sensor reads {rep['hall_uv']} uV, outside hall.min_uv..max_uv")
+    missing = [n for i, n in enumerate(ERMS) if not int(rep["erm_ok"]) >> i & 1]
+    if missing:
+        bad.append(f"ERM {', '.join(missing)} PWM not configured")
+    return bad
 
 
 def _cmd_selftest(args) -> int:
-    with open_link(args) as link:
+    # a self-test checks the IMUs at rest (|w| < 200 deg/s): the twin's hand holds still for it
+    with open_glove(args, twin_motion="rest") as (link, _twin):
         rep = link.selftest()
-    failed = selftest_failures(rep)
+        port = link.port
+    bad = selftest_failures(rep)
     if args.json:
-        print(json.dumps({**rep, "failed": failed}))
+        print(json.dumps({**rep, "failures": bad}))
     else:
         for k, v in rep.items():
             if k in ("imu_present", "imu_sane"):
@@ -156,20 +170,29 @@ def _cmd_selftest(args) -> int:
             elif k == "erm_ok":
                 v = ", ".join(f"{n}:{'ok' if int(v) >> i & 1 else 'FAIL'}" for i, n in enumerate(ERMS))
             print(f"{k:12} {v}")
-    if failed:
-        print(f"glovity: error: glove self-test FAILED: {'; '.join(failed)}", file=sys.stderr)
+    if bad:
+        print(f"glovity: error: glove self-test on {port} FAILED: {'; '.join(bad)}", file=sys.stderr)
         return 1
     return 0
 
 
 def _cmd_config(args) -> int:
-    with open_link(args) as link:
-        if args.value is not None:
-            got = link.config_set(args.key, args.value)
-            if args.save:
-                link.config_save()
-        else:
-            got = link.config_get(args.key)
+    from glovity.devices.glove.link import CommandError
+    from glovity.errors import ConfigError
+
+    value = args.value  # JSON, finite: parsed by the argument type
+    try:
+        with open_link(args) as link:
+            if args.value is not None:
+                got = link.config_set(args.key, value)
+                if args.save:
+                    link.config_save()
+            else:
+                got = link.config_get(args.key)
+    except CommandError as exc:
+        if not exc.bad_input:
+            raise
+        raise ConfigError(str(exc)) from exc  # the glove refused the key or the value: bad input, exit 2
     print(json.dumps({args.key: got}))
     return 0
 
@@ -211,12 +234,16 @@ def _cmd_calibrate(args) -> int:
     from glovity.paths.retarget import CALIBRATION_STEPS, save_calibration
 
     def before_step(step, text):
-        if args.yes:
+        if twin is not None:
+            # the twin's scripted user holds each pose; wait until the glove's estimate has settled on it
+            twin.hold_calibration_pose(step)
+            time.sleep(args.wait_s if args.yes else 0.6)
+        elif args.yes:
             time.sleep(args.wait_s)
         else:
             input("    press Enter when you hold the pose... ")
 
-    with open_link(args) as link:
+    with open_glove(args, twin_motion="rest") as (link, twin):
         glove_id = args.glove_id or link.glove_id
         print(
             f"calibrating glove {glove_id!r} on {link.port}: {len(CALIBRATION_STEPS)} poses, {args.hold_s:.1f} s each",
@@ -231,43 +258,29 @@ def _cmd_calibrate(args) -> int:
 
 
 def _calibrate_hall(args) -> int:
-    import time
-
-    from glovity.devices.glove.link import GloveLink, GloveLinkConfig
-
-    twin = None
-    port = args.port
-    if args.twin:
-        from glovity.devices.glove.twin import GloveTwin
-
-        twin = GloveTwin(motion="rest")  # its scripted hand follows the prompts
-        port = twin.start()
+    from glovity.devices.glove.link import CALIBRATE
 
     def step(prompt: str, closure: float) -> None:
         if args.yes or twin is not None:
             print(prompt)
         else:
             input(prompt + " Press Enter when ready. ")
-        if twin is not None:
+        if twin is not None:  # its scripted hand follows the prompts
             twin.hold_pinch(closure)
             time.sleep(0.5)  # the scripted hand moves there in 0.3 s
 
-    try:
-        with GloveLink(GloveLinkConfig(port=port)) as link:
-            step("1/2: open your hand fully (thumb away from the index finger) and hold it still.", 0.0)
-            open_uv = link.calibrate_hall(1)
-            print(f"   open hand reads {open_uv} uV")
-            step("2/2: press the thumb pad firmly against the index fingertip and hold.", 1.0)
-            pinched_uv = link.calibrate_hall(2)
-            print(f"   pinch reads {pinched_uv} uV")
-            link.calibrate_hall(3)
-            lo = link.config_get("hall.h_low_uv")
-            hi = link.config_get("hall.h_high_uv")
-            if args.save:
-                link.config_save()
-    finally:
-        if twin is not None:
-            twin.stop()
+    with open_glove(args, twin_motion="rest") as (link, twin):
+        step("1/2: open your hand fully (thumb away from the index finger) and hold it still.", 0.0)
+        open_uv = link.calibrate_hall(CALIBRATE.OPEN)
+        print(f"   open hand reads {open_uv} uV")
+        step("2/2: press the thumb pad firmly against the index fingertip and hold.", 1.0)
+        pinched_uv = link.calibrate_hall(CALIBRATE.PINCHED)
+        print(f"   pinch reads {pinched_uv} uV")
+        link.calibrate_hall(CALIBRATE.APPLY)
+        lo = link.config_get("hall.h_low_uv")
+        hi = link.config_get("hall.h_high_uv")
+        if args.save:
+            link.config_save()
     print(
         json.dumps(
             {"open_uv": open_uv, "pinched_uv": pinched_uv, "h_low_uv": lo, "h_high_uv": hi, "saved": bool(args.save)}
@@ -296,12 +309,17 @@ def _cmd_haptics_test(args) -> int:
                 link.send_haptics(off)
                 time.sleep(args.gap_s)
         finally:
-            link.send_haptics(off)
-        applied = glove_erms_after_off(link)
-    if applied is None or any(applied):
-        seen = "no STATE frame" if applied is None else " ".join(f"{d:.2f}" for d in applied)
-        raise DeviceError(f"glove on {link.port}: ERMs not confirmed off (applied duty read back: {seen})")
-    print(f"all ERMs off (applied duty read back from the glove: {' '.join(f'{d:.2f}' for d in applied)})")
+            try:
+                link.send_haptics(off)
+            except DeviceError:
+                pass  # the glove is gone: its 200 ms watchdog stops the motors; the error is raised above
+        applied = glove_erms_after_off(link, timeout_s=1.0)  # "off" is what the glove reports applying
+        if applied is None or any(applied):
+            raise DeviceError(
+                f"glove on {link.port}: the ERMs were not reported off within 1 s "
+                f"(applied duties {applied if applied is not None else 'unknown'}); unplug the glove"
+            )
+    print(f"all ERMs off (applied duties read back from the glove: {' '.join(f'{d:.2f}' for d in applied)})")
     return 0
 
 

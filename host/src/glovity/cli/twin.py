@@ -97,7 +97,7 @@ WORLD_EPILOG = """\
 Prints one JSON line: {"device": "world", "task", "seed", "address", "physics_hz",
 "ur": {...ports...}, "ft300": {"port": ...}, "rh56": {"port": ...}}, then a status line
 ({"event": "status", "physics": {"real_time_factor", "cpu_share_of_real_time", ...}, "task": {...}})
-every --status-s seconds, and {"event": "stopped", ...} on Ctrl-C/SIGTERM.
+at --print-hz (default every 5 s), and {"event": "stopped", ...} on Ctrl-C/SIGTERM.
 Connect the real drivers to the printed ports, e.g. `glovity ft monitor --port <ft300 port>`.
 """
 
