@@ -142,3 +142,39 @@ def resolve_port(role: str, explicit: str | None, ids: list[UsbId] | UsbId, devi
         f"more than one adapter could be the {device} (VID:PID {wanted}): {listing}. Run `glovity ports --assign` "
         "once to save which adapter is which device, or pass --port PATH"
     )
+
+
+SYSFS_USB_SERIAL = "/sys/bus/usb-serial/devices"
+
+
+def latency_timer_path(port: str, sysfs_root: str | None = None) -> str | None:
+    """sysfs latency_timer file of a USB serial port (FTDI), or None for ptys and other ports."""
+    import os
+
+    root = SYSFS_USB_SERIAL if sysfs_root is None else str(sysfs_root)
+    path = os.path.join(root, os.path.basename(os.path.realpath(port)), "latency_timer")
+    return path if os.path.exists(path) else None
+
+
+def check_latency_timer(port: str, max_ms: int, device: str, consequence: str = "", sysfs_root=None) -> str | None:
+    """A warning with the exact fix when the FTDI adapter behind `port` holds data longer than
+    `max_ms` (its latency timer; 16 ms by default); None when fine or unknown (a pty, no sysfs).
+
+    The FTDI chip holds a partly filled USB packet for its latency timer, so replies and stream
+    frames arrive late and in bursts. `consequence` says what that means for this device."""
+    path = latency_timer_path(port, sysfs_root)
+    if path is None:
+        return None
+    try:
+        with open(path) as fh:
+            value = int(fh.read().strip())
+    except (OSError, ValueError):
+        return None
+    if value <= max_ms:
+        return None
+    what = consequence or f"data can wait up to {value} ms in the adapter"
+    return (
+        f"{device}: USB latency timer of {port} is {value} ms (> {max_ms} ms): {what}. "
+        f"Fix: echo 1 | sudo tee {path}  (permanent: a udev rule "
+        'ACTION=="add", SUBSYSTEM=="usb-serial", DRIVER=="ftdi_sio", ATTR{latency_timer}="1")'
+    )

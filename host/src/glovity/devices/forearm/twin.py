@@ -32,13 +32,32 @@ stuffing, CRC-16) so dynamixel-sdk runs against it unchanged. Emulated:
   within the twin's read latency could be heard at the new baud (a real
   servo would see garbage); `client_baud_override` replaces the observation
   where termios does not show it, `check_baud = False` turns the check off.
-  `add_servo` / `remove_servo` plug a servo into / out of the bus.
+  `add_servo` / `remove_servo` plug a servo into / out of the bus;
+- Bus Watchdog (98, xl330.py): armed with 1..127 (x 20 ms) it watches the time
+  since the last instruction packet while torque is on; when that exceeds the
+  timeout the servo stops, 98 reads -1 and goal writes get Data Range Error
+  until 98 is written 0. What "stops" means in the position modes is not
+  spelled out by the e-Manual: the twin holds the present position with torque
+  on (`watchdog_action = "hold"`: Goal Position := Present Position, profile
+  velocity and acceleration 0; ROBOTIS issue DynamixelSDK#584 describes the goal
+  being reset on expiry), or turns torque off (`"torque_off"`). Which packets
+  restart the timer is UNCONFIRMED too: `watchdog_refresh = "addressed"`
+  (packets for this id or broadcast, the default) or `"any"` (every valid
+  instruction packet on the bus). Writing 1..127 while the error is set is
+  refused (UNCONFIRMED; the driver always writes 0 first). Each expiry is
+  logged (warning) and kept in `watchdog_fires`;
+- the line: `stall()` / `resume()` (the daisy chain is cut: the servos hear
+  nothing and answer nothing, their watchdogs keep running), `garble_replies(n)`
+  (the next n replies arrive as random bytes of the same length), and the
+  shared `unplug()` / `replug()` (a replug is a power cycle: RAM defaults,
+  torque off, watchdog 0) and `inject_garbage(n)`.
 """
 
 from __future__ import annotations
 
 import logging
 import math
+import random
 import struct
 import termios
 import threading
@@ -49,6 +68,7 @@ from collections.abc import Callable
 from glovity.devices.forearm import protocol2 as p2
 from glovity.devices.forearm import xl330
 from glovity.devices.twinport import Twin
+from glovity.errors import ConfigError
 
 log = logging.getLogger(__name__)
 
@@ -75,6 +95,7 @@ class ServoSim:
     velocity: float = 0.0
     contact: ContactModel = field(default_factory=ContactModel)
     responsive: bool = True
+    last_instruction_t: float | None = None  # Bus Watchdog: when the last instruction packet reached it
 
     def __post_init__(self) -> None:
         for item in xl330.CONTROL_TABLE.values():
@@ -107,10 +128,52 @@ class ServoSim:
         return xl330.BAUD_CODES.get(self.get("baud_rate"))
 
 
+def _check_twin_args(
+    servo_ids, baud, return_delay_time, initial_position_deg, time_constant_s, crc_mode, wd_action, wd_refresh
+) -> list[int]:
+    """Refuse bad constructor parameters with a ConfigError naming the parameter (as `glovity twin forearm`
+    reports them); returns the servo ids as a list."""
+    where = "twin forearm"
+    try:
+        ids = [int(i) for i in servo_ids]
+    except (TypeError, ValueError):
+        raise ConfigError(f"{where}: servo_ids must be integers, got {servo_ids!r}") from None
+    if len(set(ids)) != len(ids) or not all(0 <= i <= p2.MAX_ID for i in ids):  # empty: servos come later
+        raise ConfigError(f"{where}: servo_ids must be distinct ids 0..{p2.MAX_ID}, got {ids}")
+    if isinstance(baud, bool) or baud not in xl330.BAUD_TO_CODE:
+        valid = ", ".join(str(b) for b in sorted(xl330.BAUD_TO_CODE))
+        raise ConfigError(f"{where}: baud {baud!r} has no XL330 Baud Rate code (valid: {valid})")
+    if (
+        isinstance(return_delay_time, bool)
+        or not isinstance(return_delay_time, int)
+        or not 0 <= return_delay_time <= 254
+    ):
+        raise ConfigError(
+            f"{where}: return_delay_time {return_delay_time!r} is out of range (allowed: 0..254, unit 2 us)"
+        )
+    starts = initial_position_deg if isinstance(initial_position_deg, (list, tuple)) else [initial_position_deg]
+    if isinstance(initial_position_deg, (list, tuple)) and len(starts) != len(ids):
+        raise ConfigError(f"{where}: initial_position_deg needs {len(ids)} angles, got {len(starts)}")
+    for a in starts:
+        if isinstance(a, bool) or not isinstance(a, (int, float)) or not math.isfinite(a) or not -360.0 <= a <= 720.0:
+            raise ConfigError(f"{where}: initial_position_deg {a!r} must be a finite angle in -360..720 deg")
+    if not isinstance(time_constant_s, (int, float)) or not 0.0 < time_constant_s <= 10.0:
+        raise ConfigError(f"{where}: time_constant_s {time_constant_s!r} is out of range (allowed: (0, 10] s)")
+    for name, value, allowed in (
+        ("fast_read_intermediate_crc", crc_mode, ("running", "block")),
+        ("watchdog_action", wd_action, ("hold", "torque_off")),
+        ("watchdog_refresh", wd_refresh, ("addressed", "any")),
+    ):
+        if value not in allowed:
+            raise ConfigError(f"{where}: {name} must be one of {', '.join(allowed)}, got {value!r}")
+    return ids
+
+
 class ForearmTwin(Twin):
     """Four XL330-M288-T servos (model 1200) on a pty; see the module docstring."""
 
     device = "forearm"
+    tick_period_s = 0.005  # motion and the Bus Watchdog advance even when the bus is quiet
 
     def __init__(
         self,
@@ -120,17 +183,28 @@ class ForearmTwin(Twin):
         initial_position_deg: float | list[float] = 180.0,
         time_constant_s: float = 0.03,
         fast_read_intermediate_crc: str = "running",
+        watchdog_action: str = "hold",
+        watchdog_refresh: str = "addressed",
     ) -> None:
         super().__init__()
-        if baud not in xl330.BAUD_TO_CODE:
-            raise ValueError(f"baud {baud} has no XL330 Baud Rate code (valid: {sorted(xl330.BAUD_TO_CODE)})")
+        ids = _check_twin_args(
+            servo_ids,
+            baud,
+            return_delay_time,
+            initial_position_deg,
+            time_constant_s,
+            fast_read_intermediate_crc,
+            watchdog_action,
+            watchdog_refresh,
+        )
         self.baud = baud
         self.time_constant_s = time_constant_s
         self.fast_read_intermediate_crc = fast_read_intermediate_crc
+        self.watchdog_action = watchdog_action
+        self.watchdog_refresh = watchdog_refresh
         self.supports_fast_sync_read = True  # False: firmware without 0x8A (the broadcast gets no reply)
-        ids = list(servo_ids)
         starts = (
-            initial_position_deg
+            list(initial_position_deg)
             if isinstance(initial_position_deg, (list, tuple))
             else [initial_position_deg] * len(ids)
         )
@@ -151,6 +225,13 @@ class ForearmTwin(Twin):
         self.crc_errors = 0
         self.replies_dropped = 0
         self.on_sync_write: Callable[[float, dict[int, int]], None] | None = None
+        # line faults and the Bus Watchdog
+        self.watchdog_fires: list[tuple[int, float]] = []  # (servo id, silence before it fired, s)
+        self._stalled = False
+        self.stalled_bytes = 0  # bytes sent while the line was cut
+        self._garble = 0
+        self.garbled_replies = 0
+        self._rng = random.Random(0)
         # baud emulation (see the module docstring)
         self.check_baud = True
         self.client_baud_override: int | None = None
@@ -178,7 +259,9 @@ class ForearmTwin(Twin):
     ) -> ServoSim:
         """Plug a servo into the bus; the defaults are a new XL330 out of the box (id 1, 57600 bps)."""
         if baud not in xl330.BAUD_TO_CODE:
-            raise ValueError(f"baud {baud} has no XL330 Baud Rate code (valid: {sorted(xl330.BAUD_TO_CODE)})")
+            raise ConfigError(
+                f"twin forearm: baud {baud} has no XL330 Baud Rate code (valid: {sorted(xl330.BAUD_TO_CODE)})"
+            )
         s = ServoSim(servo_id, position=position_deg / xl330.DEG_PER_PULSE)
         s.set("goal_position", int(round(s.position)))
         s.set("baud_rate", xl330.BAUD_TO_CODE[baud])
@@ -263,13 +346,74 @@ class ForearmTwin(Twin):
         with self._lock:
             self._drop[servo_id] = self._drop.get(servo_id, 0) + count
 
+    def stall(self) -> None:
+        """The daisy chain is cut: no servo hears or answers anything until resume() (their Bus
+        Watchdogs keep counting)."""
+        with self._lock:
+            self._stalled = True
+
+    def resume(self) -> None:
+        with self._lock:
+            self._stalled = False
+
+    def garble_replies(self, count: int) -> None:
+        """The next `count` replies reach the host as random bytes of the same length (a noisy line)."""
+        with self._lock:
+            self._garble += count
+
+    def on_replug(self) -> None:
+        """The U2D2 and the servos were power-cycled: RAM back to defaults, torque off, watchdog off."""
+        with self._lock:
+            self._parser = p2.PacketParser()
+            self._stalled = False
+            self._garble = 0
+            for s in self.servos.values():
+                self._reboot(s)
+
+    def tick(self, now_s: float) -> None:
+        with self._lock:
+            self._advance(now_s)
+
     def set_responsive(self, servo_id: int, responsive: bool) -> None:
         """An unplugged servo: it neither acts on nor answers anything."""
         with self._lock:
             self.servos[servo_id].responsive = responsive
 
     # -- physics ----------------------------------------------------------
+    def _watchdog_deadline(self, s: ServoSim) -> float | None:
+        wd = s.get("bus_watchdog")
+        if wd <= 0 or not s.torque_on or s.last_instruction_t is None:
+            return None
+        return s.last_instruction_t + wd * xl330.BUS_WATCHDOG_UNIT_MS / 1000.0
+
+    def _fire_watchdog(self, s: ServoSim, t: float) -> None:
+        silence_s = t - (s.last_instruction_t or t)
+        s.set("bus_watchdog", xl330.BUS_WATCHDOG_ERROR)
+        s.set("goal_position", int(round(s.position)))  # stop where it is
+        s.set("profile_velocity", 0)
+        s.set("profile_acceleration", 0)
+        if self.watchdog_action == "torque_off":
+            s.set("torque_enable", 0)
+        self.watchdog_fires.append((s.servo_id, silence_s))
+        log.warning(
+            "forearm twin: Bus Watchdog fired on servo %d after %.1f ms without an instruction packet (%s)",
+            s.servo_id,
+            1000.0 * silence_s,
+            "holding its position, torque on" if self.watchdog_action == "hold" else "torque off",
+        )
+
     def _advance(self, now: float) -> None:
+        # A watchdog that expired since the last update acts at its own time, not at `now`.
+        while True:
+            due = [(d, s) for s in self.servos.values() if (d := self._watchdog_deadline(s)) is not None and d < now]
+            if not due:
+                break
+            t_fire, s = min(due, key=lambda x: x[0])
+            self._advance_motion(max(t_fire, self._last_t or t_fire))
+            self._fire_watchdog(s, t_fire)
+        self._advance_motion(now)
+
+    def _advance_motion(self, now: float) -> None:
         if self._last_t is None:
             self._last_t = now
             return
@@ -315,6 +459,10 @@ class ForearmTwin(Twin):
     # -- wire ---------------------------------------------------------------
     def on_rx(self, data: bytes, now_s: float) -> None:
         with self._lock:
+            if self._stalled:
+                self.stalled_bytes += len(data)
+                self._advance(now_s)
+                return
             self._line_baud = self.client_baud() if self.check_baud else None
             if not any(self._hears(s) for s in self.servos.values()):
                 # No servo runs at the client's baud: on a real bus they see framing garbage.
@@ -332,6 +480,7 @@ class ForearmTwin(Twin):
             for pkt in packets:
                 if pkt.is_status:
                     continue
+                self._refresh_watchdogs(pkt.packet_id, now_s)
                 name = p2.INSTRUCTION_NAMES.get(pkt.instruction, f"0x{pkt.instruction:02x}")
                 self.counts[name] = self.counts.get(name, 0) + 1
                 try:
@@ -341,6 +490,14 @@ class ForearmTwin(Twin):
                     s = self.servos.get(pkt.packet_id)
                     if s is not None:
                         self._reply(s, p2.ERR_DATA_LENGTH)
+
+    def _refresh_watchdogs(self, packet_id: int, now: float) -> None:
+        """A valid instruction packet restarts the Bus Watchdog of the servos it reaches."""
+        for s in self.servos.values():
+            if not self._hears(s):
+                continue
+            if self.watchdog_refresh == "any" or packet_id in (s.servo_id, p2.BROADCAST_ID):
+                s.last_instruction_t = now
 
     def _targets(self, packet_id: int) -> list[ServoSim]:
         if packet_id == p2.BROADCAST_ID:
@@ -366,7 +523,16 @@ class ForearmTwin(Twin):
         if delay_s > 0:
             time.sleep(delay_s)
         # A status is sent at the baud the request came in at (a Baud Rate write takes effect after it).
-        self.send(p2.build_status(s.servo_id if reply_id is None else reply_id, self._error_byte(s, error), params))
+        self._send_reply(
+            p2.build_status(s.servo_id if reply_id is None else reply_id, self._error_byte(s, error), params)
+        )
+
+    def _send_reply(self, packet: bytes) -> None:
+        if self._garble > 0:
+            self._garble -= 1
+            self.garbled_replies += 1
+            packet = self._rng.randbytes(len(packet))
+        self.send(packet)
 
     def _handle(self, pkt: p2.Packet, now: float) -> None:
         inst, pid = pkt.instruction, pkt.packet_id
@@ -428,7 +594,7 @@ class ForearmTwin(Twin):
             delay_s = max(s.get("return_delay_time") for s in self.servos.values()) * 2e-6
             if delay_s > 0:
                 time.sleep(delay_s)
-            self.send(p2.build_fast_sync_read_status(blocks, self.fast_read_intermediate_crc))
+            self._send_reply(p2.build_fast_sync_read_status(blocks, self.fast_read_intermediate_crc))
         elif inst == p2.INST_REBOOT:
             for s in self._targets(pid):
                 if unicast:
@@ -448,6 +614,7 @@ class ForearmTwin(Twin):
         s.set("present_position", int(round(s.position)))
         s.set("goal_current", s.get("current_limit"))
         s.set("goal_pwm", s.get("pwm_limit"))
+        s.last_instruction_t = None
 
     def _write(self, s: ServoSim, address: int, data: bytes) -> int:
         """Validate and apply one write; returns the status error number (0 = ok)."""
@@ -467,6 +634,8 @@ class ForearmTwin(Twin):
                 return p2.ERR_ACCESS
             if it.eeprom and s.torque_on:
                 return p2.ERR_ACCESS
+        if s.get("bus_watchdog") == xl330.BUS_WATCHDOG_ERROR and any(n in xl330.GOAL_ITEMS for n in values):
+            return p2.ERR_DATA_RANGE  # goals are read-only until 98 is written 0
         err = self._check_values(s, values)
         if err:
             return err
@@ -504,6 +673,11 @@ class ForearmTwin(Twin):
                     return p2.ERR_DATA_RANGE
                 if v == 1 and s.alert:
                     return p2.ERR_RESULT_FAIL  # shutdown: only a reboot restores torque
+            elif name == "bus_watchdog":
+                if not 0 <= v <= xl330.BUS_WATCHDOG_MAX:
+                    return p2.ERR_DATA_RANGE
+                if v and s.get("bus_watchdog") == xl330.BUS_WATCHDOG_ERROR:
+                    return p2.ERR_DATA_RANGE  # re-arming needs the error cleared first (UNCONFIRMED)
             elif name == "operating_mode" and v not in xl330.OPERATING_MODES:
                 return p2.ERR_DATA_RANGE
             elif name == "baud_rate" and v not in xl330.BAUD_CODES:

@@ -67,7 +67,7 @@ _ITEMS = [
     Item("position_d_gain", 80, 2, "RW", False, 0),
     Item("position_i_gain", 82, 2, "RW", False, 0),
     Item("position_p_gain", 84, 2, "RW", False, 400),
-    Item("bus_watchdog", 98, 1, "RW", False, 0),
+    Item("bus_watchdog", 98, 1, "RW", False, 0, True),  # -1 = Bus Watchdog Error
     Item("goal_pwm", 100, 2, "RW", False, 885, True),
     Item("goal_current", 102, 2, "RW", False, 1750, True),
     Item("goal_velocity", 104, 4, "RW", False, 0, True),
@@ -107,12 +107,24 @@ ADDR_MIN_POSITION_LIMIT = 52
 ADDR_TORQUE_ENABLE = 64
 ADDR_STATUS_RETURN_LEVEL = 68
 ADDR_HARDWARE_ERROR_STATUS = 70
+ADDR_BUS_WATCHDOG = 98
 ADDR_GOAL_CURRENT = 102
 ADDR_PROFILE_VELOCITY = 112
 ADDR_GOAL_POSITION = 116
 ADDR_PRESENT_CURRENT = 126
 ADDR_PRESENT_POSITION = 132
 ADDR_PRESENT_TEMPERATURE = 146
+ADDR_MOVING = 122
+
+# Bus Watchdog (98), ROBOTIS e-Manual "Bus Watchdog": 0 = off (and clears the error), 1..127 =
+# armed with a timeout of value x 20 ms, -1 = fired ("Bus Watchdog Error"). It watches the interval
+# between instruction packets while Torque Enable is 1; when it expires the servo stops and the goal
+# registers (100, 102, 104, 116) become read-only (a write is answered with Data Range Error) until
+# 98 is written 0.
+BUS_WATCHDOG_UNIT_MS = 20
+BUS_WATCHDOG_MAX = 127
+BUS_WATCHDOG_ERROR = -1
+GOAL_ITEMS = ("goal_pwm", "goal_current", "goal_velocity", "goal_position")
 
 # Baud Rate register codes (XL330 variant, devices.md 2.3).
 BAUD_CODES = {0: 9600, 1: 57600, 2: 115200, 3: 1_000_000, 4: 2_000_000, 5: 3_000_000, 6: 4_000_000}
