@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 
 from glovity.config import from_mapping
-from glovity.devices.forearm import bus as busmod
 from glovity.devices.forearm import calibration as calib
 from glovity.devices.forearm import xl330
-from glovity.devices.forearm.bus import Forearm, ForearmConfig, ForearmHardwareError, check_latency_timer
+from glovity.devices.forearm.bus import Forearm, ForearmConfig, ForearmHardwareError
+from glovity.devices.usb import check_latency_timer
 from glovity.devices.forearm.twin import ForearmTwin
 from glovity.errors import ConfigError, DeviceError
 
@@ -44,6 +44,13 @@ def make(twin, clock=None, calibration=None, **kw):
     cfg = ForearmConfig(port=twin.path, **kw)
     cal = calibration or calib.default_calibration(IDS, "test")
     return Forearm(cfg, calibration=cal, clock=clock or FakeClock())
+
+
+def prime(fa, clock):
+    """Run through the start ramp (ramp_s >= 0.1 s is enforced) with a long time step, so the next
+    command is shaped by neither the ramp nor the slew limit."""
+    fa.set_angles_deg(fa.commanded_deg)
+    clock.t += 11.0
 
 
 def goals(twin):
@@ -99,8 +106,8 @@ def test_torque_on_holds_the_present_position(twin):
 
 def test_commands_are_clamped_to_the_calibrated_range_and_nan_means_neutral(twin):
     clock = FakeClock()
-    with make(twin, clock, ramp_s=0.0, slew_deg_per_s=1e6) as fa:
-        clock.t += 1.0
+    with make(twin, clock) as fa:
+        prime(fa, clock)
         sent = fa.set_angles_deg([0.0, 400.0, float("nan"), 195.0])
         assert np.allclose(sent, [150.0, 210.0, 180.0, 195.0])
         assert goals_reach(twin, sent)
@@ -108,7 +115,9 @@ def test_commands_are_clamped_to_the_calibrated_range_and_nan_means_neutral(twin
 
 def test_slew_limit_bounds_the_step_per_elapsed_time(twin):
     clock = FakeClock()
-    with make(twin, clock, ramp_s=0.0, slew_deg_per_s=100.0) as fa:
+    with make(twin, clock, ramp_s=0.1, slew_deg_per_s=100.0) as fa:
+        prime(fa, clock)
+        fa.set_angles_deg(START_DEG)
         clock.t += 0.01
         sent = fa.set_angles_deg([200.0] * 4)
         assert np.allclose(sent, np.array(START_DEG) + 1.0, atol=PULSE_DEG)
@@ -120,7 +129,7 @@ def test_slew_limit_bounds_the_step_per_elapsed_time(twin):
 
 def test_first_command_ramps_from_the_present_position(twin):
     clock = FakeClock()
-    with make(twin, clock, ramp_s=1.0, slew_deg_per_s=1e6) as fa:
+    with make(twin, clock, ramp_s=1.0, slew_deg_per_s=720.0) as fa:
         start = np.array(START_DEG)
         assert np.allclose(fa.set_angles_deg([200.0] * 4), start, atol=PULSE_DEG)  # t = 0 into the ramp
         clock.t += 0.5
@@ -138,9 +147,9 @@ def test_first_command_ramps_from_the_present_position(twin):
 
 def test_close_goes_to_neutral_then_turns_torque_off_and_is_idempotent(twin):
     clock = FakeClock()
-    fa = make(twin, clock, ramp_s=0.0, slew_deg_per_s=1e6)
+    fa = make(twin, clock)
     fa.connect()
-    clock.t += 1.0
+    prime(fa, clock)
     fa.set_angles_deg([200.0, 160.0, 200.0, 160.0])
     fa.close()
     assert np.allclose(goals(twin), 180.0, atol=PULSE_DEG)
@@ -154,8 +163,8 @@ def test_close_goes_to_neutral_then_turns_torque_off_and_is_idempotent(twin):
 def test_an_exception_or_ctrl_c_inside_the_context_leaves_neutral_and_torque_off(twin, exc):
     clock = FakeClock()
     with pytest.raises(exc):
-        with make(twin, clock, ramp_s=0.0, slew_deg_per_s=1e6) as fa:
-            clock.t += 1.0
+        with make(twin, clock) as fa:
+            prime(fa, clock)
             fa.set_angles_deg([205.0] * 4)
             raise exc()
     assert np.allclose(goals(twin), 180.0, atol=PULSE_DEG)
@@ -220,12 +229,12 @@ def test_latency_timer_check_reads_sysfs_and_gives_the_exact_fix(tmp_path, monke
     d = tmp_path / "ttyUSB7"
     d.mkdir()
     (d / "latency_timer").write_text("16\n")
-    monkeypatch.setattr(busmod, "SYSFS_USB_SERIAL", tmp_path)
-    msg = check_latency_timer("/dev/ttyUSB7")
-    assert f"echo 1 | sudo tee {d / 'latency_timer'}" in msg and "16 ms" in msg
+    msg = check_latency_timer("/dev/ttyUSB7", 1, "forearm", sysfs_root=tmp_path)
+    assert f"echo 1 | sudo tee {d / 'latency_timer'}" in msg and "16 ms" in msg and msg.startswith("forearm:")
     (d / "latency_timer").write_text("1\n")
-    assert check_latency_timer("/dev/ttyUSB7") is None
-    assert check_latency_timer("/dev/pts/9") is None  # a pty has no latency timer: skipped quietly
+    assert check_latency_timer("/dev/ttyUSB7", 1, "forearm", sysfs_root=tmp_path) is None
+    # a pty has no latency timer: skipped quietly
+    assert check_latency_timer("/dev/pts/9", 1, "forearm", sysfs_root=tmp_path) is None
 
 
 def test_saved_calibration_is_loaded_by_device_id(twin):

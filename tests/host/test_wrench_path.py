@@ -23,7 +23,7 @@ TOL = 2 * xl330.DEG_PER_PULSE
 
 
 class Rig:
-    def __init__(self, ramp_s=0.2, slew_deg_per_s=2000.0, bias=(0.0,) * 6, tare=None):
+    def __init__(self, ramp_s=0.2, slew_deg_per_s=720.0, bias=(0.0,) * 6, tare=None):
         self.wrench = list(CONTACT)
         self.ftt = FT300Twin(wrench_fn=lambda t: self.wrench, bias=bias)
         self.fat = ForearmTwin(return_delay_time=0)
@@ -128,7 +128,7 @@ def test_stalled_ft_stream_puts_the_servos_at_neutral_within_100_ms_until_it_res
 
 
 def test_corrupt_frames_never_reach_the_servos():
-    rig = Rig(ramp_s=0.0, slew_deg_per_s=1e5)
+    rig = Rig(ramp_s=0.1)
     try:
         rig.path.start()
         assert rig.wait_goals(rig.target)
@@ -190,7 +190,7 @@ def test_tare_removes_the_sensor_bias_before_the_mapping():
         bias=bias, mass_kg=0.0, com_m=np.zeros(3), residual_rms_force_n=0.0, residual_rms_torque_nm=0.0, n_samples=10
     )
     for with_tare in (True, False):
-        rig = Rig(ramp_s=0.0, bias=bias, tare=tare if with_tare else None)
+        rig = Rig(ramp_s=0.1, bias=bias, tare=tare if with_tare else None)
         try:
             rig.path.start()
             expected = rig.target if with_tare else rig.mapper.map(np.array(CONTACT) + bias)

@@ -139,6 +139,13 @@ def exclusive_port_handler_class(sdk, device: str = "forearm (U2D2)"):
 
     class ExclusivePortHandler(sdk.PortHandler):
         def setupPort(self, cflag_baud):  # noqa: N802 (the SDK's name)
+            if self.is_open and self.ser is not None and self.ser.is_open:
+                # setBaudRate on an open port: change the speed in place. The SDK closes and reopens,
+                # which would drop the lock and let another program in between.
+                self.ser.baudrate = self.baudrate
+                self.ser.reset_input_buffer()
+                self.tx_time_per_byte = (1000.0 / self.baudrate) * 10.0
+                return True
             if self.is_open:
                 self.closePort()
             try:
