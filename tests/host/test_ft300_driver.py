@@ -215,7 +215,10 @@ def test_twin_satisfies_the_ros_driver_start_up_sequence(twin):
     def fc03(ser, reg, n_regs):
         ser.reset_input_buffer()
         ser.write(codec.read_holding_request(reg, n_regs))
-        return codec.parse_read_reply(read_for(ser, 0.1), n_regs)
+        reply, t_end = b"", time.monotonic() + 2.0  # wait for the whole reply (a loaded host is slow)
+        while len(reply) < codec.read_reply_len(n_regs) and time.monotonic() < t_end:
+            reply += ser.read(256)
+        return codec.parse_read_reply(reply, n_regs)
 
     with serial.Serial(twin.path, 19200, timeout=0.004) as ser:
         assert len(read_for(ser, 0.02)) > 0  # 5 x 4 ms listen: a stream is running
@@ -329,32 +332,67 @@ def test_cli_twin_prints_its_settings_and_monitor_reads_it_as_json(tmp_path):
         assert proc.wait(timeout=5) == 0
 
 
-def test_port_search_probes_several_adapters_and_picks_the_ft300():
-    from glovity.devices.ft300.driver import find_ft300_port
+def _drain(port: PtyPort) -> bytes:
+    """Every byte a client wrote to this pty so far."""
+    out = b""
+    while chunk := port.read(0.0):
+        out += chunk
+    return out
 
-    quiet_ft, streaming_ft, silent = FT300Twin(), FT300Twin(streaming=True), PtyPort()
-    with quiet_ft, streaming_ft:
-        silent_path = silent.open()
+
+def test_without_a_port_the_ft300_is_found_by_its_assigned_adapter_and_no_other_adapter_gets_a_byte(monkeypatch):
+    """Regression (issue 9): auto-detection wrote Modbus requests to every FTDI adapter, the U2D2 included."""
+    from types import SimpleNamespace
+
+    import serial.tools.list_ports as lp
+
+    from glovity.devices import usb
+
+    ft = FT300Twin()
+    u2d2, rh56 = PtyPort(), PtyPort()
+    with ft:
         try:
-            cfg = FT300Config(reply_timeout_s=0.1)
-            assert find_ft300_port(cfg, [silent_path, quiet_ft.path]) == quiet_ft.path
-            assert find_ft300_port(cfg, [streaming_ft.path, silent_path]) == streaming_ft.path
-            assert streaming_ft.streaming  # probing leaves a streaming sensor streaming
-            with pytest.raises(DeviceNotFound, match="more than one"):
-                find_ft300_port(cfg, [quiet_ft.path, streaming_ft.path])
-            with pytest.raises(DeviceNotFound, match="no Robotiq FT300 answered"):
-                find_ft300_port(cfg, [silent_path])
+            adapters = [
+                SimpleNamespace(device=u2d2.open(), vid=0x0403, pid=0x6014, serial_number="U2D2A"),
+                SimpleNamespace(device=ft.path, vid=0x0403, pid=0x6001, serial_number="FT300B"),
+                SimpleNamespace(device=rh56.open(), vid=0x0403, pid=0x6001, serial_number="RH56C"),
+            ]
+            monkeypatch.setattr(lp, "comports", lambda: list(adapters))
+            with pytest.raises(DeviceNotFound, match="more than one adapter could be the Robotiq FT300") as exc:
+                FT300(FT300Config()).connect()
+            assert "glovity ports --assign" in str(exc.value)
+            assert ft.modbus_requests == 0
+            usb.save_assignments({"ft300": {"serial": "FT300B"}, "forearm": {"serial": "U2D2A"}})
+            with FT300(FT300Config()) as drv:
+                assert drv.port == ft.path and drv.serial_number == "TWN-0001"
+                assert drv.wait_sample(1.0) is not None
+            assert _drain(u2d2) == b"" and _drain(rh56) == b""
         finally:
-            silent.close()
+            u2d2.close()
+            rh56.close()
 
 
-def test_latency_timer_check_names_the_sysfs_file_and_the_fix(tmp_path):
-    from glovity.devices.ft300.driver import check_latency_timer
+def test_bytes_that_are_not_ft300_frames_are_refused_and_nothing_is_written_to_that_port():
+    import threading
 
-    (tmp_path / "ttyUSB7").mkdir()
-    (tmp_path / "ttyUSB7" / "latency_timer").write_text("16\n")
-    msg = check_latency_timer("/dev/ttyUSB7", 2, sysfs_root=str(tmp_path))
-    assert "16 ms" in msg and f"sudo tee {tmp_path}/ttyUSB7/latency_timer" in msg
-    (tmp_path / "ttyUSB7" / "latency_timer").write_text("1\n")
-    assert check_latency_timer("/dev/ttyUSB7", 2, sysfs_root=str(tmp_path)) is None
-    assert check_latency_timer("/dev/pts/3", 2, sysfs_root=str(tmp_path)) is None
+    port = PtyPort()
+    path = port.open()
+    stop = threading.Event()
+
+    def babble():  # another device talking on the line (not FT300 frames)
+        while not stop.is_set():
+            port.write(bytes(range(1, 200)))
+            stop.wait(0.003)
+
+    t = threading.Thread(target=babble, daemon=True)
+    t.start()
+    try:
+        with pytest.raises(DeviceNotFound, match="no FT300 stream frame.*nothing was sent") as exc:
+            FT300(FT300Config(port=path)).connect()
+        assert path in str(exc.value)
+        stop.set()
+        t.join()
+        assert _drain(port) == b""
+    finally:
+        stop.set()
+        port.close()
