@@ -79,8 +79,8 @@ def test_every_valid_frame_reaches_listeners_in_order_with_sequence_numbers(twin
     rec = Recorder()
     with connect(twin) as ft:
         ft.add_listener(rec)
-        time.sleep(0.5)
-        n = ft.stats["frames"]
+        assert wait_until(lambda: len(rec.samples) >= 30, timeout_s=5.0)
+    n = ft.stats["frames"]  # after close: no frame can arrive between this count and the last sample
     assert len(rec.samples) >= 30
     seqs = [s.seq for s in rec.samples]
     assert seqs == list(range(seqs[0], seqs[0] + len(seqs)))

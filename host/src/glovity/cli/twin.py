@@ -41,7 +41,7 @@ def _twin_ft300(args) -> int:
 
     w = args.wrench
     twin = FT300Twin(
-        wrench_fn=(lambda t: w) if w is not None else None,
+        wrench=w,
         serial=args.serial,
         bias=args.bias,
         payload_mass_kg=args.payload_mass_kg,

@@ -13,7 +13,13 @@ centre of mass under the gravity direction set with set_gravity_in_sensor)
 + Gaussian noise, clipped to the int16 range like the real encoding.
 
 Fault injection: inject_drop_bytes, inject_bad_crc, stall / resume,
-set_saturation.
+set_saturation, and the shared unplug / replug (a replug is a power cycle: the
+sensor comes back in Modbus mode, not streaming) / inject_garbage.
+
+Constructor parameters are checked (ConfigError naming the parameter, as
+`glovity twin ft300` reports them). A wrench_fn that returns a non-finite value
+sends no frame for that tick (counted in `invalid_wrenches`, logged once): a
+real sensor cannot encode NaN, and the twin must not die of it.
 """
 
 from __future__ import annotations
@@ -30,10 +36,68 @@ import numpy as np
 
 from glovity.devices.ft300 import codec
 from glovity.devices.twinport import Twin
+from glovity.errors import ConfigError
 
 log = logging.getLogger(__name__)
 
 STANDARD_GRAVITY_MPS2 = 9.80665
+
+
+def _vector(name: str, value, n: int, limit: float) -> None:
+    try:
+        vals = [float(v) for v in value]
+    except (TypeError, ValueError):
+        raise ConfigError(f"twin ft300: {name} must be {n} numbers, got {value!r}") from None
+    if len(vals) != n:
+        raise ConfigError(f"twin ft300: {name} must be {n} numbers, got {len(vals)}")
+    for i, v in enumerate(vals):
+        if not math.isfinite(v) or abs(v) > limit:
+            raise ConfigError(f"twin ft300: {name}[{i}] = {v!r} must be a finite number within +-{limit:g}")
+
+
+def _number(name: str, value, lo: float, hi: float, unit: str = "") -> None:
+    if (
+        isinstance(value, bool)
+        or not isinstance(value, (int, float))
+        or not math.isfinite(value)
+        or not lo <= value <= hi
+    ):
+        raise ConfigError(
+            f"twin ft300: {name} {value!r} is out of range (allowed: {lo:g}..{hi:g}{' ' + unit if unit else ''})"
+        )
+
+
+def _check_twin_args(
+    wrench_fn, wrench, serial, firmware, year, slave_id, bias, mass, com, gravity, nf, nt, jam, rf, rt
+) -> None:
+    if wrench is not None and wrench_fn is not None:
+        raise ConfigError("twin ft300: give wrench or wrench_fn, not both")
+    if wrench is not None:
+        _vector("wrench", wrench, 6, 1e4)
+    try:
+        codec.encode_serial(serial)
+    except (ValueError, TypeError, AttributeError, UnicodeEncodeError):
+        raise ConfigError(
+            f"twin ft300: serial {serial!r} must look like ABC-1234 (three ASCII characters, '-', a number)"
+        ) from None
+    try:
+        codec.encode_firmware(firmware)
+    except (ValueError, TypeError, AttributeError, UnicodeEncodeError):
+        raise ConfigError(f"twin ft300: firmware {firmware!r} must look like FTS-3.0.1") from None
+    if isinstance(year, bool) or not isinstance(year, int) or not 0 <= year <= 0xFFFF:
+        raise ConfigError(f"twin ft300: production_year {year!r} is out of range (allowed: 0..65535)")
+    if isinstance(slave_id, bool) or not isinstance(slave_id, int) or not 1 <= slave_id <= 247:
+        raise ConfigError(f"twin ft300: slave_id {slave_id!r} is out of range (allowed: 1..247)")
+    _vector("bias", bias, 6, 1e4)
+    _number("payload_mass_kg", mass, 0.0, 100.0, "kg")
+    _vector("payload_com_m", com, 3, 10.0)
+    _vector("gravity_in_sensor", gravity, 3, 100.0)
+    _number("noise_force_n", nf, 0.0, 100.0, "N")
+    _number("noise_torque_nm", nt, 0.0, 10.0, "N*m")
+    if isinstance(jam, bool) or not isinstance(jam, int) or not 1 <= jam <= 10_000:
+        raise ConfigError(f"twin ft300: jam_min_bytes {jam!r} is out of range (allowed: 1..10000)")
+    _number("range_force_n", rf, 1.0, 10_000.0, "N")
+    _number("range_torque_nm", rt, 0.1, 1_000.0, "N*m")
 
 
 class FT300Twin(Twin):
@@ -43,6 +107,7 @@ class FT300Twin(Twin):
     def __init__(
         self,
         wrench_fn: Callable[[float], Sequence[float]] | None = None,
+        wrench: Sequence[float] | None = None,  # a constant contact wrench (instead of wrench_fn)
         serial: str = "TWN-0001",
         firmware: str = "FTS-3.0.1",
         production_year: int = 2026,
@@ -60,7 +125,28 @@ class FT300Twin(Twin):
         range_torque_nm: float = 30.0,
     ) -> None:
         super().__init__()
+        _check_twin_args(
+            wrench_fn,
+            wrench,
+            serial,
+            firmware,
+            production_year,
+            slave_id,
+            bias,
+            payload_mass_kg,
+            payload_com_m,
+            gravity_in_sensor,
+            noise_force_n,
+            noise_torque_nm,
+            jam_min_bytes,
+            range_force_n,
+            range_torque_nm,
+        )
+        if wrench is not None:
+            const = [float(v) for v in wrench]
+            wrench_fn = lambda t: const  # noqa: E731
         self.wrench_fn = wrench_fn
+        self.invalid_wrenches = 0
         self.serial_number = serial
         self.firmware = firmware
         self.slave_id = slave_id
@@ -186,6 +272,17 @@ class FT300Twin(Twin):
                 return True
             return self._stall_until is not None and time.monotonic() < self._stall_until
 
+    def on_replug(self) -> None:
+        """Power cycle: Modbus mode (not streaming), no pending faults."""
+        with self._lock:
+            self.streaming = False
+            self._rx.clear()
+            self._jam_run = 0
+            self._stall_until = None
+            self._stall_forever = False
+            self._stall_until_restart = False
+            self._drop_pending = self._bad_crc_pending = 0
+
     # -- wire ---------------------------------------------------------------
     def on_rx(self, data: bytes, now_s: float) -> None:
         if self.streaming:
@@ -264,7 +361,8 @@ class FT300Twin(Twin):
 
     def _refresh_live_registers(self) -> None:
         now = time.monotonic()
-        counts = codec.wrench_to_counts(self._measure(self._t(now)))
+        w = self._measure(self._t(now))
+        counts = codec.wrench_to_counts(np.where(np.isfinite(w), w, 0.0))  # NaN cannot be encoded
         for i, c in enumerate(counts):
             self._regs[codec.REG_FORCE_X + i] = c & 0xFFFF
         with self._lock:
@@ -282,6 +380,11 @@ class FT300Twin(Twin):
         if not self.streaming or self.stalled:
             return
         w = self._measure(self._t(now_s))
+        if not np.all(np.isfinite(w)):
+            self.invalid_wrenches += 1
+            if self.invalid_wrenches == 1:
+                log.warning("twin ft300: wrench_fn returned %s; no frame is sent while it is not finite", list(w))
+            return
         frame = codec.encode_stream_frame(w)
         values = codec.counts_to_wrench(codec.wrench_to_counts(w))
         with self._lock:
