@@ -3,14 +3,12 @@
 from __future__ import annotations
 
 
-import contextlib
 import json
 import sys
 import time
 
 from glovity.cli._args import SENSOR_DOWN_RPY, float_vector, id_set, int_list
 from glovity.cli.ft import _fmt as _fmt6
-from glovity.runtime.signals import sigterm_as_interrupt
 
 
 RUN_EPILOG = """\
@@ -37,84 +35,40 @@ def _fmt(v, width=8, prec=2) -> str:
 
 
 def _run(args) -> int:
-    from glovity import storage
-    from glovity.config import from_mapping
-    from glovity.devices.forearm.bus import Forearm, ForearmConfig
-    from glovity.devices.ft300 import FT300, FT300Config
-    from glovity.paths.tare import TareResult, gravity_in_sensor, rotation_from_rpy_deg
-    from glovity.paths.wrench_filter import DynamicWindowFilter
-    from glovity.devices.ft300.twin import scripted_contact
-    from glovity.paths.wrench_map import WrenchMapper, combined_limits
-    from glovity.paths.wrench_path import WrenchPath, load_run_config
+    from glovity.runtime.wrench_run import WrenchRunOptions, run_wrench
 
-    map_cfg, fa_section, path_cfg = load_run_config(args.config)
-    fa_section = dict(fa_section)
-    if args.baud is not None:
-        fa_section["baud"] = args.baud
-    with sigterm_as_interrupt(), contextlib.ExitStack() as stack:
-        ft_port, fa_port = args.ft_port, args.forearm_port
-        if args.twin:
-            from glovity.devices.forearm.twin import ForearmTwin
-            from glovity.devices.ft300.twin import FT300Twin
+    opts = WrenchRunOptions(
+        ft_port=args.ft_port,
+        forearm_port=args.forearm_port,
+        config=args.config,
+        twin=args.twin,
+        baud=args.baud,
+        tare_file=args.tare_file,
+        no_tare=args.no_tare,
+        orientation_rpy_deg=tuple(args.orientation_rpy_deg),
+        duration_s=args.duration_s,
+        print_hz=args.print_hz,
+    )
+    header = [""]
 
-            ftt = stack.enter_context(FT300Twin(wrench_fn=scripted_contact, noise_force_n=0.05))
-            fat = stack.enter_context(ForearmTwin(baud=int(fa_section.get("baud", 1_000_000)), return_delay_time=0))
-            ft_port, fa_port = ftt.path, fat.path
-            fa_section.setdefault("device_id", "twin")
-            # the in-process twin shares the GIL with the SDK's busy-polling reader
-            fa_section.setdefault("rx_timeout_floor_ms", 250.0)
-        fa_section["port"] = fa_port if fa_port is not None else fa_section.get("port")
-        fa_cfg = from_mapping(ForearmConfig, fa_section, "forearm")
-        ft = stack.enter_context(FT300(FT300Config(port=ft_port)))
-        tare = None
-        if not args.no_tare:
-            p = args.tare_file or storage.calibration_path("ft300", ft.serial_number)
-            try:
-                tare = TareResult.from_dict(storage.load_json(p))
-            except FileNotFoundError:
-                if args.tare_file:
-                    raise
-        fa = stack.enter_context(Forearm(fa_cfg))
-        neutral, lo, hi = combined_limits(map_cfg, fa)
-        mapper = WrenchMapper(map_cfg.with_servo_limits(neutral, lo, hi))
-        g = gravity_in_sensor(rotation_from_rpy_deg(args.orientation_rpy_deg))
-        path = WrenchPath(
-            ft, fa, mapper, DynamicWindowFilter(map_cfg.filter), tare=tare, gravity_fn=lambda: g, config=path_cfg
-        )
-        stack.enter_context(path)
-        header = (
-            f"glovity wrench run{'  [twins]' if args.twin else ''}: FT300 {ft.serial_number} on {ft.port}; "
-            f"forearm on {fa.port} at {fa.config.baud} bps, mode {fa.config.operating_mode}; "
-            f"tare: {'on' if tare is not None else 'off'}"
-        )
-        for w in fa.warnings:
+    def on_start(text, warnings):
+        header[0] = text
+        for w in warnings:
             print(f"warning: {w}", file=sys.stderr)
-        t0 = time.monotonic()
-        t_end = None if args.duration_s is None else t0 + args.duration_s
-        period = 1.0 / max(args.print_hz, 0.1)
-        while t_end is None or time.monotonic() < t_end:
-            time.sleep(period if t_end is None else max(0.0, min(period, t_end - time.monotonic())))
-            st = path.stats()
-            status = fa.last_status
-            fts = ft.stats
-            row = {
-                "t_s": round(time.monotonic() - t0, 3),
-                **st,
-                "present_deg": None if status is None else [round(float(x), 2) for x in status.position_deg],
-                "current_ma": None if status is None else [round(float(x), 1) for x in status.current_ma],
-                "temperature_c": None if status is None else [float(x) for x in status.temperature_c],
-                "ft_rate_hz": round(fts["rate_hz"], 2),
-                "ft_crc_errors": fts["crc_errors"],
-                "ft_restarts": fts["restarts"],
-            }
-            if args.json:
-                print(json.dumps(row), flush=True)
-            else:
-                _print_table(header, row)
-            if path.fault is not None:
-                print(f"glovity: error: {path.fault}", file=sys.stderr)
-                return 1
-    return 0
+
+    def on_row(row):
+        if args.json:
+            print(json.dumps(row), flush=True)
+        else:
+            _print_table(header[0], row)
+
+    res = run_wrench(opts, on_start=on_start, on_row=on_row)
+    if args.json:
+        print(json.dumps({"summary": res.as_dict()}), flush=True)
+    out = sys.stderr if res.exit_code == 1 else sys.stdout
+    for line in res.summary:
+        print(line, file=out)
+    return res.exit_code
 
 
 def _print_table(header: str, r: dict) -> None:
@@ -135,9 +89,19 @@ def _print_table(header: str, r: dict) -> None:
         f"stale {'YES' if r['stale'] else 'no'} (events {r['stale_events']})",
         f"FT {r['ft_rate_hz']:6.1f} Hz   crc errors {r['ft_crc_errors']}   restarts {r['ft_restarts']}   "
         f"t {r['t_s']:.1f} s   (Ctrl-C: neutral, torque off, exit)",
+        f"FT300 {_health_text(r['ft_health'])}   forearm {_health_text(r['forearm_health'])}",
     ]
+    if r["safe"]:
+        lines.append(f"SAFE STATE (servos to neutral): {r['safe_reason']}")
     sys.stdout.write("\x1b[H\x1b[2J" + "\n".join(lines) + "\n")
     sys.stdout.flush()
+
+
+def _health_text(h) -> str:
+    if h is None:
+        return "-"
+    extra = f" (losses {h['losses']}, recoveries {h['recoveries']})" if h["losses"] else ""
+    return h["state"].upper() + extra
 
 
 def _read_orientations(path):

@@ -191,8 +191,11 @@ def rotation_from_rpy_deg(rpy_deg) -> np.ndarray:
 # one is the working pose: tool (sensor +Z) pointing straight down. The others
 # tilt it by 45 degrees four ways and turn the wrist, so gravity in the sensor
 # frame spans all three axes (what the torque fit needs).
+# The FT300 tool pointing straight down in the arm's base frame (roll, pitch, yaw in degrees).
+SENSOR_DOWN_RPY_DEG = (180.0, 0.0, 0.0)
+
 SCRIPTED_RPY_DEG = (
-    (180.0, 0.0, 0.0),
+    SENSOR_DOWN_RPY_DEG,
     (135.0, 0.0, 0.0),
     (-135.0, 0.0, 0.0),
     (180.0, 45.0, 0.0),
