@@ -20,8 +20,8 @@ sign = st.sampled_from([-1.0, 0.0, 1.0])
 @st.composite
 def configs(draw, wide=False):
     init = [draw(st.floats(60, 300, **finite)) for _ in range(4)]
-    if wide:
-        lo, hi = [0.0] * 4, [360.0] * 4
+    if wide:  # the widest allowed range, symmetric about neutral (clamping is then an odd function)
+        lo, hi = [90.0] * 4, [270.0] * 4
         init = [180.0] * 4
     else:
         lo = [i - draw(st.floats(0, 60, **finite)) for i in init]
@@ -36,6 +36,7 @@ def configs(draw, wide=False):
         kappa_r_per_m=draw(st.floats(0, 20, **finite)),
         delta_m=draw(st.floats(-0.2, 0.2, **finite)),
         c_min=draw(st.floats(0, 1, **finite)),
+        c_max=draw(st.one_of(st.none(), st.floats(1, 10, **finite))),
         ratio_force_threshold_n=draw(st.floats(0.01, 5, **finite)),
         weighting=draw(st.sampled_from(["proportional", "none"])),
         theta_init_deg=tuple(init),
@@ -88,6 +89,8 @@ def reference_theta(cfg: WrenchMapConfig, wrench_ft):
                 c = max(cfg.c_min, 1 + cfg.sigma[i][0] * cfg.kappa_r_per_m * (tx / fy + cfg.delta_m))
             if j == "fx" and abs(fx) >= cfg.ratio_force_threshold_n:
                 c = max(cfg.c_min, 1 + cfg.sigma[i][1] * cfg.kappa_r_per_m * (ty / fx + cfg.delta_m))
+            if cfg.c_max is not None:
+                c = min(cfg.c_max, c)  # our upper bound; None is the paper's form
             theta += w[j] * kappa[j] * cfg.sign_matrix[i][col] * c * value[j]
         out.append(min(cfg.safe_max_deg[i], max(cfg.safe_min_deg[i], theta)))
     return out
@@ -138,7 +141,7 @@ def test_nan_input_commands_the_neutral_not_nan():
 
 
 def test_below_the_force_threshold_the_coefficient_is_one():
-    cfg = WrenchMapConfig(ratio_force_threshold_n=1.0, kappa_r_per_m=10.0, weighting="none")
+    cfg = WrenchMapConfig(ratio_force_threshold_n=1.0, kappa_r_per_m=10.0, weighting="none", c_max=None)
     m = WrenchMapper(cfg)
     # |fy| = 0.5 N < 1 N with a big tau_x: the ratio would be 10 m, but c must stay 1
     assert m.coefficients([0, 0.5, 0, 5.0, 0, 0])[:, 0] == pytest.approx([1, 1, 1, 1])
@@ -146,6 +149,21 @@ def test_below_the_force_threshold_the_coefficient_is_one():
     assert m.coefficients([0, 2.0, 0, 1.0, 0, 0])[:, 0] == pytest.approx([6, 6, 6, 6])
     # and c never goes below c_min
     assert m.coefficients([0, 2.0, 0, -10.0, 0, 0])[:, 0] == pytest.approx([cfg.c_min] * 4)
+
+
+def test_c_max_bounds_the_coefficient_and_none_restores_the_papers_form():
+    """Regression (issue 10): with the defaults, f_y = 0.5 N and tau_x = 1 N*m gave c = 11."""
+    wrench = [0, 0.5, 0, 1.0, 0, 0]
+    paper = WrenchMapper(WrenchMapConfig(c_max=None))
+    assert paper.coefficients(wrench)[:, 0] == pytest.approx([11.0] * 4)  # 1 + 5 * (1 / 0.5)
+    ours = WrenchMapper(WrenchMapConfig())
+    assert ours.cfg.c_max == 2.0
+    assert ours.coefficients(wrench)[:, 0] == pytest.approx([2.0] * 4)
+    # below c_max nothing changes: c = 1 + 5 * (0.1 / 2) = 1.25
+    assert ours.coefficients([0, 2.0, 0, 0.1, 0, 0])[:, 0] == pytest.approx([1.25] * 4)
+    with pytest.raises(ConfigError, match="c_max: 0.5 is out of range"):
+        from_mapping(WrenchMapConfig, {"c_max": 0.5})
+    assert from_mapping(WrenchMapConfig, {"c_max": None}).c_max is None
 
 
 def test_proportional_weights_are_shares_of_the_scaled_magnitudes():
@@ -190,6 +208,11 @@ def test_rotation_moves_ft_x_force_to_the_hand_axis_it_maps_to():
         ("ratio_force_threshold_n", 0.0, "ratio_force_threshold_n"),
         ("ft_to_hand_matrix", [[1, 0, 0], [0, 1, 0], [0, 0, -1]], "ft_to_hand_matrix"),
         ("kappa_fx_deg_per_n", "x", "kappa_fx_deg_per_n"),
+        # safety settings have upper bounds: a typo cannot switch the clamp or the gains off
+        ("safe_max_deg", [359, 225, 225, 225], r"servo 1 range \[135.0, 359.0\] is 224 deg wide"),
+        ("kappa_fx_deg_per_n", 1e9, r"kappa_fx_deg_per_n: 1000000000.0 is out of range \(allowed: -50..50 deg/N\)"),
+        ("kappa_tz_deg_per_nm", float("nan"), "kappa_tz_deg_per_nm: must be a finite number"),
+        ("c_min", 2.0, r"c_min: 2.0 is out of range \(allowed: 0..1\)"),
     ],
 )
 def test_config_errors_name_the_field(field, value, match):

@@ -171,8 +171,9 @@ def test_glovity_wrench_run_twin_drives_the_servos_from_the_scripted_contact(cap
     from glovity.cli.main import main
 
     rc = main(["wrench", "run", "--twin", "--duration-s", "1.6", "--json", "--print-hz", "10"])
-    assert rc == 0
-    lines = [json.loads(line) for line in capsys.readouterr().out.splitlines() if line.startswith("{")]
+    captured = capsys.readouterr()
+    assert rc == 0, captured.err
+    lines = [json.loads(line) for line in captured.out.splitlines() if line.startswith("{")]
     rows = [r for r in lines if "samples" in r]
     assert len(rows) >= 5
     summary = lines[-1]["summary"]

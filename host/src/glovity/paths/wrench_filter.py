@@ -28,6 +28,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from glovity.config import bounded, check_fields
 from glovity.errors import ConfigError
 
 log = logging.getLogger(__name__)
@@ -36,12 +37,13 @@ log = logging.getLogger(__name__)
 @dataclass
 class WrenchFilterConfig:
     enabled: bool = True
-    short_window_s: float = 0.03  # window right after a sudden change (3 frames at 100 Hz)
-    long_window_s: float = 0.3  # window under sustained force (30 frames at 100 Hz)
-    change_threshold_force_n: float = 1.5  # |x - y| above this on any force axis = sudden change
-    change_threshold_torque_nm: float = 0.15  # same for torques
+    short_window_s: float = bounded(0.03, 0.005, 1.0, "s")  # window right after a sudden change (3 frames)
+    long_window_s: float = bounded(0.3, 0.005, 5.0, "s")  # window under sustained force (30 frames at 100 Hz)
+    change_threshold_force_n: float = bounded(1.5, 0.01, 100.0, "N")  # |x - y| above this = sudden change
+    change_threshold_torque_nm: float = bounded(0.15, 0.001, 10.0, "N*m")  # same for torques
 
     def validate(self) -> None:
+        check_fields(self)
         if not self.short_window_s > 0:
             raise ConfigError(f"short_window_s: must be > 0, got {self.short_window_s}")
         if not self.long_window_s >= self.short_window_s:

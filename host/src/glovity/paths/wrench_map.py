@@ -4,6 +4,7 @@ For servo i in 1..4 (see paths/README.md for every symbol and the geometry):
 
     theta_i = theta_init_i + sum_{j in (f_y, f_x, f_z, tau_z)} w_j * kappa_j * s_ji * c_ji * j      (1)
     c_ji    = max(c_min, 1 + sigma_ij * kappa_r * (r_j + delta))                                      (2)
+    c_ji    = min(c_max, c_ji)        (our addition, not the paper's: c_max = None restores Eq. 2 as published)
 
 with r_fy = tau_x / f_y, r_fx = tau_y / f_x, c = 1 for f_z and tau_z, and c = 1
 for the f_y (f_x) terms while |f_y| (|f_x|) is below ratio_force_threshold_n.
@@ -21,8 +22,13 @@ from typing import Literal
 
 import numpy as np
 
+from glovity.config import bounded, check_fields
 from glovity.errors import ConfigError
 from glovity.paths.wrench_filter import WrenchFilterConfig
+
+# Widest safe range of one servo (deg): the pads slide on the skin, and a typo (a 500 deg half range)
+# must not give them the whole turn.
+MAX_SAFE_RANGE_DEG = 180.0
 
 # Column order of the sign matrix and of every per-component vector: the j order.
 COMPONENTS = ("fy", "fx", "fz", "tz")
@@ -52,26 +58,30 @@ def rpy_to_matrix(rpy_deg) -> np.ndarray:
 @dataclass
 class WrenchMapConfig:
     # kappa_j: gain per component, servo degrees per unit of the (hand-frame) component.
-    kappa_fy_deg_per_n: float = 1.5
-    kappa_fx_deg_per_n: float = 1.5
-    kappa_fz_deg_per_n: float = 1.5
-    kappa_tz_deg_per_nm: float = 15.0
+    kappa_fy_deg_per_n: float = bounded(1.5, -50.0, 50.0, "deg/N")
+    kappa_fx_deg_per_n: float = bounded(1.5, -50.0, 50.0, "deg/N")
+    kappa_fz_deg_per_n: float = bounded(1.5, -50.0, 50.0, "deg/N")
+    kappa_tz_deg_per_nm: float = bounded(15.0, -500.0, 500.0, "deg/(N*m)")
     # s_ji: rows servo 1..4, columns (fy, fx, fz, tz); entries in [-1, 1].
-    sign_matrix: tuple[tuple[float, ...], ...] = DEFAULT_SIGN
+    sign_matrix: tuple[tuple[float, ...], ...] = bounded(DEFAULT_SIGN, -1.0, 1.0)
     # sigma_ij: sign of the ratio term per servo, columns (fy, fx); entries in [-1, 1].
-    sigma: tuple[tuple[float, ...], ...] = ((1.0, 1.0), (1.0, 1.0), (1.0, 1.0), (1.0, 1.0))
-    kappa_r_per_m: float = 5.0  # kappa_r: gain of the torque/force ratio r (a lever arm, m)
-    delta_m: float = 0.0  # delta: offset added to r (m)
-    c_min: float = 0.2  # lower bound of the coefficient c
-    ratio_force_threshold_n: float = 0.5  # |f| below this: r undefined, c = 1
+    sigma: tuple[tuple[float, ...], ...] = bounded(((1.0, 1.0), (1.0, 1.0), (1.0, 1.0), (1.0, 1.0)), -1.0, 1.0)
+    kappa_r_per_m: float = bounded(5.0, -100.0, 100.0, "1/m")  # kappa_r: gain of the ratio r (a lever arm, m)
+    delta_m: float = bounded(0.0, -1.0, 1.0, "m")  # delta: offset added to r (m)
+    c_min: float = bounded(0.2, 0.0, 1.0)  # lower bound of the coefficient c (the paper's)
+    # Upper bound of c: our addition to the paper (with the defaults, f_y = 0.5 N and tau_x = 1 N*m give
+    # c = 11 in the paper's form, so a small force with a large torque would dominate the display).
+    # None restores the paper's Eq. 2 (no upper bound).
+    c_max: float | None = bounded(2.0, 1.0, 10.0)
+    ratio_force_threshold_n: float = bounded(0.5, 0.01, 100.0, "N")  # |f| below this: r undefined, c = 1
     weighting: Literal["proportional", "none"] = "proportional"
-    theta_init_deg: tuple[float, float, float, float] = (180.0, 180.0, 180.0, 180.0)
-    safe_min_deg: tuple[float, float, float, float] = (135.0, 135.0, 135.0, 135.0)
-    safe_max_deg: tuple[float, float, float, float] = (225.0, 225.0, 225.0, 225.0)
+    theta_init_deg: tuple[float, float, float, float] = bounded((180.0, 180.0, 180.0, 180.0), 0.0, 360.0, "deg")
+    safe_min_deg: tuple[float, float, float, float] = bounded((135.0, 135.0, 135.0, 135.0), 0.0, 360.0, "deg")
+    safe_max_deg: tuple[float, float, float, float] = bounded((225.0, 225.0, 225.0, 225.0), 0.0, 360.0, "deg")
     # FT300 frame -> hand frame (x through the palm, y the finger-flexion axis, z = x cross y).
     # ft_to_hand_matrix (3x3, rows) wins when given; otherwise roll-pitch-yaw in degrees.
-    ft_to_hand_rpy_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    ft_to_hand_matrix: tuple[tuple[float, ...], ...] | None = None
+    ft_to_hand_rpy_deg: tuple[float, float, float] = bounded((0.0, 0.0, 0.0), -360.0, 360.0, "deg")
+    ft_to_hand_matrix: tuple[tuple[float, ...], ...] | None = bounded(None, -1.0, 1.0)
     filter: WrenchFilterConfig = field(default_factory=WrenchFilterConfig)
 
     def kappa(self) -> np.ndarray:
@@ -98,6 +108,9 @@ class WrenchMapConfig:
         return cfg
 
     def validate(self) -> None:
+        check_fields(self)
+        if self.c_max is not None and self.c_max < self.c_min:
+            raise ConfigError(f"c_max: {self.c_max:g} must be >= c_min ({self.c_min:g})")
         for name in (
             "kappa_fy_deg_per_n",
             "kappa_fx_deg_per_n",
@@ -129,6 +142,11 @@ class WrenchMapConfig:
             if not 0.0 <= lo < hi <= 360.0:
                 raise ConfigError(
                     f"safe_min_deg/safe_max_deg: servo {i + 1} range [{lo}, {hi}] must satisfy 0 <= min < max <= 360"
+                )
+            if hi - lo > MAX_SAFE_RANGE_DEG:
+                raise ConfigError(
+                    f"safe_min_deg/safe_max_deg: servo {i + 1} range [{lo}, {hi}] is {hi - lo:g} deg wide "
+                    f"(allowed: at most {MAX_SAFE_RANGE_DEG:g} deg)"
                 )
             if not lo <= init <= hi:
                 raise ConfigError(
@@ -221,7 +239,8 @@ class WrenchMapper:
                 continue  # ratio undefined near zero force: c = 1
             r = torque / force
             for i in range(N_SERVOS):
-                out[i][col] = max(c.c_min, 1.0 + self._sigma[i][col] * c.kappa_r_per_m * (r + c.delta_m))
+                coef = max(c.c_min, 1.0 + self._sigma[i][col] * c.kappa_r_per_m * (r + c.delta_m))
+                out[i][col] = coef if c.c_max is None else min(c.c_max, coef)
         return out
 
     def _weights(self, w) -> list[float]:

@@ -22,9 +22,9 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
-log = logging.getLogger(__name__)
-
 from glovity.paths.tare import SENSOR_DOWN_RPY_DEG
+
+log = logging.getLogger(__name__)
 
 
 @dataclass
@@ -191,12 +191,12 @@ def _result(path, fa, ft, devices, events, interrupted) -> WrenchRunResult:
     rb = fa.last_readback
     if rb is not None:
         lines.append(rb.summary())
-        if not rb.safe:
-            failed = True
-            lines.append("NOT left safe: " + ", ".join(f"servo {s.servo_id}" for s in rb.problems()) + " (see above)")
-    if fa.safe_error is not None and (rb is None or rb.safe):
+    if fa.safe_error is not None:
         failed = True
         lines.append(f"NOT left safe: {fa.safe_error}")
+    elif rb is not None and not rb.safe:
+        failed = True
+        lines.append("NOT left safe: " + ", ".join(f"servo {s.servo_id}" for s in rb.problems()) + " (see above)")
     code = 1 if failed else (130 if interrupted else 0)
     return WrenchRunResult(
         exit_code=code,

@@ -230,11 +230,13 @@ class SafeReadback:
 
     @property
     def safe(self) -> bool:
-        """Every servo answered, has torque off and sits at neutral."""
-        return self.torque_off and self.at_neutral
+        """Every servo answered and has torque off (a limp servo cannot press; where it rests is reported
+        by `at_neutral`, and a neutral that was commanded but not reached is an error of its own)."""
+        return self.torque_off
 
     def problems(self) -> list[ServoReadback]:
-        return [s for s in self.servos if not (s.torque_off and s.at_neutral)]
+        """Servos that did not confirm torque off."""
+        return [s for s in self.servos if s.torque_off is not True]
 
     def summary(self) -> str:
         return f"forearm on {self.port} (read back): " + "; ".join(s.describe() for s in self.servos)
@@ -877,8 +879,7 @@ class Forearm:
                 for sid, bits in zip(ids, errs):
                     if bits:
                         err = self._hw_error(sid, bits, when="status read")
-                        self.hardware_fault = err
-                        failed = self._torque_off_all()
+                        failed = self._torque_off_all()  # before anyone is told: readers check torque
                         if failed:
                             err = ForearmHardwareError(
                                 f"{err} Torque off could not be confirmed on servo id(s) "
@@ -886,7 +887,7 @@ class Forearm:
                                 sid,
                                 bits,
                             )
-                            self.hardware_fault = err
+                        self.hardware_fault = err
                         self.health.fault(str(err))
                         raise err
             wd = []
@@ -1072,6 +1073,7 @@ class Forearm:
                 list(self.config.servo_ids),
             )
         problems: list[str] = []
+        not_neutral: list[int] = []
         if self.torque_on and self.hardware_fault is None:
             try:
                 self.go_neutral()
@@ -1084,8 +1086,21 @@ class Forearm:
                     ):
                         break
                     time.sleep(0.01)
+                st = self._read_status_once(check=False)
+                if st is None:
+                    problems.append("no status reply to confirm neutral")
+                    not_neutral = list(self.config.servo_ids)
+                else:
+                    off = np.abs(st.position_deg - self.neutral_deg) > self.config.neutral_tolerance_deg
+                    not_neutral = [sid for sid, o in zip(self.config.servo_ids, off) if o]
+                    if not_neutral:
+                        problems.append(
+                            f"neutral not reached within {self.config.neutral_settle_s:g} s by servo id(s) "
+                            + ", ".join(map(str, not_neutral))
+                        )
             except DeviceError as exc:
                 problems.append(f"going to neutral failed: {exc}")
+                not_neutral = list(self.config.servo_ids)
                 log.error("%s: going to neutral failed (%s); turning torque off", self._where(), exc)
         failed = self._torque_off_all()
         if not failed:
@@ -1096,8 +1111,8 @@ class Forearm:
                     pass  # torque is off: the watchdog no longer acts
         rb = self.read_back_safe()
         bad = rb.problems()
-        if bad or failed:
-            ids = sorted({s.servo_id for s in bad} | {sid for sid, _ in failed})
+        if bad or failed or not_neutral:
+            ids = sorted({s.servo_id for s in bad} | {sid for sid, _ in failed} | set(not_neutral))
             err = ForearmSafeError(
                 f"forearm on {self.port}: not left safe: "
                 + "; ".join(s.describe() for s in rb.servos if s.servo_id in ids)

@@ -463,7 +463,7 @@ class FT300:
 
     def _stale_message(self, silent_s: float) -> str:
         with self._stats_lock:
-            dropped = self._parser.dropped_bytes + self._parser.buffered - self._bad_at_last_valid[0]
+            dropped = self._parser.dropped_bytes - self._bad_at_last_valid[0]  # a partial frame is not corrupt
             crc = self._parser.crc_errors - self._bad_at_last_valid[1]
         head = f"{DEVICE} on {self.port}: no valid frame for {1000 * silent_s:.0f} ms"
         if dropped > 0 or crc > 0:
@@ -542,7 +542,7 @@ class FT300:
         self._last_valid_s = now
         with self._stats_lock:
             self._times.append(now)
-            self._bad_at_last_valid = (self._parser.dropped_bytes + self._parser.buffered, self._parser.crc_errors)
+            self._bad_at_last_valid = (self._parser.dropped_bytes, self._parser.crc_errors)
         with self._cond:
             self._latest = sample
             self._cond.notify_all()
