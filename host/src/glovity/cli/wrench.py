@@ -265,6 +265,7 @@ def _calibrate(args) -> int:
     from glovity.errors import ConfigError
 
     ids = list(args.servo_ids)
+    half_range = calib.check_half_range_deg(args.half_range_deg)
     cfg = ForearmConfig(
         port=args.port, baud=args.baud, servo_ids=ids, operating_mode="position", rx_timeout_floor_ms=args.rx_timeout_ms
     )
@@ -283,8 +284,8 @@ def _calibrate(args) -> int:
             b = _capture(fa, "Move each servo to the OTHER END of its range.", interactive)
             lo, hi = np.minimum(a, b), np.maximum(a, b)
         else:
-            lo = np.clip(neutral - args.half_range_deg, 0.0, 360.0)
-            hi = np.clip(neutral + args.half_range_deg, 0.0, 360.0)
+            lo = np.clip(neutral - half_range, 0.0, 360.0)
+            hi = np.clip(neutral + half_range, 0.0, 360.0)
     finally:
         fa.close()
     servos = []

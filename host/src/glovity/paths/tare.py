@@ -66,19 +66,52 @@ class TareResult:
         try:
             bias = np.asarray(d["bias"], dtype=float).reshape(6)
             com = np.asarray(d["com_m"], dtype=float).reshape(3)
-            return cls(
-                bias=bias,
-                mass_kg=float(d["mass_kg"]),
-                com_m=com,
-                residual_rms_force_n=float(d.get("residual_rms_force_n", float("nan"))),
-                residual_rms_torque_nm=float(d.get("residual_rms_torque_nm", float("nan"))),
-                n_samples=int(d.get("n_samples", 0)),
-                gravity_mps2=float(d.get("gravity_mps2", STANDARD_GRAVITY_MPS2)),
-                sensor_serial=str(d.get("sensor_serial", "")),
-                meta=dict(d.get("meta", {})),
-            )
-        except (KeyError, TypeError, ValueError) as exc:
+            mass = float(d["mass_kg"])
+            res_f = float(d.get("residual_rms_force_n", float("nan")))
+            res_t = float(d.get("residual_rms_torque_nm", float("nan")))
+            n = int(d.get("n_samples", 0))
+            grav = float(d.get("gravity_mps2", STANDARD_GRAVITY_MPS2))
+            serial = str(d.get("sensor_serial", ""))
+            meta = dict(d.get("meta", {}))
+        except (KeyError, TypeError, ValueError, OverflowError) as exc:
             raise TareError(f"tare file is invalid ({exc}); run `glovity wrench tare` again") from exc
+        out = cls(
+            bias=bias,
+            mass_kg=mass,
+            com_m=com,
+            residual_rms_force_n=res_f,
+            residual_rms_torque_nm=res_t,
+            n_samples=n,
+            gravity_mps2=grav,
+            sensor_serial=serial,
+            meta=meta,
+        )
+        out.check()
+        return out
+
+    # Plausible limits of a payload under an FT300 (rated +-300 N, +-30 N*m): a tare outside them is a
+    # corrupt file or a failed fit, and compensating with it would feed the servos a wrong wrench.
+    MAX_BIAS_FORCE_N = 300.0
+    MAX_BIAS_TORQUE_NM = 30.0
+    MAX_MASS_KG = 20.0
+    MAX_COM_M = 1.0
+
+    def check(self) -> None:
+        """TareError naming the value when the tare is not finite or not plausible."""
+        b = np.asarray(self.bias, dtype=float)
+        c = np.asarray(self.com_m, dtype=float)
+        if not (np.all(np.isfinite(b)) and np.all(np.isfinite(c)) and np.isfinite(self.mass_kg)):
+            raise TareError("tare is not finite (bias, mass or centre of mass); run `glovity wrench tare` again")
+        if np.any(np.abs(b[:3]) > self.MAX_BIAS_FORCE_N) or np.any(np.abs(b[3:]) > self.MAX_BIAS_TORQUE_NM):
+            raise TareError(
+                f"tare bias {[round(float(v), 3) for v in b]} is beyond the sensor's range "
+                f"(+-{self.MAX_BIAS_FORCE_N:g} N, +-{self.MAX_BIAS_TORQUE_NM:g} N*m); run `glovity wrench tare` again"
+            )
+        if not 0.0 <= self.mass_kg <= self.MAX_MASS_KG or np.any(np.abs(c) > self.MAX_COM_M):
+            raise TareError(
+                f"tare payload mass {self.mass_kg:g} kg / centre of mass {[round(float(v), 3) for v in c]} m is not "
+                f"plausible (0..{self.MAX_MASS_KG:g} kg, within {self.MAX_COM_M:g} m); run `glovity wrench tare` again"
+            )
 
     @classmethod
     def zero(cls) -> TareResult:

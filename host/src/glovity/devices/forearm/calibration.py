@@ -21,6 +21,23 @@ log = logging.getLogger(__name__)
 # Conservative default until the wearer calibrates: +-30 deg around the centre.
 DEFAULT_NEUTRAL_DEG = 180.0
 DEFAULT_HALF_RANGE_DEG = 30.0
+# Widest range one servo may be given (deg): the pads slide on the skin; a typo such as a 500 deg half
+# range must not hand them the whole turn.
+MAX_RANGE_DEG = 180.0
+MAX_HALF_RANGE_DEG = MAX_RANGE_DEG / 2
+
+
+def check_half_range_deg(value: float, where: str = "--half-range-deg") -> float:
+    """The half range of `glovity wrench calibrate --non-interactive`: finite, 1..90 deg (ConfigError else)."""
+    import math
+
+    from glovity.errors import ConfigError
+
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise ConfigError(f"{where}: must be a finite number of degrees, got {value!r}")
+    if not 1.0 <= value <= MAX_HALF_RANGE_DEG:
+        raise ConfigError(f"{where}: {value:g} is out of range (allowed: 1..{MAX_HALF_RANGE_DEG:g} deg)")
+    return float(value)
 
 
 @dataclass
@@ -31,9 +48,21 @@ class ServoCalibration:
     max_deg: float = DEFAULT_NEUTRAL_DEG + DEFAULT_HALF_RANGE_DEG
 
     def validate(self) -> None:
+        import math
+
+        for name in ("neutral_deg", "min_deg", "max_deg"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+                raise ConfigError(f"servo {self.servo_id}: {name} must be a finite angle, got {v!r}")
         if not 0.0 <= self.min_deg < self.max_deg <= 360.0:
             raise ConfigError(
                 f"servo {self.servo_id}: need 0 <= min_deg < max_deg <= 360, got min {self.min_deg} max {self.max_deg}"
+            )
+        if self.max_deg - self.min_deg > MAX_RANGE_DEG:
+            raise ConfigError(
+                f"servo {self.servo_id}: range {self.min_deg:g}..{self.max_deg:g} deg is "
+                f"{self.max_deg - self.min_deg:g} deg wide (allowed: at most {MAX_RANGE_DEG:g} deg); "
+                "run `glovity wrench calibrate` again"
             )
         if not self.min_deg <= self.neutral_deg <= self.max_deg:
             raise ConfigError(
@@ -50,6 +79,8 @@ class ForearmCalibration:
         ids = [s.servo_id for s in self.servos]
         if len(set(ids)) != len(ids):
             raise ConfigError(f"servos: duplicate servo ids {ids}")
+        for s in self.servos:  # a saved file is checked as strictly as a new calibration
+            s.validate()
 
     def for_ids(self, servo_ids: list[int]) -> list[ServoCalibration]:
         """Entries in `servo_ids` order; ids without an entry get the default range."""
