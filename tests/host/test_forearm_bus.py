@@ -8,7 +8,7 @@ import pytest
 from glovity.config import from_mapping
 from glovity.devices.forearm import calibration as calib
 from glovity.devices.forearm import xl330
-from glovity.devices.forearm.bus import Forearm, ForearmConfig, ForearmHardwareError
+from glovity.devices.forearm.bus import Forearm, ForearmConfig, ForearmHardwareError, min_watchdog_ms
 from glovity.devices.usb import check_latency_timer
 from glovity.devices.forearm.twin import ForearmTwin
 from glovity.errors import ConfigError, DeviceError
@@ -41,6 +41,7 @@ def twin():
 def make(twin, clock=None, calibration=None, **kw):
     kw.setdefault("neutral_settle_s", 0.3)
     kw.setdefault("rx_timeout_floor_ms", PATIENT_MS)
+    kw.setdefault("bus_watchdog_ms", min_watchdog_ms(kw["rx_timeout_floor_ms"]))
     cfg = ForearmConfig(port=twin.path, **kw)
     cal = calibration or calib.default_calibration(IDS, "test")
     return Forearm(cfg, calibration=cal, clock=clock or FakeClock())
@@ -241,7 +242,11 @@ def test_saved_calibration_is_loaded_by_device_id(twin):
     cal = calib.ForearmCalibration("rig-7", [calib.ServoCalibration(i, 170.0, 150.0, 190.0) for i in IDS])
     path = calib.save(cal)
     assert path.name == "rig-7.json"
-    fa = Forearm(ForearmConfig(port=twin.path, device_id="rig-7", neutral_settle_s=0.2, rx_timeout_floor_ms=PATIENT_MS))
+    fa = Forearm(
+        ForearmConfig(
+            port=twin.path, device_id="rig-7", neutral_settle_s=0.2, rx_timeout_floor_ms=PATIENT_MS, bus_watchdog_ms=500
+        )
+    )
     with fa:
         assert np.allclose(fa.min_deg, 150.0) and np.allclose(fa.max_deg, 190.0)
         assert np.allclose(fa.neutral_deg, 170.0)

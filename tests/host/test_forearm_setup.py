@@ -114,6 +114,7 @@ def test_four_servos_set_up_one_at_a_time_then_the_forearm_driver_connects(make_
         baud=1_000_000,
         servo_ids=[1, 2, 3, 4],
         rx_timeout_floor_ms=250.0,
+        bus_watchdog_ms=500,
         return_delay_time_us=0,
         neutral_settle_s=0.2,
     )

@@ -261,13 +261,18 @@ def _calibrate(args) -> int:
     import numpy as np
 
     from glovity.devices.forearm import calibration as calib
-    from glovity.devices.forearm.bus import Forearm, ForearmConfig
+    from glovity.devices.forearm.bus import Forearm, ForearmConfig, min_watchdog_ms
     from glovity.errors import ConfigError
 
     ids = list(args.servo_ids)
     half_range = calib.check_half_range_deg(args.half_range_deg)
     cfg = ForearmConfig(
-        port=args.port, baud=args.baud, servo_ids=ids, operating_mode="position", rx_timeout_floor_ms=args.rx_timeout_ms
+        port=args.port,
+        baud=args.baud,
+        servo_ids=ids,
+        operating_mode="position",
+        rx_timeout_floor_ms=args.rx_timeout_ms,
+        bus_watchdog_ms=min_watchdog_ms(args.rx_timeout_ms),
     )
     # Limits wide open while calibrating: the old calibration must not constrain the new one.
     wide = calib.ForearmCalibration("calibrating", [calib.ServoCalibration(i, 180.0, 0.0, 360.0) for i in ids])

@@ -79,7 +79,7 @@ class Rig:
         self.glove = self.hand_path = self.wrench_path = self.ft = self.forearm = None
 
     def start(self) -> Rig:
-        from glovity.devices.forearm.bus import Forearm, ForearmConfig
+        from glovity.devices.forearm.bus import Forearm, ForearmConfig, min_watchdog_ms
         from glovity.devices.ft300 import FT300, FT300Config
         from glovity.devices.ft300.twin import FT300Twin, scripted_contact
         from glovity.devices.glove.link import GloveLink, GloveLinkConfig
@@ -117,7 +117,14 @@ class Rig:
             ftt = s.enter_context(FT300Twin(wrench_fn=scripted_contact, noise_force_n=0.05))
             self.ft = s.enter_context(FT300(FT300Config(port=ftt.path)))
             self.forearm = s.enter_context(
-                Forearm(ForearmConfig(port=self.twins["forearm"].port, device_id="twin", rx_timeout_floor_ms=250.0))
+                Forearm(
+                    ForearmConfig(
+                        port=self.twins["forearm"].port,
+                        device_id="twin",
+                        rx_timeout_floor_ms=250.0,
+                        bus_watchdog_ms=min_watchdog_ms(250.0),  # one late reply must not trip it
+                    )
+                )
             )
             map_cfg = load_map_config()
             neutral, lo, hi = combined_limits(map_cfg, self.forearm)

@@ -112,8 +112,12 @@ def run_wrench(
             stack.enter_context(fat)
             ft_port, fa_port = ftt.path, fat.path
             fa_section.setdefault("device_id", "twin")
-            # the in-process twin shares the GIL with the SDK's busy-polling reader
+            # the in-process twin shares the GIL with the SDK's busy-polling reader: patient replies, and a
+            # Bus Watchdog long enough that one late reply does not trip it
+            from glovity.devices.forearm.bus import min_watchdog_ms
+
             fa_section.setdefault("rx_timeout_floor_ms", 250.0)
+            fa_section.setdefault("bus_watchdog_ms", min_watchdog_ms(fa_section["rx_timeout_floor_ms"]))
         fa_section["port"] = fa_port if fa_port is not None else fa_section.get("port")
         fa_cfg = from_mapping(ForearmConfig, fa_section, "forearm")
         ft = FT300(FT300Config(port=ft_port))

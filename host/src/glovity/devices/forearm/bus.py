@@ -138,6 +138,13 @@ class ForearmConfig:
                 f"bus_watchdog_ms: {self.bus_watchdog_ms} is not a multiple of {xl330.BUS_WATCHDOG_UNIT_MS} ms "
                 "(the register's unit)"
             )
+        if self.rx_timeout_floor_ms is not None and self.rx_timeout_floor_ms * 2 > self.bus_watchdog_ms:
+            raise ConfigError(
+                f"rx_timeout_floor_ms: {self.rx_timeout_floor_ms:g} ms is more than half of bus_watchdog_ms "
+                f"({self.bus_watchdog_ms} ms): one lost reply would keep the bus silent long enough to trip the "
+                f"servos' watchdog. Raise bus_watchdog_ms to {min_watchdog_ms(self.rx_timeout_floor_ms)} or lower "
+                "the timeout"
+            )
         if self.operating_mode not in ("current_position", "position"):
             raise ConfigError(f"operating_mode: must be 'current_position' or 'position', got {self.operating_mode!r}")
 
@@ -153,6 +160,20 @@ class ForearmConfig:
     def keepalive_s(self) -> float:
         """Longest bus silence the driver allows while torque is on: a quarter of the watchdog time."""
         return max(0.005, self.bus_watchdog_ms / 4000.0)
+
+
+def min_watchdog_ms(rx_timeout_floor_ms: float | None, default: int = 100) -> int:
+    """The shortest Bus Watchdog that tolerates one missed reply at this reply timeout: twice the timeout,
+    rounded up to the register's 20 ms unit, at least `default` (ConfigError beyond the 1000 ms bound)."""
+    if rx_timeout_floor_ms is None:
+        return default
+    unit = xl330.BUS_WATCHDOG_UNIT_MS
+    ms = max(default, int(-(-2 * rx_timeout_floor_ms // unit)) * unit)
+    if ms > 1000:
+        raise ConfigError(
+            f"rx_timeout_floor_ms: {rx_timeout_floor_ms:g} ms needs a Bus Watchdog of {ms} ms (allowed: up to 1000 ms)"
+        )
+    return ms
 
 
 @dataclass
@@ -624,9 +645,19 @@ class Forearm:
         if err:
             raise DeviceError(f"{self._where()}: {what} of servo id {sid} refused: {p2.error_text(err)}")
 
-    def _read(self, sid: int, address: int, size: int, check_alert: bool = True) -> int:
-        """One register read; the reply's length is checked here (the SDK's read4ByteTxRx raises IndexError
-        on a short status packet)."""
+    def _read(self, sid: int, address: int, size: int, check_alert: bool = True, retries: int = 1) -> int:
+        """One register read, tried again once when the reply is missing or malformed; the reply's length
+        is checked here (the SDK's read4ByteTxRx raises IndexError on a short status packet)."""
+        for attempt in range(retries + 1):
+            try:
+                return self._read_once(sid, address, size, check_alert)
+            except ForearmLinkError as exc:
+                if exc.lost or attempt == retries:
+                    raise
+                log.debug("%s: %s; trying again", self._where(), exc)
+        raise AssertionError("unreachable")
+
+    def _read_once(self, sid: int, address: int, size: int, check_alert: bool) -> int:
         data, res, err = self._io(f"read of address {address}", self._pk.readTxRx, self._ph, sid, address, size)
         if not check_alert:
             err &= ~p2.ERR_ALERT
@@ -636,7 +667,17 @@ class Forearm:
         self._check(sid, f"read of address {address}", res, err)
         return int.from_bytes(bytes(data[:size]), "little")
 
-    def _write(self, sid: int, address: int, size: int, value: int, check_alert: bool = True) -> None:
+    def _write(self, sid: int, address: int, size: int, value: int, check_alert: bool = True, retries: int = 1) -> None:
+        """One register write (idempotent), tried again once when the status reply is missing or malformed."""
+        for attempt in range(retries + 1):
+            try:
+                return self._write_once(sid, address, size, value, check_alert)
+            except ForearmLinkError as exc:
+                if exc.lost or attempt == retries:
+                    raise
+                log.debug("%s: %s; trying again", self._where(), exc)
+
+    def _write_once(self, sid: int, address: int, size: int, value: int, check_alert: bool) -> None:
         fn = {1: self._pk.write1ByteTxRx, 2: self._pk.write2ByteTxRx, 4: self._pk.write4ByteTxRx}[size]
         res, err = self._io(
             f"write of address {address}", fn, self._ph, sid, address, int(value) & ((1 << (8 * size)) - 1)
