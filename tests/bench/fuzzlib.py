@@ -136,3 +136,47 @@ def run(
             progress(f"{name}: {k + 1}/{n_inputs} inputs, {res.crashes} crashes")
     res.seconds = time.perf_counter() - t_start
     return res
+
+
+def run_transactions(
+    name: str,
+    n_inputs: int,
+    valid: Sequence[bytes],
+    transact: Callable[[list[bytes]], Sequence[object]],
+    is_valid_output: Callable[[object, list[bytes]], bool] | None = None,
+    seed: int = 1,
+    hang_s: float = 0.5,
+    max_len: int = 512,
+    progress: Callable[[str], None] | None = None,
+) -> FuzzResult:
+    """Like `run`, for request/reply decoders: each generated input is one reply, delivered to
+    `transact(chunks) -> outputs` as the list of chunks that arrive after the request (a driver's whole
+    transaction: wait, parse, check). Anything `transact` raises counts as a crash: a transaction that
+    handles a bad reply returns no output instead."""
+    rng = random.Random(seed)
+    res = FuzzResult(name)
+    t_start = time.perf_counter()
+    step = max(1, n_inputs // 20)
+    for k in range(n_inputs):
+        data, good = make_input(rng, valid, max_len)
+        t0 = time.perf_counter()
+        try:
+            for out in transact(chunks(rng, data)) or ():
+                if is_valid_output is None or is_valid_output(out, good):
+                    res.accepted_good += 1
+                else:
+                    res.accepted_bad += 1
+        except Exception:
+            res.crashes += 1
+            if not res.first_crash:
+                res.first_crash = f"input {data[:64].hex()}...\n{traceback.format_exc(limit=6)}"
+        dt = time.perf_counter() - t0
+        res.slowest_s = max(res.slowest_s, dt)
+        if dt > hang_s:
+            res.hangs += 1
+        res.inputs += 1
+        res.bytes_fed += len(data)
+        if progress is not None and (k + 1) % step == 0:
+            progress(f"{name}: {k + 1}/{n_inputs} inputs, {res.crashes} crashes")
+    res.seconds = time.perf_counter() - t_start
+    return res

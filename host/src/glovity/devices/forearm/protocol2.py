@@ -221,12 +221,50 @@ class Packet:
         return self.instruction == INST_STATUS
 
 
+def _shift_columns(max_n: int) -> list[list[int]]:
+    """cols[n][b] = the CRC register after n zero bytes, starting from 1 << b.
+
+    The register update is linear over GF(2) (init 0, no final XOR): feeding byte x from state s gives
+    A(s) ^ T[x], with A(s) the update for a zero byte. So after bytes M, starting from s, the state is
+    A^|M|(s) ^ crc(M), and the CRC of any slice follows from two running-CRC values:
+    crc(data[i:j]) = S_j ^ A^(j - i)(S_i)."""
+    t = _CRC_TABLE
+    cols = [[1 << b for b in range(16)]]
+    for _ in range(max_n):
+        cols.append([((c << 8) & 0xFFFF) ^ t[(c >> 8) & 0xFF] for c in cols[-1]])
+    return cols
+
+
+_SHIFT_COLS = _shift_columns(MAX_LENGTH + 8)
+_SHIFT_TABLES: dict[int, tuple[list[int], list[int]]] = {}
+
+
+def _shift(s: int, n: int) -> int:
+    """A^n(s): the CRC register after n zero bytes from state s, in two table lookups."""
+    tabs = _SHIFT_TABLES.get(n)
+    if tabs is None:
+        cols = _SHIFT_COLS[n]
+        lo, hi = [0] * 256, [0] * 256
+        for v in range(1, 256):
+            low = v & -v
+            b = low.bit_length() - 1
+            lo[v] = lo[v ^ low] ^ cols[b]
+            hi[v] = hi[v ^ low] ^ cols[b + 8]
+        tabs = _SHIFT_TABLES[n] = (lo, hi)
+    return tabs[0][s & 0xFF] ^ tabs[1][s >> 8]
+
+
 @dataclass
 class PacketParser:
     """Streaming parser: feed bytes, get whole packets; garbage and bad CRCs are dropped and counted.
 
-    `fast_status=True` treats broadcast-id status packets as Fast Sync Read
-    replies (not de-stuffed, as the SDK does).
+    Broadcast-id status packets are Fast Sync Read replies (not de-stuffed, as the SDK does).
+
+    Linear time on any input: a header candidate that fails (a false ``FF FF FD 00`` inside garbage,
+    claiming up to `max_length` bytes) costs one byte of resync, and its CRC comes from a running CRC
+    kept once per byte (see `_shift_columns`) instead of a pass over the bytes it claims. Before, a
+    stream full of false headers made every candidate re-read up to 1 KB: 0.14 MB/s, near the 1 Mbps
+    bus rate (tests/bench/bench_fuzz_wrench.py measures it).
     """
 
     max_length: int = MAX_LENGTH
@@ -234,47 +272,71 @@ class PacketParser:
     dropped_bytes: int = 0
     packets: int = 0
     _buf: bytearray = field(default_factory=bytearray, repr=False)
+    _pref: list = field(default_factory=lambda: [0], repr=False)  # running CRC after buf[:k], k = 0..
     last_bad: tuple[int, int] | None = None  # (id, instruction) of the last bad-CRC packet
 
+    def __post_init__(self) -> None:
+        if not 3 <= self.max_length <= MAX_LENGTH:
+            raise ValueError(f"max_length must be 3..{MAX_LENGTH}, got {self.max_length}")
+
+    def _slice_crc(self, i: int, j: int) -> int:
+        """CRC of buf[i:j], extending the running CRC up to j first."""
+        pref = self._pref
+        k = len(pref) - 1
+        if k < j:
+            t = _CRC_TABLE
+            crc = pref[k]
+            append = pref.append
+            for b in self._buf[k:j]:
+                crc = ((crc & 0xFF) << 8) ^ t[(crc >> 8) ^ b]
+                append(crc)
+        return pref[j] ^ _shift(pref[i], j - i)
+
     def feed(self, data: bytes) -> list[Packet]:
-        self._buf += data
-        out: list[Packet] = []
         buf = self._buf
+        buf += data
+        out: list[Packet] = []
+        n = len(buf)
+        pos = 0
+        dropped = crc_errors = 0  # counted locally: this loop runs once per candidate header
+        find = buf.find
+        max_length = self.max_length
+        slice_crc = self._slice_crc
         while True:
-            idx = self._find_header(buf)
+            idx = find(HEADER, pos)
+            while idx >= 0 and idx + 3 < n and buf[idx + 3] == 0xFD:
+                idx = find(HEADER, idx + 1)  # FF FF FD FD is stuffed data, not a header
             if idx < 0:
                 # keep up to 2 trailing bytes that may start a header
                 keep = 0
                 for k in (2, 1):
-                    if len(buf) >= k and buf[-k:] == HEADER[:k]:
+                    if n - pos >= k and buf[n - k : n] == HEADER[:k]:
                         keep = k
                         break
-                self.dropped_bytes += len(buf) - keep
-                del buf[: len(buf) - keep]
+                dropped += n - keep - pos
+                pos = n - keep
                 break
-            if idx:
-                self.dropped_bytes += idx
-                del buf[:idx]
-            if len(buf) < 7:
+            dropped += idx - pos
+            pos = idx
+            if n - pos < 7:
                 break
-            length = buf[5] | (buf[6] << 8)
-            if buf[3] != RESERVED or length < 3 or length > self.max_length:
-                self.dropped_bytes += 1
-                del buf[:1]
+            length = buf[pos + 5] | (buf[pos + 6] << 8)
+            if buf[pos + 3] != RESERVED or length < 3 or length > max_length:
+                dropped += 1
+                pos += 1
                 continue
-            total = 7 + length
-            if len(buf) < total:
+            end = pos + 7 + length
+            if end > n:
                 break
-            pkt = bytes(buf[:total])
-            crc = pkt[-2] | (pkt[-1] << 8)
-            if crc16(pkt[:-2]) != crc:
-                self.crc_errors += 1
-                self.last_bad = (pkt[4], pkt[7])
+            if slice_crc(pos, end - 2) != buf[end - 2] | (buf[end - 1] << 8):
+                crc_errors += 1
+                self.last_bad = (buf[pos + 4], buf[pos + 7])
                 # resync: the header may have been a false start inside data
-                self.dropped_bytes += 1
-                del buf[:1]
+                dropped += 1
+                pos += 1
                 continue
-            del buf[:total]
+            pkt = bytes(buf[pos:end])
+            pos = end
             self.packets += 1
             pid, inst = pkt[4], pkt[7]
             if inst == INST_STATUS and pid == BROADCAST_ID:
@@ -288,11 +350,19 @@ class PacketParser:
                 out.append(Packet(pid, inst, body[2:], body[1]))
             else:
                 out.append(Packet(pid, inst, body[1:]))
+        self.dropped_bytes += dropped
+        self.crc_errors += crc_errors
+        if pos:
+            del buf[:pos]
+            pref = self._pref
+            if pos < len(pref):
+                del pref[:pos]  # the running CRC is relative: any common origin gives the same slices
+            else:
+                self._pref = [0]
         return out
 
     @staticmethod
-    def _find_header(buf: bytearray) -> int:
-        start = 0
+    def _find_header(buf: bytearray, start: int = 0) -> int:
         while True:
             idx = buf.find(HEADER, start)
             if idx < 0:
