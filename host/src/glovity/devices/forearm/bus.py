@@ -328,6 +328,68 @@ def _port_handler(sdk, port: str, floor_ms: float | None, what: str = "forearm (
     return _ForearmPortHandler(port)
 
 
+PKT_ID, PKT_INSTRUCTION, PKT_PARAMETER0 = 4, 7, 8  # offsets in a Protocol 2.0 packet (robotis_def)
+
+
+def _status_data(sdk, rxpacket, dxl_id: int, size: int):
+    """The data of a status packet that answers a read of `size` bytes from `dxl_id`, or None.
+
+    dynamixel-sdk slices `size` bytes after the error byte whatever the packet's length, so a short
+    status would hand over its CRC (or raise IndexError); the length is checked here."""
+    if len(rxpacket) != size + 11 or rxpacket[PKT_ID] != dxl_id or rxpacket[PKT_INSTRUCTION] != 0x55:
+        return None
+    return bytearray(rxpacket[PKT_PARAMETER0 + 1 : PKT_PARAMETER0 + 1 + size])
+
+
+def _strict_group_sync_read(sdk):
+    """GroupSyncRead whose replies must answer the request exactly: one status per id, in request order,
+    with exactly `data_length` bytes (plain 0x82), or one combined packet of the right length whose blocks
+    carry the requested ids in order (fast 0x8A). The SDK's own packet reception (rxPacket: header search,
+    CRC) is kept; what it would accept but does not check fails with COMM_RX_CORRUPT:
+    - its readRx skips packets of other ids while it waits, so data from two replies could be paired;
+    - its fast sync read slices fixed-size blocks from any packet with a good CRC (IndexError on a short
+      one), and keeps the previous data of an id a malformed reply left out."""
+
+    class StrictGroupSyncRead(sdk.GroupSyncRead):
+        def rxPacket(self):  # noqa: N802 (the SDK's name)
+            self.last_result = False
+            if not self.data_dict:
+                return sdk.COMM_NOT_AVAILABLE
+            for dxl_id in self.data_dict:
+                rxpacket, result = self.ph.rxPacket(self.port, False)
+                if result != sdk.COMM_SUCCESS:
+                    return result
+                data = _status_data(sdk, rxpacket, dxl_id, self.data_length)
+                if data is None:
+                    return sdk.COMM_RX_CORRUPT
+                self.data_dict[dxl_id] = data
+            self.last_result = True
+            return sdk.COMM_SUCCESS
+
+        def fastSyncReadRxPacket(self):  # noqa: N802
+            self.last_result = False
+            if not self.data_dict:
+                return sdk.COMM_NOT_AVAILABLE
+            ids = list(self.data_dict)
+            step = self.data_length + 4  # ERR, ID, data, CRC
+            rxpacket, result = self.ph.rxPacket(self.port, True)
+            if result != sdk.COMM_SUCCESS:
+                return result
+            if len(rxpacket) != PKT_PARAMETER0 + step * len(ids) or rxpacket[PKT_ID] != sdk.BROADCAST_ID:
+                return sdk.COMM_RX_CORRUPT
+            got = {}
+            for k, dxl_id in enumerate(ids):
+                i = PKT_PARAMETER0 + k * step
+                if rxpacket[i + 1] != dxl_id:
+                    return sdk.COMM_RX_CORRUPT
+                got[dxl_id] = bytearray(rxpacket[i + 2 : i + 2 + self.data_length])
+            self.data_dict.update(got)
+            self.last_result = True
+            return sdk.COMM_SUCCESS
+
+    return StrictGroupSyncRead
+
+
 def _limit_pulse(angle_deg: float) -> int:
     return max(0, min(xl330.POSITION_MAX, xl330.deg_to_pulse(angle_deg)))
 
@@ -472,10 +534,11 @@ class Forearm:
         with self._lock:
             self._ph, self._pk = port_handler, packet_handler
             self._gsw = sdk.GroupSyncWrite(self._ph, self._pk, xl330.ADDR_GOAL_POSITION, 4)
-            self._gsr_err = sdk.GroupSyncRead(self._ph, self._pk, xl330.ADDR_HARDWARE_ERROR_STATUS, 1)
-            self._gsr_wd = sdk.GroupSyncRead(self._ph, self._pk, xl330.ADDR_BUS_WATCHDOG, 1)
-            self._gsr_goal = sdk.GroupSyncRead(self._ph, self._pk, xl330.ADDR_GOAL_POSITION, 4)
-            self._gsr_status = sdk.GroupSyncRead(self._ph, self._pk, _STATUS_START, _STATUS_LEN)
+            group = _strict_group_sync_read(sdk)
+            self._gsr_err = group(self._ph, self._pk, xl330.ADDR_HARDWARE_ERROR_STATUS, 1)
+            self._gsr_wd = group(self._ph, self._pk, xl330.ADDR_BUS_WATCHDOG, 1)
+            self._gsr_goal = group(self._ph, self._pk, xl330.ADDR_GOAL_POSITION, 4)
+            self._gsr_status = group(self._ph, self._pk, _STATUS_START, _STATUS_LEN)
             for sid in ids:
                 self._gsw.addParam(sid, [0, 0, 0, 0])
                 for g in (self._gsr_err, self._gsr_wd, self._gsr_goal, self._gsr_status):
@@ -658,14 +721,30 @@ class Forearm:
         raise AssertionError("unreachable")
 
     def _read_once(self, sid: int, address: int, size: int, check_alert: bool) -> int:
-        data, res, err = self._io(f"read of address {address}", self._pk.readTxRx, self._ph, sid, address, size)
+        """readTx + the SDK's rxPacket, then the reply is checked against the request (its id and its
+        length: the SDK's readTxRx would take a short status packet's CRC as data)."""
+        what = f"read of address {address}"
+
+        def transact():
+            res = self._pk.readTx(self._ph, sid, address, size)
+            if res != self._sdk.COMM_SUCCESS:
+                return None, res, 0
+            while True:  # a status of another id (a late reply) is skipped, as the SDK does
+                rxpacket, res = self._pk.rxPacket(self._ph, False)
+                if res != self._sdk.COMM_SUCCESS or len(rxpacket) <= PKT_ID or rxpacket[PKT_ID] == sid:
+                    break
+            if res != self._sdk.COMM_SUCCESS:
+                return None, res, 0
+            return _status_data(self._sdk, rxpacket, sid, size), res, rxpacket[PKT_PARAMETER0]
+
+        data, res, err = self._io(what, transact)
         if not check_alert:
             err &= ~p2.ERR_ALERT
-        if res == self._sdk.COMM_SUCCESS and len(data) != size:
+        if res == self._sdk.COMM_SUCCESS and data is None:
             self._count("malformed_replies")
-            raise self._link_error(f"read of address {address} of servo id {sid}", f"{len(data)}-byte reply")
-        self._check(sid, f"read of address {address}", res, err)
-        return int.from_bytes(bytes(data[:size]), "little")
+            raise self._link_error(f"{what} of servo id {sid}", "a status packet that does not answer the read")
+        self._check(sid, what, res, err)
+        return int.from_bytes(bytes(data), "little")
 
     def _write(self, sid: int, address: int, size: int, value: int, check_alert: bool = True, retries: int = 1) -> None:
         """One register write (idempotent), tried again once when the status reply is missing or malformed."""

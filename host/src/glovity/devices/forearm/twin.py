@@ -418,8 +418,8 @@ class ForearmTwin(Twin):
             self._last_t = now
             return
         dt = now - self._last_t
-        if dt <= 0:
-            return
+        if dt < 0.0005:
+            return  # sub-millisecond steps change nothing measurable; bytes arrive in bursts of chunks
         self._last_t = now
         alpha = 1.0 - math.exp(-dt / max(self.time_constant_s, 1e-6))
         vmax = NO_LOAD_SPEED_PULSE_S * dt
