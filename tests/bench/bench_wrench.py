@@ -13,6 +13,9 @@ sync write spends on the wire (computed: 0.34 ms at 1 Mbps, 0.085 ms at
 4 Mbps, devices.md section 13) and the U2D2's USB latency are added as
 computed figures, not measured.
 
+Targets (tests/bench/targets.py; exit 1 on a miss): p99 < 1 ms, >= 99 Hz processed, no missed frames,
+no late cycles, no safe-state episode, per baud.
+
 Usage: .venv/bin/python tests/bench/bench_wrench.py [--duration-s 60] [--bauds 1000000,4000000]
 """
 
@@ -31,6 +34,9 @@ import numpy as np
 
 REPO = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(REPO / "host" / "src"))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from targets import Report  # noqa: E402
 
 SYNC_WRITE_BYTES = 34  # 7 header + 1 inst + 4 + 4 x (1 + 4) + 2 CRC
 
@@ -135,6 +141,7 @@ def run_one(baud: int, duration_s: float, fast_sync_read: bool, pin: bool = True
         "late_cycles": st["late_cycles"],
         "stale_events": st["stale_events"],
         "status_read_failures": status_fail,
+        "safe_events": st["safe_events"],
         "wire_ms_computed": round(wire_ms, 3),
         "pinned": bool(split),
         "loadavg_1min": round(os.getloadavg()[0], 2),
@@ -191,7 +198,18 @@ def main(argv=None) -> int:
     )
     print("late = cycles slower than one 10 ms frame; missed = FT frames the path did not process;")
     print("+wire = computed time of the 34-byte sync write on the wire (a pty has no baud), not included in p50/p99.")
-    return 0
+    rep = Report("wrench path: FT frame arrival -> sync-write bytes written")
+    for r in rows:
+        b = f"{r['baud'] // 1000} kbps"
+        rep.figure(f"{b}: p50", r["p50_ms"], "ms")
+        rep.figure(f"{b}: max", r["max_ms"], "ms")
+        rep.figure(f"{b}: wire time of the sync write (computed)", r["wire_ms_computed"], "ms")
+        rep.check(f"{b}: p99", r["p99_ms"], "<", 1.0, "ms")
+        rep.check(f"{b}: processed rate", r["rate_hz"], ">=", 99.0, "Hz")
+        rep.check(f"{b}: FT frames the path missed", r["missed_frames"], "==", 0)
+        rep.check(f"{b}: late cycles (> 10 ms)", r["late_cycles"], "==", 0)
+        rep.check(f"{b}: safe-state episodes", r["safe_events"], "==", 0)
+    return rep.finish()
 
 
 if __name__ == "__main__":

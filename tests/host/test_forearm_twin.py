@@ -2,13 +2,13 @@
 
 import time
 
+# dynamixel-sdk is a hard dependency (host/pyproject.toml): a broken install must fail here, not skip.
+import dynamixel_sdk as dxl
 import pytest
 
-dxl = pytest.importorskip("dynamixel_sdk")
-
-from glovity.devices.forearm import protocol2 as p2  # noqa: E402
-from glovity.devices.forearm import xl330  # noqa: E402
-from glovity.devices.forearm.twin import ForearmTwin  # noqa: E402
+from glovity.devices.forearm import protocol2 as p2
+from glovity.devices.forearm import xl330
+from glovity.devices.forearm.twin import ForearmTwin
 
 IDS = [1, 2, 3, 4]
 # The twin shares this process (and the GIL) with the SDK's busy-polling reader: on a loaded
