@@ -24,6 +24,22 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 
+def exc_text(exc: BaseException) -> str:
+    """A transport error as words: termios and some pyserial errors print as a tuple, '(5, 'Input/output
+    error')'; this gives 'Input/output error (errno 5)'."""
+    import errno as _errno
+
+    code, text = getattr(exc, "errno", None), getattr(exc, "strerror", None)
+    args = getattr(exc, "args", ())
+    if code is None and len(args) == 2 and isinstance(args[0], int) and isinstance(args[1], str):
+        code, text = args  # termios.error
+    if isinstance(code, int) and text:
+        name = _errno.errorcode.get(code, str(code))
+        return f"{text} ({name})"
+    msg = str(exc)
+    return msg if msg else type(exc).__name__
+
+
 class LinkState(enum.Enum):
     CONNECTING = "connecting"
     OK = "ok"

@@ -46,6 +46,29 @@ def port_holders(port: str) -> list[tuple[int, str]]:
     return found
 
 
+def lock_holders(port: str) -> list[tuple[int, str]]:
+    """(pid, command line) of the processes holding the exclusive lock (flock) on `port`, from
+    /proc/locks: the program that really has the port, not every process with it open (a twin keeps
+    its own end of a pty open, for instance). Empty if unknown."""
+    try:
+        st = os.stat(os.path.realpath(port))
+        with open("/proc/locks") as fh:
+            lines = fh.read().splitlines()
+    except OSError:
+        return []
+    key = f"{os.major(st.st_dev):02x}:{os.minor(st.st_dev):02x}:{st.st_ino}"
+    me = os.getpid()
+    found = []
+    for line in lines:
+        parts = line.split()
+        # "1: FLOCK  ADVISORY  WRITE 2534 00:1b:3 0 EOF"
+        if len(parts) >= 6 and parts[1] == "FLOCK" and parts[5] == key and parts[4].isdigit():
+            pid = int(parts[4])
+            if pid != me and all(pid != p for p, _ in found):
+                found.append((pid, _cmdline(pid)))
+    return found
+
+
 def _held_by_me(port: str) -> bool:
     try:
         st = os.stat(os.path.realpath(port))
@@ -73,7 +96,7 @@ def _cmdline(pid: int) -> str:
 
 def busy_error(port: str, device: str) -> DeviceBusy:
     """The error for a port another process holds, naming it and the fix."""
-    holders = port_holders(port)
+    holders = lock_holders(port) or port_holders(port)
     if holders:
         who = "; ".join(f"PID {pid} ({cmd})" for pid, cmd in holders)
         return DeviceBusy(

@@ -323,7 +323,14 @@ class WrenchPath:
             "neutral": "pending",
         }
         self.safe_events.append(self._event)
-        log.warning("wrench path: safe state (servos to neutral): %s", self.safe_reason)
+        from glovity.devices.health import LinkState
+
+        healths = {d: _health_of(self.ft if d == "ft300" else self.forearm) for d in devices}
+        lost = [d for d, h in healths.items() if h is not None and h.state is LinkState.LOST]
+        if lost:  # the driver has said why, once
+            log.warning("wrench path: safe state (servos to neutral): %s lost", " and ".join(lost))
+        else:
+            log.warning("wrench path: safe state (servos to neutral): %s", self.safe_reason)
 
     def _leave_safe(self) -> None:
         self.safe = False

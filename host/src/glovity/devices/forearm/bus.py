@@ -43,7 +43,7 @@ from glovity.config import bounded, check_fields
 from glovity.devices.forearm import calibration as calib
 from glovity.devices.forearm import protocol2 as p2
 from glovity.devices.forearm import xl330
-from glovity.devices.health import Health, LinkState
+from glovity.devices.health import Health, LinkState, exc_text
 from glovity.errors import ConfigError, DeviceBusy, DeviceError, DeviceNotFound
 
 log = logging.getLogger(__name__)
@@ -681,7 +681,7 @@ class Forearm:
                 out = fn(*args)
             except _transport_errors() as exc:
                 ph.is_using = False  # the SDK sets it per packet; an exception leaves it set
-                raise self._link_error(what, f"{type(exc).__name__}: {exc}", lost=True) from exc
+                raise self._link_error(what, exc_text(exc), lost=True) from exc
             except Exception as exc:
                 ph.is_using = False
                 self._count("malformed_replies")
@@ -1115,7 +1115,9 @@ class Forearm:
                 why = str(exc)
                 if why != self._last_reconnect_error:  # say each new reason once, not every attempt
                     self._last_reconnect_error = why
-                    log.warning("forearm on %s: not back yet: %s", self.port, why)
+                    # still unplugged is what LOST already said; anything else is news
+                    level = logging.DEBUG if isinstance(exc, DeviceNotFound) else logging.WARNING
+                    log.log(level, "forearm on %s: not back yet: %s", self.port, why)
                 return False
             self.connected = True
         self._last_reconnect_error = ""

@@ -226,7 +226,7 @@ class ForearmTwin(Twin):
         self.replies_dropped = 0
         self.on_sync_write: Callable[[float, dict[int, int]], None] | None = None
         # line faults and the Bus Watchdog
-        self.watchdog_fires: list[tuple[int, float]] = []  # (servo id, silence before it fired, s)
+        self.watchdog_fires: list[tuple[int, float, float]] = []  # (servo id, silence before it, monotonic t)
         self._stalled = False
         self.stalled_bytes = 0  # bytes sent while the line was cut
         self._garble = 0
@@ -394,7 +394,7 @@ class ForearmTwin(Twin):
         s.set("profile_acceleration", 0)
         if self.watchdog_action == "torque_off":
             s.set("torque_enable", 0)
-        self.watchdog_fires.append((s.servo_id, silence_s))
+        self.watchdog_fires.append((s.servo_id, silence_s, t))
         log.warning(
             "forearm twin: Bus Watchdog fired on servo %d after %.1f ms without an instruction packet (%s)",
             s.servo_id,

@@ -34,7 +34,7 @@ import numpy as np
 
 from glovity.config import bounded, check_fields
 from glovity.devices.ft300 import codec
-from glovity.devices.health import Health, LinkState
+from glovity.devices.health import Health, LinkState, exc_text
 from glovity.errors import ConfigError, DeviceBusy, DeviceError, DeviceNotFound, StaleStream
 
 log = logging.getLogger(__name__)
@@ -481,7 +481,7 @@ class FT300:
             except Exception:
                 pass
         self._next_reconnect = time.monotonic() + self.config.reconnect_interval_s
-        msg = f"{DEVICE} on {self.port}: the port failed ({type(exc).__name__}: {exc}). {FIX_LOST}"
+        msg = f"{DEVICE} on {self.port}: the port failed ({exc_text(exc)}). {FIX_LOST}"
         if self.health.lost(msg):
             log.error("%s", msg)  # once per loss, not once per read
 
