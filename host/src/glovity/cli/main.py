@@ -10,7 +10,7 @@ import sys
 from collections.abc import Callable
 
 from glovity import __version__
-from glovity.errors import GlovityError
+from glovity.errors import ConfigError, GlovityError
 
 NOUN_HELP = {
     "glove": "the haptic glove: monitor, calibrate, haptics test",
@@ -90,6 +90,9 @@ def main(argv: list[str] | None = None) -> int:
         rc = func(args)
     except KeyboardInterrupt:
         return 130
+    except ConfigError as exc:  # bad input (an argument or a config value): exit 2, as the conventions say
+        print(f"glovity: error: {exc}", file=sys.stderr)
+        return 2
     except GlovityError as exc:
         print(f"glovity: error: {exc}", file=sys.stderr)
         return 1

@@ -22,13 +22,17 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from glovity.errors import GlovityError
+from glovity.errors import ConfigError, GlovityError
 
 STANDARD_GRAVITY_MPS2 = 9.80665
 
 
 class TareError(GlovityError, ValueError):
     """The readings cannot determine the tare (too few or too similar orientations)."""
+
+
+class TareFileError(TareError, ConfigError):
+    """A saved tare is unreadable, not finite or not plausible (bad input: exit 2)."""
 
 
 @dataclass
@@ -74,7 +78,7 @@ class TareResult:
             serial = str(d.get("sensor_serial", ""))
             meta = dict(d.get("meta", {}))
         except (KeyError, TypeError, ValueError, OverflowError) as exc:
-            raise TareError(f"tare file is invalid ({exc}); run `glovity wrench tare` again") from exc
+            raise TareFileError(f"tare file is invalid ({exc}); run `glovity wrench tare` again") from exc
         out = cls(
             bias=bias,
             mass_kg=mass,
@@ -101,14 +105,14 @@ class TareResult:
         b = np.asarray(self.bias, dtype=float)
         c = np.asarray(self.com_m, dtype=float)
         if not (np.all(np.isfinite(b)) and np.all(np.isfinite(c)) and np.isfinite(self.mass_kg)):
-            raise TareError("tare is not finite (bias, mass or centre of mass); run `glovity wrench tare` again")
+            raise TareFileError("tare is not finite (bias, mass or centre of mass); run `glovity wrench tare` again")
         if np.any(np.abs(b[:3]) > self.MAX_BIAS_FORCE_N) or np.any(np.abs(b[3:]) > self.MAX_BIAS_TORQUE_NM):
-            raise TareError(
+            raise TareFileError(
                 f"tare bias {[round(float(v), 3) for v in b]} is beyond the sensor's range "
                 f"(+-{self.MAX_BIAS_FORCE_N:g} N, +-{self.MAX_BIAS_TORQUE_NM:g} N*m); run `glovity wrench tare` again"
             )
         if not 0.0 <= self.mass_kg <= self.MAX_MASS_KG or np.any(np.abs(c) > self.MAX_COM_M):
-            raise TareError(
+            raise TareFileError(
                 f"tare payload mass {self.mass_kg:g} kg / centre of mass {[round(float(v), 3) for v in c]} m is not "
                 f"plausible (0..{self.MAX_MASS_KG:g} kg, within {self.MAX_COM_M:g} m); run `glovity wrench tare` again"
             )

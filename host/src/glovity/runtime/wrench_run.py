@@ -17,6 +17,7 @@ exit code is here:
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import logging
 import time
 from collections.abc import Callable
@@ -39,6 +40,26 @@ class WrenchRunOptions:
     orientation_rpy_deg: tuple[float, float, float] = SENSOR_DOWN_RPY_DEG
     duration_s: float | None = None  # None: until Ctrl-C
     print_hz: float = 10.0
+
+    MAX_DURATION_S = 7 * 24 * 3600.0
+
+    def validate(self) -> None:
+        """The domain checks of the options (ConfigError naming the option, the value and the range)."""
+        import math
+
+        from glovity.errors import ConfigError
+
+        rpy = self.orientation_rpy_deg
+        if len(rpy) != 3 or not all(isinstance(v, (int, float)) and math.isfinite(v) for v in rpy):
+            raise ConfigError(f"--orientation-rpy-deg: needs three finite angles (roll, pitch, yaw), got {rpy!r}")
+        if self.duration_s is not None and not (
+            isinstance(self.duration_s, (int, float)) and 0.0 < self.duration_s <= self.MAX_DURATION_S
+        ):
+            raise ConfigError(
+                f"--duration-s: {self.duration_s!r} is out of range (allowed: 0..{self.MAX_DURATION_S:g} s, not 0)"
+            )
+        if not (isinstance(self.print_hz, (int, float)) and 0.1 <= self.print_hz <= 100.0):
+            raise ConfigError(f"--print-hz: {self.print_hz!r} is out of range (allowed: 0.1..100 Hz)")
 
 
 @dataclass
@@ -95,10 +116,21 @@ def run_wrench(
     from glovity.paths.wrench_path import WrenchPath, load_run_config
     from glovity.runtime.signals import sigterm_as_interrupt
 
+    opts.validate()
     map_cfg, fa_section, path_cfg = load_run_config(opts.config)
     fa_section = dict(fa_section)
     if opts.baud is not None:
         fa_section["baud"] = opts.baud
+    if opts.twin:
+        from glovity.devices.forearm.bus import min_watchdog_ms
+
+        fa_section.setdefault("device_id", "twin")
+        # the in-process twin shares the GIL with the SDK's busy-polling reader: patient replies, and a
+        # Bus Watchdog long enough that one late reply does not trip it
+        fa_section.setdefault("rx_timeout_floor_ms", 250.0)
+        fa_section.setdefault("bus_watchdog_ms", min_watchdog_ms(fa_section["rx_timeout_floor_ms"]))
+    # every setting is checked before anything is opened (a twin included)
+    fa_cfg = from_mapping(ForearmConfig, {**fa_section, "port": None}, "forearm")
     interrupted = False
     with sigterm_as_interrupt(), contextlib.ExitStack() as stack:
         ft_port, fa_port = opts.ft_port, opts.forearm_port
@@ -106,20 +138,11 @@ def run_wrench(
             from glovity.devices.forearm.twin import ForearmTwin
             from glovity.devices.ft300.twin import FT300Twin
 
-            baud = fa_section.get("baud", 1_000_000)
             ftt = stack.enter_context(FT300Twin(wrench_fn=scripted_contact, noise_force_n=0.05))
-            fat = ForearmTwin(baud=baud, return_delay_time=0)
+            fat = ForearmTwin(baud=fa_cfg.baud, return_delay_time=0)
             stack.enter_context(fat)
             ft_port, fa_port = ftt.path, fat.path
-            fa_section.setdefault("device_id", "twin")
-            # the in-process twin shares the GIL with the SDK's busy-polling reader: patient replies, and a
-            # Bus Watchdog long enough that one late reply does not trip it
-            from glovity.devices.forearm.bus import min_watchdog_ms
-
-            fa_section.setdefault("rx_timeout_floor_ms", 250.0)
-            fa_section.setdefault("bus_watchdog_ms", min_watchdog_ms(fa_section["rx_timeout_floor_ms"]))
-        fa_section["port"] = fa_port if fa_port is not None else fa_section.get("port")
-        fa_cfg = from_mapping(ForearmConfig, fa_section, "forearm")
+        fa_cfg = dataclasses.replace(fa_cfg, port=fa_port if fa_port is not None else fa_section.get("port"))
         ft = FT300(FT300Config(port=ft_port))
         stack.callback(ft.close)
         ft.connect()
