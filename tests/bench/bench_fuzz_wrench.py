@@ -26,6 +26,7 @@ Usage: .venv/bin/python tests/bench/bench_fuzz_wrench.py [--inputs 1000000] [--o
 from __future__ import annotations
 
 import argparse
+import math
 import random
 import struct
 import sys
@@ -54,9 +55,11 @@ def fuzz_ft300_stream(n: int, seed: int):
         for _ in range(64)
     ]
     valid.append(codec.encode_stream_frame([200.0, 0, 0, 0, 0, 0]))  # Fx = 200 N encodes as 20 4E: a false header
-    state = {"p": codec.StreamParser()}
+    state = {"p": codec.StreamParser(), "checks": 0}
 
     def reset():
+        p = state["p"]
+        state["checks"] += p.crc_errors + p.frames
         state["p"] = codec.StreamParser()
 
     def feed(chunk):
@@ -67,7 +70,10 @@ def fuzz_ft300_stream(n: int, seed: int):
     def ok(frame, good):  # any valid frame's content (a mutation can leave a frame intact)
         return codec.STREAM_HEADER + struct.pack("<6h", *frame.counts) in heads
 
-    return fuzzlib.run("FT300 stream parser", n, valid, feed, reset, ok, seed=seed)
+    res = fuzzlib.run("FT300 stream parser", n, valid, feed, reset, ok, seed=seed)
+    reset()
+    res.extra["CRC checks"] = state["checks"]
+    return res
 
 
 # -- 2. FT300 Modbus replies through the driver -----------------------------------------
@@ -147,9 +153,11 @@ def fuzz_ft300_modbus(n: int, seed: int):
         return values in values_ok
 
     try:
-        return fuzzlib.run_transactions("FT300 Modbus replies (driver)", n, valid, transact, ok, seed=seed)
+        res = fuzzlib.run_transactions("FT300 Modbus replies (driver)", n, valid, transact, ok, seed=seed)
     finally:
         driver.time = real_time
+    res.extra["CRC checks"] = res.inputs  # at most one whole reply checked per request (modbus_retries = 1)
+    return res
 
 
 # -- 3. Dynamixel status packets through the forearm driver and dynamixel-sdk -------------
@@ -209,7 +217,20 @@ def fuzz_dynamixel_status(n: int, seed: int):
     size = bus._STATUS_LEN
     fa = bus.Forearm(bus.ForearmConfig(port="fuzz"))
     ph = _fuzz_port_handler(sdk)()
-    fa.attach(ph, sdk.PacketHandler(2.0), sdk)
+    pk = sdk.PacketHandler(2.0)
+    crc_calls = {"n": 0, "tx": 0}
+    real_crc, real_tx = pk.updateCRC, pk.txPacket
+
+    def counting_crc(*a):  # the SDK checks every received candidate with it (and signs what it sends)
+        crc_calls["n"] += 1
+        return real_crc(*a)
+
+    def counting_tx(*a):
+        crc_calls["tx"] += 1
+        return real_tx(*a)
+
+    pk.updateCRC, pk.txPacket = counting_crc, counting_tx
+    fa.attach(ph, pk, sdk)
     group = fa._gsr_status
 
     def blocks():
@@ -272,18 +293,27 @@ def fuzz_dynamixel_status(n: int, seed: int):
             return []
 
     values_ok = set(expected.values())
+    # A plain sync read gets one status packet per servo, each its own frame with its own CRC, and
+    # Protocol 2.0 carries no request number: packets of two genuine reply sets (a late reply) can follow
+    # each other in the right id order and are indistinguishable from one set. Each packet is checked.
+    per_id = [{v[k] for v in (expected[p] for p in plain_valid[:24])} for k in range(len(IDS))]
 
     def ok(values, good):
         return values in values_ok
 
+    def ok_per_packet(values, good):
+        return values in values_ok or all(v in per_id[k] for k, v in enumerate(values))
+
     out = []
-    for name, valid, transact, k in (
-        ("Dynamixel fast sync read status (driver + SDK)", fast_valid, group_transact(True), n // 3 + n % 3),
-        ("Dynamixel sync read status (driver + SDK)", plain_valid, group_transact(False), n // 3),
-        ("Dynamixel register read (driver + SDK)", reg_valid, reg_transact, n // 3),
+    for name, valid, transact, k, check in (
+        ("Dynamixel fast sync read status (driver + SDK)", fast_valid, group_transact(True), n // 3 + n % 3, ok),
+        ("Dynamixel sync read status (driver + SDK)", plain_valid, group_transact(False), n // 3, ok_per_packet),
+        ("Dynamixel register read (driver + SDK)", reg_valid, reg_transact, n // 3, ok),
     ):
         before = fa.stats()["malformed_replies"]
-        res = fuzzlib.run_transactions(name, k, valid, transact, ok, seed=seed, max_len=384)
+        crc_calls["n"] = crc_calls["tx"] = 0
+        res = fuzzlib.run_transactions(name, k, valid, transact, check, seed=seed, max_len=384)
+        res.extra["CRC checks"] = crc_calls["n"] - crc_calls["tx"]
         res.extra["replies refused (counted, never used)"] = res.inputs - res.accepted_good - res.accepted_bad
         res.extra["of them: status packets that do not answer the read"] = fa.stats()["malformed_replies"] - before
         out.append(res)
@@ -348,7 +378,7 @@ def fuzz_forearm_twin(n: int, seed: int):
         return pkt in packets_ok
 
     res = fuzzlib.run("forearm twin instruction packets", n, valid, feed, None, ok, seed=seed)
-    res.extra["crc_errors_counted"] = twin.crc_errors
+    res.extra["CRC checks"] = twin.crc_errors + res.accepted_good + res.accepted_bad
     return res
 
 
@@ -446,7 +476,11 @@ def main(argv=None) -> int:
             rep.figure(f"{r.name}: {k}", v)
         rep.check(f"{r.name}: crashes", r.crashes, "==", 0)
         rep.check(f"{r.name}: hangs (> 0.5 s)", r.hangs, "==", 0)
-        rep.check(f"{r.name}: corrupt frames accepted", r.accepted_bad, "==", 0)
+        # A CRC-16 passes a damaged frame with probability 2^-16 (every error of 16 bits or fewer is caught):
+        # the protocols allow no better. The target is that chance, with room for its spread.
+        chance = r.extra.get("CRC checks", r.inputs) / 65536.0
+        rep.figure(f"{r.name}: corrupt frames a CRC-16 passes by chance (expected)", round(chance, 1))
+        rep.check(f"{r.name}: corrupt frames accepted", r.accepted_bad, "<=", math.floor(3 * chance + 3))
     dynamixel_groups = [r for r in results if "Dynamixel" in r.name]
     if dynamixel_groups:
         rep.check("Dynamixel inputs (all three reads)", sum(r.inputs for r in dynamixel_groups), ">=", n)

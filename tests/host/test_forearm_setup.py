@@ -295,7 +295,7 @@ def test_cli_setup_servo_readdresses_and_scan_lists_the_result(make_twin, capsys
 
 
 def test_cli_setup_servo_without_id_or_scan_is_refused(capsys):
-    assert main(["wrench", "setup-servo", "--port", "/dev/null"]) == 1
+    assert main(["wrench", "setup-servo", "--port", "/dev/null"]) == 2  # bad input
     assert "--id" in capsys.readouterr().err
 
 

@@ -160,5 +160,5 @@ def test_cli_wrench_tare_reads_orientations_from_a_file_and_rejects_a_bad_one(tm
     assert "4 orientations" in capsys.readouterr().out
     bad = tmp_path / "bad.json"
     bad.write_text('{"orientations_rpy_deg": [[180, 0]]}')
-    assert main(["wrench", "tare", "--twin", "--orientations", str(bad)]) == 1
+    assert main(["wrench", "tare", "--twin", "--orientations", str(bad)]) == 2  # bad input
     assert "orientations_rpy_deg" in capsys.readouterr().err

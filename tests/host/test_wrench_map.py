@@ -247,5 +247,5 @@ def test_cli_preview_prints_the_mapped_angles_for_a_config_file(tmp_path, capsys
     assert out["servo_deg"] == pytest.approx(list(want.map([0, 5, 0, 0, 0, 0])))
     assert out["servo_deg"][0] == pytest.approx(190.0)  # servo 1: +1 * 2 deg/N * 5 N
     cfg.write_text(json.dumps({"kappa_fy_deg_per_n": "big"}))
-    assert main(["wrench", "preview", "--wrench", "0,5,0,0,0,0", "--config", str(cfg)]) == 1
+    assert main(["wrench", "preview", "--wrench", "0,5,0,0,0,0", "--config", str(cfg)]) == 2  # bad input
     assert "kappa_fy_deg_per_n" in capsys.readouterr().err

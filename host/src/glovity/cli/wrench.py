@@ -271,7 +271,7 @@ def _calibrate(args) -> int:
 
     from glovity.devices.forearm import calibration as calib
     from glovity.devices.forearm.bus import Forearm, ForearmConfig, min_watchdog_ms
-    from glovity.errors import ConfigError
+    from glovity.errors import GlovityError
 
     ids = list(args.servo_ids)
     half_range = calib.check_half_range_deg(args.half_range_deg)
@@ -305,7 +305,7 @@ def _calibrate(args) -> int:
     servos = []
     for sid, n, a, b in zip(ids, neutral, lo, hi):
         if not a + 1.0 <= n <= b - 1.0:
-            raise ConfigError(
+            raise GlovityError(  # a capture that went wrong, not bad input: exit 1
                 f"servo {sid}: neutral {n:.1f} deg is not inside its captured range "
                 f"[{a:.1f}, {b:.1f}] deg (need 1 deg on each side); run the calibration again"
             )
