@@ -125,6 +125,7 @@ class Twin:
         self._link_path: str | None = None  # stable path (symlink) that survives unplug/replug
         self._link_dir: str | None = None
         self._plug_lock = threading.Lock()
+        self._plug_generation = 0  # +1 on every unplug/replug: an I/O error across one is expected
 
     # -- subclass hooks -------------------------------------------------
     def on_rx(self, data: bytes, now_s: float) -> None:  # pragma: no cover - hook
@@ -179,12 +180,14 @@ class Twin:
                     os.unlink(self._link_path)
                 except FileNotFoundError:
                     pass
+            self._plug_generation += 1
             self.port.close()
 
     def replug(self) -> str:
         """The device comes back on the same (stable) path, with a fresh pty behind it."""
         with self._plug_lock:
             if not self.port.is_open:
+                self._plug_generation += 1
                 self.port.open()
             self._point_link()
             self.on_replug()
@@ -264,11 +267,12 @@ class Twin:
                     self._stop.wait(0.005)
                     next_tick = time.monotonic()
                     continue
+                generation = self._plug_generation
                 try:
                     data = self.port.read(timeout)
                 except OSError:
-                    if not self.port.is_open:
-                        continue  # closed by unplug() while we waited
+                    if not self.port.is_open or generation != self._plug_generation:
+                        continue  # unplugged (and maybe plugged again) while we waited on the old pty
                     raise
                 now = time.monotonic()
                 if data:

@@ -30,6 +30,7 @@ the goal-current cap are the guards there.
 from __future__ import annotations
 
 import logging
+import select
 import termios
 import threading
 import time
@@ -52,6 +53,8 @@ DEVICE = "forearm"
 SDK_BAUDS = (9600, 57600, 115200, 1_000_000, 2_000_000, 3_000_000, 4_000_000)
 _STATUS_START = xl330.ADDR_PRESENT_CURRENT  # 126 .. 146: current, velocity, position, ..., temperature
 _STATUS_LEN = xl330.ADDR_PRESENT_TEMPERATURE + 1 - _STATUS_START  # 21 bytes
+_ERR_START = xl330.ADDR_HARDWARE_ERROR_STATUS - 1  # 69 Registered Instruction, 70 Hardware Error Status
+_ERR_LEN = 2
 FIX_PORT = (
     "Check the U2D2's USB cable and the servos' 5 V supply; the driver reopens the same port by itself "
     "when it comes back (cut the servo supply to release the arm at once)"
@@ -317,6 +320,18 @@ def _port_handler(sdk, port: str, floor_ms: float | None, what: str = "forearm (
                 pass
             super().clearPort()
 
+        def readPort(self, length):  # noqa: N802
+            # The SDK polls this in a tight loop until its reply is complete; when nothing has arrived
+            # yet, wait for the next byte in select() instead (it wakes as soon as one arrives), so the
+            # loop neither burns a core nor holds the GIL away from the other threads of the program.
+            data = self.ser.read(length)
+            if not data:
+                try:
+                    select.select([self.ser.fileno()], [], [], 0.001)
+                except (OSError, ValueError, AttributeError):
+                    pass  # no file descriptor (or it just closed): the next read reports it
+            return data
+
         def setPacketTimeout(self, packet_length):  # noqa: N802
             super().setPacketTimeout(packet_length)
             if floor_ms is not None:
@@ -535,7 +550,10 @@ class Forearm:
             self._ph, self._pk = port_handler, packet_handler
             self._gsw = sdk.GroupSyncWrite(self._ph, self._pk, xl330.ADDR_GOAL_POSITION, 4)
             group = _strict_group_sync_read(sdk)
-            self._gsr_err = group(self._ph, self._pk, xl330.ADDR_HARDWARE_ERROR_STATUS, 1)
+            # Each read of a status cycle has its own reply length (2, 1, 21 bytes; goals 4): Protocol 2.0
+            # replies carry no request number, so a reply that comes late (after its read timed out)
+            # would otherwise pass for the answer to the next read of the same size.
+            self._gsr_err = group(self._ph, self._pk, _ERR_START, _ERR_LEN)
             self._gsr_wd = group(self._ph, self._pk, xl330.ADDR_BUS_WATCHDOG, 1)
             self._gsr_goal = group(self._ph, self._pk, xl330.ADDR_GOAL_POSITION, 4)
             self._gsr_status = group(self._ph, self._pk, _STATUS_START, _STATUS_LEN)
@@ -984,7 +1002,20 @@ class Forearm:
             return None
         self._note_ok()
         if check and any(v == xl330.BUS_WATCHDOG_ERROR for v in st.bus_watchdog):
-            self._recover_from_watchdog(st)
+            ids = self.config.servo_ids
+            try:  # confirmed servo by servo before it is reported
+                fired = [
+                    sid
+                    for sid, v in zip(ids, st.bus_watchdog)
+                    if v == xl330.BUS_WATCHDOG_ERROR
+                    and xl330.to_signed(self._read(sid, xl330.ADDR_BUS_WATCHDOG, 1, check_alert=False), 1)
+                    == xl330.BUS_WATCHDOG_ERROR
+                ]
+            except ForearmLinkError as exc:
+                self._note_failure(exc)
+                return st
+            if fired:
+                self._recover_from_watchdog(st, fired)
         return st
 
     def _read_status_once(self, check: bool) -> ForearmStatus | None:
@@ -992,12 +1023,25 @@ class Forearm:
         with self._lock:
             self._last_status_t = self._clock()
             self._count("status_reads")
-            if not self._group_read(self._gsr_err, 1):
+            if not self._group_read(self._gsr_err, _ERR_LEN):
                 return None
             errs = [self._gsr_err.getData(i, xl330.ADDR_HARDWARE_ERROR_STATUS, 1) for i in ids]
             if check:
                 for sid, bits in zip(ids, errs):
                     if bits:
+                        # acting on it turns every servo off for good: ask that servo once more, alone
+                        confirmed = self._read(sid, xl330.ADDR_HARDWARE_ERROR_STATUS, 1, check_alert=False)
+                        if not confirmed:
+                            self._count("malformed_replies")
+                            log.warning(
+                                "%s: a status read said servo id %d has hardware error 0x%02x, but it reads 0 "
+                                "when asked again; ignored (a late or foreign reply)",
+                                self._where(),
+                                sid,
+                                bits,
+                            )
+                            return None
+                        bits = confirmed
                         err = self._hw_error(sid, bits, when="status read")
                         failed = self._torque_off_all()  # before anyone is told: readers check torque
                         if failed:
@@ -1032,9 +1076,7 @@ class Forearm:
             self.last_status = st
             return st
 
-    def _recover_from_watchdog(self, st: ForearmStatus) -> None:
-        ids = self.config.servo_ids
-        fired = [sid for sid, v in zip(ids, st.bus_watchdog) if v == xl330.BUS_WATCHDOG_ERROR]
+    def _recover_from_watchdog(self, st: ForearmStatus, fired: list[int]) -> None:
         self._count("watchdog_fires")
         msg = (
             f"{self._where()}: Bus Watchdog fired on servo id(s) {', '.join(map(str, fired))}: no instruction "
