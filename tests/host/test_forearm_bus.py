@@ -398,3 +398,51 @@ def test_a_port_that_does_not_exist_fails_connect_naming_the_port_and_the_fix(tm
     port = str(tmp_path / "ttyUSB-nope")
     with pytest.raises(DeviceError, match="cannot open .*ttyUSB-nope.*dialout"):
         Forearm(ForearmConfig(port=port)).connect()
+
+
+def _replay_port_handler(sdk):
+    class ReplayPortHandler(sdk.PortHandler):
+        """The bytes that arrive after each request, from a queue; an empty queue is an instant timeout."""
+
+        def __init__(self):
+            super().__init__("replay")
+            self.is_open, self.baudrate, self.tx_time_per_byte = True, 1_000_000, 0.01
+            self.replies: list[bytes] = []
+            self._rx = b""
+
+        def clearPort(self):  # noqa: N802
+            pass
+
+        def writePort(self, packet):  # noqa: N802
+            self._rx += self.replies.pop(0) if self.replies else b""
+            return len(packet)
+
+        def readPort(self, length):  # noqa: N802
+            out, self._rx = self._rx[:length], self._rx[length:]
+            return out
+
+        def isPacketTimeout(self):  # noqa: N802
+            return not self._rx
+
+    return ReplayPortHandler()
+
+
+def test_a_late_reply_of_another_read_never_passes_for_the_hardware_error_read():
+    """Regression: a late 1-byte reply of the Bus Watchdog read (value 5) was taken as Hardware Error Status
+    0x05 (input voltage + overheating) by the next read and turned every servo off. The reads of a status
+    cycle have distinct reply lengths, and a hardware error is confirmed before it is acted on."""
+    import dynamixel_sdk as sdk
+
+    from glovity.devices.forearm import protocol2 as p2
+
+    fa = Forearm(ForearmConfig(port="replay"), calibration=calib.default_calibration(IDS, "test"))
+    ph = _replay_port_handler(sdk)
+    fa.attach(ph, sdk.PacketHandler(2.0), sdk)
+    late_watchdog = p2.build_fast_sync_read_status([(0, sid, bytes([5])) for sid in IDS])
+    ph.replies = [late_watchdog]
+    assert fa.read_status() is None  # refused: the hardware-error read returns 2 bytes per servo
+    assert fa.hardware_fault is None and fa.status_read_failures == 1
+    # a 2-byte reply that claims an error is asked again; a servo that then reads 0 is not shut down
+    claims = p2.build_fast_sync_read_status([(0, sid, bytes([0, 5 if sid == 2 else 0])) for sid in IDS])
+    ph.replies = [claims, p2.build_status(2, 0, bytes([0]))]
+    assert fa.read_status() is None and fa.hardware_fault is None
