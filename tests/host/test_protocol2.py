@@ -3,7 +3,7 @@
 import struct
 
 import pytest
-from hypothesis import given, strategies as st
+from hypothesis import given, settings, strategies as st
 
 from glovity.devices.forearm import protocol2 as p2
 
@@ -135,3 +135,65 @@ def test_error_text_names_the_error_and_the_alert_bit():
     assert p2.error_text(0x87) == "Access Error + Alert"
     assert p2.error_text(0x80) == "Alert"
     assert p2.error_text(0x06) == "Data Limit Error"
+
+
+def _reference_parse(data: bytes) -> tuple[list, int, int]:
+    """The previous algorithm, a CRC over each candidate's own bytes: (packets, crc_errors, dropped)."""
+    buf, out, crc_errors, dropped = bytearray(data), [], 0, 0
+    while True:
+        idx = p2.PacketParser._find_header(buf)
+        if idx < 0:
+            keep = 2 if buf[-2:] == p2.HEADER[:2] else 1 if buf[-1:] == p2.HEADER[:1] else 0
+            dropped += len(buf) - keep
+            return out, crc_errors, dropped
+        dropped += idx
+        del buf[:idx]
+        if len(buf) < 7:
+            return out, crc_errors, dropped
+        length = buf[5] | (buf[6] << 8)
+        if buf[3] != 0 or length < 3 or length > p2.MAX_LENGTH:
+            dropped += 1
+            del buf[:1]
+            continue
+        if len(buf) < 7 + length:
+            return out, crc_errors, dropped
+        pkt = bytes(buf[: 7 + length])
+        if p2.crc16(pkt[:-2]) != pkt[-2] | (pkt[-1] << 8):
+            crc_errors += 1
+            dropped += 1
+            del buf[:1]
+            continue
+        del buf[: 7 + length]
+        out.append(p2.parse_packet(pkt))
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    st.lists(
+        st.one_of(
+            st.binary(max_size=40),
+            st.builds(lambda i, d: p2.build_status(i, 0, d), st.integers(0, 252), st.binary(max_size=30)),
+            st.builds(  # a false header: plausible reserved byte and length, then anything
+                lambda i, n, tail: b"\xff\xff\xfd\x00" + bytes([i]) + n.to_bytes(2, "little") + tail,
+                st.integers(0, 255),
+                st.integers(0, 1100),
+                st.binary(max_size=20),
+            ),
+        ),
+        max_size=12,
+    ),
+    st.lists(st.integers(1, 64), min_size=1, max_size=8),
+)
+def test_the_linear_time_parser_finds_exactly_what_a_crc_over_every_candidate_finds(parts, cuts):
+    """Regression (issue 9): garbage full of false headers slowed the parser to 0.14 MB/s. The running-CRC
+    parser must accept, refuse and count exactly as the straightforward one, in any chunking."""
+    data = b"".join(parts)
+    want, want_crc, want_dropped = _reference_parse(data)
+    parser = p2.PacketParser()
+    got, i, k = [], 0, 0
+    while i < len(data):
+        n = cuts[k % len(cuts)]
+        got += parser.feed(data[i : i + n])
+        i, k = i + n, k + 1
+    assert got == want
+    assert parser.crc_errors == want_crc and parser.dropped_bytes == want_dropped
