@@ -95,4 +95,5 @@ def test_calibrate_frame_refuses_to_move_a_real_arm_without_a_terminal_or_yes(ca
 @pytest.mark.parametrize("bad", [["--address", "10.0.0.2"], ["--serial", "abc"]])
 def test_twin_ur_refuses_a_non_loopback_address_or_a_bad_serial(capsys, bad):
     rc, _, err = run(capsys, "twin", "ur", *bad)
-    assert rc == 1 and ("loopback" in err or "serial_number" in err)
+    # a ConfigError is bad input: exit 2 (the CLI conventions, notes/faults.md)
+    assert rc == 2 and ("loopback" in err or "serial_number" in err)
