@@ -83,7 +83,8 @@ class Rig:
         from glovity.devices.ft300 import FT300, FT300Config
         from glovity.devices.ft300.twin import FT300Twin, scripted_contact
         from glovity.devices.glove.link import GloveLink, GloveLinkConfig
-        from glovity.devices.rh56.driver import RH56, HandBus, RH56Config
+        from glovity.devices.rh56.bus import HandBus
+        from glovity.devices.rh56.driver import RH56, RH56Config
         from glovity.paths.hand_path import HandPath, HandPathConfig
         from glovity.paths.retarget import RetargetCalibration, Retargeter, load_calibration, load_profile
         from glovity.paths.wrench_filter import DynamicWindowFilter
@@ -156,7 +157,7 @@ class Rig:
         w = self.wrench_path.stats()
         state = self.glove.latest()
         return {
-            "glove": {k: g[k] for k in ("port", "rate_hz", "states", "drops", "crc_errors", "gaps", "stale")},
+            "glove": {k: g[k] for k in ("port", "rate_hz", "states", "drops", "crc_errors", "gaps", "stale", "health")},
             "glove_state": None if state is None else state.as_dict(),
             "hand": {
                 "port": self.twins["rh56"].port,
@@ -170,6 +171,9 @@ class Rig:
                 "writes": h.get("bus_writes"),
                 "fault": h["fault"],
                 "hand_lost": h["hand_lost"],
+                "health": h["hand_health"],
+                "losses": h["hand_losses"],
+                "recoveries": h["hand_recoveries"],
             },
             "wrench": {
                 "ft_port": self.ft.port,
