@@ -141,10 +141,17 @@ def test_unsolicited_and_late_replies_are_dropped_not_kept(twin):
         blob = b"".join(
             codec.frame_device(codec.pack("CONFIG_VALUE", i, {"cmd_seq": i, "result": 0}, "x" * 150)) for i in range(n)
         )
-        for i in range(0, len(blob), 4096):
-            twin.send(blob[i : i + 4096])
-            time.sleep(0.001)  # a pty holds 4 KB
-        assert wait_for(lambda: link.stats["late_replies"] >= n * 0.95)
+        # A pty holds about 4 KB and the twin drops what does not fit: push with backpressure so a
+        # loaded machine (a slow reader) does not turn this into a test of the pty's buffer.
+        sent = 0
+        deadline = time.monotonic() + 60.0
+        while sent < len(blob) and time.monotonic() < deadline:
+            n_out = twin.port.write(blob[sent : sent + 4096])
+            sent += n_out
+            if n_out == 0:
+                time.sleep(0.001)
+        assert sent == len(blob)
+        assert wait_for(lambda: link.stats["late_replies"] >= n * 0.95, 30.0)
         st = link.stats
         assert st["pending_replies"] == 0 and len(link._replies) == 0
         assert link.config_get("loop_hz") == 100  # a real request still finds its reply
