@@ -8,6 +8,12 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 WASM_DIR := tests/firmware/wasm
 NPM_STAMP := $(WASM_DIR)/node_modules/.installed
+# headless OpenGL for the MuJoCo camera (installed with apt-get when root, else named)
+GL_STAMP := $(VENV)/.gl-ok
+# LeRobot export check: its own venv (lerobot pins torch < 2.11; this machine keeps 2.14.1 on disk)
+LEROBOT_VENV := .venv-lerobot
+LEROBOT_STAMP := $(LEROBOT_VENV)/.installed
+LEROBOT_TORCH ?= torch==2.14.1 torchvision==0.29.1
 # Device port for flash/deploy; empty means auto-detect by USB VID:PID.
 PORT ?=
 FIRMWARE ?=
@@ -15,7 +21,7 @@ PYTEST_ARGS ?=
 DEMO_ARGS ?=
 
 .PHONY: help setup lint demo test firmware-test firmware-build firmware-check deploy flash repl \
-        bench gen stl wiring clean
+        bench gen stl wiring clean test-lerobot
 
 help:
 	@echo "make demo           the whole rig on its twins: glove -> RH56 + haptics, FT300 -> forearm (no hardware)"
@@ -26,6 +32,7 @@ help:
 	@echo "make deploy [PORT=/dev/ttyACM0]  copy firmware to the glove with mpremote, then reset"
 	@echo "make flash PORT=... FIRMWARE=ESP32_GENERIC_S3-SPIRAM_OCT-....bin  erase and flash MicroPython"
 	@echo "make bench          benchmarks (prints figures; not part of make test)"
+	@echo "make test-lerobot   export a recorded dataset with LeRobot 0.4.4 and load it back (own venv, torch)"
 	@echo "make gen            regenerate protocol codecs from protocol/glove_protocol.json"
 	@echo "make stl            regenerate hardware/stl from the parametric CAD (installs the cad extra)"
 	@echo "make wiring         regenerate hardware/wiring.md from the firmware pin map"
@@ -35,7 +42,7 @@ $(STAMP): host/pyproject.toml
 	  || { echo "error: $(PYTHON) is older than 3.11; run e.g. make test PYTHON=python3.11"; exit 1; }
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -e 'host[dev]'
+	$(PY) -m pip install --quiet -e 'host[dev,sim,record]'
 	@touch $@
 
 $(NPM_STAMP): $(WASM_DIR)/package.json $(WASM_DIR)/package-lock.json
@@ -43,9 +50,13 @@ $(NPM_STAMP): $(WASM_DIR)/package.json $(WASM_DIR)/package-lock.json
 	cd $(WASM_DIR) && npm ci --no-audit --no-fund --loglevel=error
 	@touch $@
 
+$(GL_STAMP): $(STAMP)
+	$(PY) -m glovity.record.gl --install
+	@touch $@
+
 setup: $(STAMP) $(NPM_STAMP)
 
-demo: $(STAMP)
+demo: $(STAMP) $(GL_STAMP)
 	$(PY) -m glovity.demo $(DEMO_ARGS)
 
 # Lint and format check over the whole tree (settings in ./pyproject.toml).
@@ -55,7 +66,7 @@ lint: $(STAMP)
 
 # pytest exits 5 when it collected nothing: a selection that matches no test
 # (PYTEST_ARGS=-k typo) is a failure, not a green run.
-test: lint $(NPM_STAMP)
+test: lint $(NPM_STAMP) $(GL_STAMP)
 	@$(PY) -m pytest -c tests/pytest.ini tests $(PYTEST_ARGS); rc=$$?; \
 	  if [ $$rc -eq 5 ]; then echo "error: pytest collected no tests (check PYTEST_ARGS)" >&2; fi; exit $$rc
 
@@ -88,6 +99,23 @@ repl: $(STAMP)
 
 bench: $(STAMP) $(NPM_STAMP)
 	@set -e; for b in tests/bench/bench_*.py; do echo "== $$b"; $(PY) $$b; done
+
+# lerobot 0.4.4 is installed without its pins (torch < 2.11 would be a multi-GB download here),
+# beside the torch and torchvision given by LEROBOT_TORCH and the packages its dataset code imports.
+$(LEROBOT_STAMP): host/pyproject.toml
+	$(PYTHON) -m venv $(LEROBOT_VENV)
+	$(LEROBOT_VENV)/bin/pip install --quiet --upgrade pip
+	$(LEROBOT_VENV)/bin/pip install --quiet $(LEROBOT_TORCH)
+	$(LEROBOT_VENV)/bin/pip install --quiet -e 'host[dev,sim,record]'
+	$(LEROBOT_VENV)/bin/pip install --quiet --no-deps lerobot==0.4.4
+	$(LEROBOT_VENV)/bin/pip install --quiet 'datasets>=4.0.0,<5.0.0' 'huggingface-hub>=0.34.2,<0.36.0' \
+	  'av>=15.0.0,<16.0.0' 'accelerate>=1.10.0,<2.0.0' 'draccus==0.10.0' 'jsonlines>=4.0.0,<5.0.0' \
+	  'packaging>=24.2,<26.0' 'termcolor>=2.4.0,<4.0.0' 'deepdiff>=7.0.1,<9.0.0' 'einops>=0.8.0,<0.9.0' \
+	  'imageio[ffmpeg]>=2.34.0,<3.0.0' pandas pyarrow Pillow
+	@touch $@
+
+test-lerobot: $(LEROBOT_STAMP) $(GL_STAMP)
+	HF_HUB_OFFLINE=1 $(LEROBOT_VENV)/bin/python -m pytest -c tests/pytest.ini tests/lerobot/lerobot_export_check.py $(PYTEST_ARGS)
 
 gen: $(STAMP)
 	$(PY) protocol/generate.py

@@ -20,6 +20,7 @@ NOUN_HELP = {
     "hand": "the Inspire RH56 dexterous hand: retargeting and haptics",
     "arm": "the UR5e arm and wrist tracking",
     "record": "recording demonstrations",
+    "dataset": "recorded demonstrations: info, plot, export to LeRobot",
 }
 
 

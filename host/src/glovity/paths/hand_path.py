@@ -30,6 +30,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 from glovity.devices.rh56.driver import HandBus, HandBusConfig
@@ -85,6 +86,9 @@ class HandPath:
         self.last_command: tuple[int, ...] | None = None
         self.last_duty: tuple[float, ...] = OFF
         self.glove_frames = 0
+        # optional observers (the recorder): (t_s, hand angles) per command, (t_s, ERM duty) per send
+        self.on_command: Callable[[float, tuple], None] | None = None
+        self.on_haptics: Callable[[float, tuple], None] | None = None
         self.haptics_sent = 0
         self.haptics_errors = 0
         self._t_start: float | None = None
@@ -139,7 +143,10 @@ class HandPath:
         angles = self.retargeter.update(state)
         self.last_command = angles
         self.glove_frames += 1
+        t_cmd = time.monotonic()
         self.bus.command(angles, state.t_host_s, state.t_device_s)
+        if self.on_command is not None:
+            self.on_command(t_cmd, angles)
 
     # -- hand -> glove -----------------------------------------------------------
     def duty_now(self, now_s: float | None = None) -> tuple[float, ...]:
@@ -163,6 +170,8 @@ class HandPath:
             return
         self.last_duty = tuple(duty)
         self.haptics_sent += 1
+        if self.on_haptics is not None:
+            self.on_haptics(time.monotonic(), self.last_duty)
 
     def _haptics_loop(self) -> None:
         period = 1.0 / self.config.haptics_rate_hz

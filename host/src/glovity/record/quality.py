@@ -124,7 +124,9 @@ def assess(
         reports[name] = r
         lost = r["dropped"] + r["source_dropped"]
         if lost:
-            _flag(flags, "dropped", name, f"{lost} samples lost ({r['dropped']} queue full, {r['source_dropped']} source)")
+            _flag(
+                flags, "dropped", name, f"{lost} samples lost ({r['dropped']} queue full, {r['source_dropped']} source)"
+            )
         if r["late"] > cfg.late_tolerance * max(1, r["samples"] - 1):
             _flag(flags, "late", name, f"{r['late']} late intervals, about {r['missed']} missed samples")
         if r["samples"] == 0:
@@ -151,7 +153,12 @@ def assess(
             _flag(flags, "out_of_order", name, f"{r['out_of_order']} timestamps went backwards (sorted)")
 
     stream, _, fld = cfg.contact_field.partition(".")
-    contact = {"field": cfg.contact_field, "threshold_n": cfg.contact_threshold_n, "max_force_n": None, "exceeded": None}
+    contact = {
+        "field": cfg.contact_field,
+        "threshold_n": cfg.contact_threshold_n,
+        "max_force_n": None,
+        "exceeded": None,
+    }
     s = streams.get(stream)
     if s is not None and fld in s.values and s.n:
         v = np.asarray(s.values[fld], dtype=np.float64).reshape(s.n, -1)[:, :3]

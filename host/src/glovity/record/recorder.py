@@ -422,7 +422,7 @@ class Recorder:
         """Move every queued sample into the episode's staging files (or drop them between episodes)."""
         if ep is not None and ep.t_start_s == np.inf:
             return  # start time not published yet: keep the samples queued
-        for name, s in self._streams.items():
+        for s in self._streams.values():
             q = s._q
             n = len(q)
             if not n:

@@ -248,7 +248,9 @@ def ft(rate_hz: float = 100.0, saturation_force_n: float = 300.0, saturation_tor
                 frame=WRENCH_ORDER + " FT300 sensor frame, as measured",
                 saturation=(neg, lim),
             ),
-            Field("wrench", (6,), unit="N, N m", frame=WRENCH_ORDER + " sensor frame, bias and payload gravity removed"),
+            Field(
+                "wrench", (6,), unit="N, N m", frame=WRENCH_ORDER + " sensor frame, bias and payload gravity removed"
+            ),
         ),
         rate_hz,
         description="FT300 raw and compensated wrench (what the robot sensed)",

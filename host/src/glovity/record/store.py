@@ -333,7 +333,9 @@ class DatasetWriter:
         for key, (stream, idx) in images.items():
             arr = zarr.open_array(held.store, path=f"data/{key}", mode="r+")
             arr.resize(start + t_rows, *arr.shape[1:])
-            self._copy_frames(ds, dest / stream / "rgb", f"native/{dest.name}/{stream}/rgb", arr, f"data/{key}", start, idx)
+            self._copy_frames(
+                ds, dest / stream / "rgb", f"native/{dest.name}/{stream}/rgb", arr, f"data/{key}", start, idx
+            )
         for key in [*table, *images]:  # 3. publish shapes, then the records
             held.publish(f"data/{key}/.zarray")
         meta = zarr.open_group(ds, path="meta", mode="a")
@@ -370,9 +372,7 @@ class DatasetWriter:
                 compressor=compressor("default"),
             )
             self._copy_frames(ds, dest / stream / "rgb", f"native/{dest.name}/{stream}/rgb", arr, f"data/{key}", 0, idx)
-        meta.array(
-            "episode_ends", np.array([t_rows], dtype=np.int64), chunks=(EPISODE_ENDS_CHUNK,), compressor=None
-        )
+        meta.array("episode_ends", np.array([t_rows], dtype=np.int64), chunks=(EPISODE_ENDS_CHUNK,), compressor=None)
         meta.attrs["episodes"] = [record]
         os.rename(scratch, self.store_path)  # the whole store appears at once
         return 0

@@ -640,6 +640,10 @@ class HandBus:
         """Called on the bus thread after every good force read."""
         self._listeners.append(fn)
 
+    def remove_listener(self, fn: Callable[[HandFeedback], None]) -> None:
+        if fn in self._listeners:
+            self._listeners.remove(fn)
+
     def feedback(self) -> HandFeedback:
         s = self._st
         return HandFeedback(

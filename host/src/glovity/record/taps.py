@@ -1,0 +1,144 @@
+"""Device samples -> stream values, and listener taps on today's drivers and paths.
+
+The `*_values` functions are the one place that knows how a device sample maps onto
+its stream's fields (schema.py); the teleop runtime calls them from its device
+threads: ``streams["glove"].append(state.t_host_s, glove_values(state))``.
+
+The `tap_*` functions attach those appends as listeners to what exists now (GloveLink,
+HandPath, HandBus, WrenchPath, a PoseSource, the twin Rig), so a recording runs on
+the twins today. Each returns a `Tap` whose `remove()` detaches it.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from glovity.record import schema as S
+from glovity.record.recorder import Recorder, Stream
+
+
+def glove_values(s) -> tuple:
+    """GloveState -> the glove stream's fields."""
+    return (*s.bend_deg, s.thumb_bend_deg, s.thumb_rot_deg, s.pinch, s.hall_uv, *s.erm_duty, s.t_device_s)
+
+
+def pose_values(p) -> tuple:
+    """PoseSample -> the tracker stream's fields."""
+    return (*np.asarray(p.position_m, dtype=float), *np.asarray(p.quat_wxyz, dtype=float), float(bool(p.valid)))
+
+
+def hand_values(fb) -> tuple | None:
+    """HandFeedback -> the hand stream's fields (None until both angles and forces were read)."""
+    if fb.angles is None or fb.forces_g is None:
+        return None
+    return (*fb.angles, *fb.forces_g)
+
+
+def ft_values(raw, compensated) -> tuple:
+    return (*np.asarray(raw, dtype=float), *np.asarray(compensated, dtype=float))
+
+
+@dataclass
+class Tap:
+    streams: dict[str, Stream] = field(default_factory=dict)
+    _undo: list[Callable[[], None]] = field(default_factory=list)
+
+    def remove(self) -> None:
+        while self._undo:
+            self._undo.pop()()
+
+    def merge(self, other: Tap) -> Tap:
+        self.streams.update(other.streams)
+        self._undo.extend(other._undo)
+        return self
+
+
+def _chain(obj, attr: str, fn) -> Callable[[], None]:
+    """Install fn as obj.attr observer, calling any previous one first; return the undo."""
+    prev = getattr(obj, attr)
+
+    def both(*a):
+        if prev is not None:
+            prev(*a)
+        fn(*a)
+
+    setattr(obj, attr, both)
+    return lambda: setattr(obj, attr, prev)
+
+
+def tap_glove(rec: Recorder, link, rate_hz: float = 100.0) -> Tap:
+    st = rec.stream("glove", S.glove(rate_hz))
+
+    def on_state(s):
+        st.append(s.t_host_s, glove_values(s))
+
+    link.add_listener(on_state)
+    return Tap({"glove": st}, [lambda: link.remove_listener(on_state)])
+
+
+def tap_pose(rec: Recorder, source, rate_hz: float = 90.0) -> Tap:
+    st = rec.stream("tracker", S.tracker(rate_hz))
+
+    def on_pose(p):
+        st.append(p.t_s, pose_values(p))
+
+    source.add_listener(on_pose)
+    return Tap({"tracker": st}, [lambda: source.remove_listener(on_pose)])
+
+
+def tap_hand_path(rec: Recorder, path, glove_rate_hz: float = 100.0) -> Tap:
+    """Hand commands (one per glove frame), ERM duty sent, and the RH56 angles and forces read."""
+    cmd = rec.stream("hand_cmd", S.hand_cmd(glove_rate_hz))
+    erm = rec.stream("erm_cmd", S.erm_cmd(path.config.haptics_rate_hz))
+    hand = rec.stream("hand", S.hand(_force_read_hz(path.bus)))
+    undo = [
+        _chain(path, "on_command", lambda t, a: cmd.append(t, a)),
+        _chain(path, "on_haptics", lambda t, d: erm.append(t, d)),
+    ]
+
+    def on_feedback(fb):
+        v = hand_values(fb)
+        if v is not None and fb.t_forces_s is not None:
+            hand.append(fb.t_forces_s, v)
+
+    path.bus.add_listener(on_feedback)
+    undo.append(lambda: path.bus.remove_listener(on_feedback))
+    return Tap({"hand_cmd": cmd, "erm_cmd": erm, "hand": hand}, undo)
+
+
+def _force_read_hz(bus) -> float:
+    # one force read every other read; a read follows each write at the glove rate
+    pattern = bus.config.read_pattern
+    return 100.0 * pattern.count("forces") / len(pattern)
+
+
+def tap_wrench_path(rec: Recorder, path, ft_rate_hz: float = 100.0) -> Tap:
+    """FT300 raw and compensated wrench of every processed sample, and the forearm servo goals written."""
+    fa = path.forearm
+    ft = rec.stream("ft", S.ft(ft_rate_hz, *_ft_limits(path.ft)))
+    fc = rec.stream("forearm_cmd", S.forearm_cmd(ft_rate_hz, fa.min_deg, fa.max_deg))
+
+    def on_cycle(info):
+        raw, w, cmd = path.last_raw, path.last_wrench, path.last_command_deg
+        if raw is None or cmd is None:
+            return
+        ft.append(info["t_s"], ft_values(raw, w))
+        fc.append(fa.last_write_t, tuple(float(x) for x in cmd))
+
+    return Tap({"ft": ft, "forearm_cmd": fc}, [_chain(path, "on_cycle", on_cycle)])
+
+
+def _ft_limits(ft) -> tuple[float, float]:
+    cfg = getattr(ft, "config", None)
+    return (getattr(cfg, "saturation_force_n", 300.0), getattr(cfg, "saturation_torque_nm", 30.0))
+
+
+def tap_rig(rec: Recorder, rig) -> Tap:
+    """Every stream of today's twin Rig (glove -> hand with haptics, FT300 -> forearm)."""
+    tap = tap_glove(rec, rig.glove, float(getattr(rig, "loop_hz", 100)))
+    tap.merge(tap_hand_path(rec, rig.hand_path, float(getattr(rig, "loop_hz", 100))))
+    tap.merge(tap_wrench_path(rec, rig.wrench_path))
+    return tap
