@@ -16,6 +16,9 @@ PROTOCOL = REPO / "protocol"
 if str(FIRMWARE) not in sys.path:
     sys.path.insert(0, str(FIRMWARE))
 
+# MuJoCo picks its GL backend once, when first imported: headless EGL for every test.
+os.environ.setdefault("MUJOCO_GL", "egl")
+
 settings.register_profile("ci", max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 settings.register_profile("dev", max_examples=100, deadline=None)
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci" if os.environ.get("CI") else "dev"))
