@@ -217,9 +217,7 @@ def test_an_episode_with_other_table_columns_is_refused_before_it_starts(tmp_pat
             rec.start_episode()
 
 
-def test_a_crash_inside_the_commit_leaves_every_earlier_episode_intact_and_the_next_open_repairs(
-    tmp_path, monkeypatch
-):
+def test_a_crash_inside_the_commit_leaves_every_earlier_episode_intact_and_the_next_open_repairs(tmp_path, monkeypatch):
     with make(tmp_path) as rec:
         ft = rec.stream("ft", S.ft())
         cam = rec.stream("camera_0", SMALL_CAM)
@@ -271,10 +269,10 @@ def test_grid_and_resampling_hold_and_linear():
 
 def test_the_table_starts_when_every_stream_has_data_and_aliases_concatenate():
     arm = NativeStream(S.arm(), np.array([0.0, 1.0]), {"q_rad": np.zeros((2, 6)), "tcp_pose": np.ones((2, 6))})
-    hand = NativeStream(
-        S.hand(), np.array([0.5, 1.0]), {"angles": np.full((2, 6), 2.0), "forces_g": np.zeros((2, 6))}
+    hand = NativeStream(S.hand(), np.array([0.5, 1.0]), {"angles": np.full((2, 6), 2.0), "forces_g": np.zeros((2, 6))})
+    t, cols, _ = build_table(
+        {"arm": arm, "hand": hand}, 0.0, 1.0, 10.0, {"agent_pose": ("arm.tcp_pose", "hand.angles")}
     )
-    t, cols, _ = build_table({"arm": arm, "hand": hand}, 0.0, 1.0, 10.0, {"agent_pose": ("arm.tcp_pose", "hand.angles")})
     assert t[0] == 0.5 and t.shape == (6,)
     np.testing.assert_array_equal(cols["agent_pose"][0], [1] * 6 + [2] * 6)
 

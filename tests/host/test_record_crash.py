@@ -53,7 +53,7 @@ def test_sigkill_mid_episode_leaves_earlier_episodes_intact_and_the_partial_one_
     p = subprocess.Popen([sys.executable, "-c", CHILD, str(d)], stdout=subprocess.PIPE, text=True)
     try:
         lines = []
-        assert wait_for(lambda: (lines.append(p.stdout.readline()) or lines[-1].startswith("recording")), 60.0)
+        assert wait_for(lambda: lines.append(p.stdout.readline()) or lines[-1].startswith("recording"), 60.0)
         staged = list((d / ".staging").iterdir())
         assert len(staged) == 1
         raw = staged[0] / "ft" / "raw.f64"
