@@ -107,7 +107,7 @@ def plot_episode(ds: Dataset, episode: int, out: str | Path) -> Path:
     ax.set_xlabel("time since the episode start, s")
     for a in axes:
         a.grid(alpha=0.3)
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0, 1, 0.96))
     out = Path(out)
     fig.savefig(out, dpi=90)
     plt.close(fig)

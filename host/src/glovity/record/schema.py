@@ -13,7 +13,7 @@ thread, never on the caller's.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -326,9 +326,30 @@ PAPER_ALIASES: dict[str, tuple[str, ...]] = {
 }
 
 
-@dataclass(frozen=True)
-class TableSpec:
-    """What the fixed-rate table holds: its rate and the alias columns."""
-
-    rate_hz: float
-    aliases: dict[str, tuple[str, ...]] = field(default_factory=dict)
+def key_table_markdown() -> str:
+    """The key table of record/README.md, generated from the standard schemas (a test checks the README)."""
+    lines = [
+        "| table key `data/<key>` | per step | native `native/episode_N/<stream>/<field>` | per sample | dtype"
+        " | unit | frame, order |",
+        "|---|---|---|---|---|---|---|",
+        "| `t_s` | () | `<stream>/t_s` | () | float64 | s | monotonic clock of this host (time.monotonic) |",
+        "| `timestamp` | () | | | float64 | s | Unix time: the episode's wall-clock anchor + (t_s - anchor) |",
+    ]
+    refs = {}
+    for name, factory in STANDARD.items():
+        sch = factory()
+        for f in sch.fields:
+            shape = "(H, W, 3)" if sch.kind == "image" else str(f.shape)
+            tkey = f"`{table_key(name, sch, f)}`" if f.table else "(native only)"
+            tshape = "(H, W, 3)" if sch.kind == "image" else str(table_shape(f))
+            dtype = f.dtype if sch.kind == "image" or not f.table else f"{f.dtype} (table float32)"
+            lines.append(
+                f"| {tkey} | {tshape if f.table else ''} | `{name}/{f.name}` | {shape} | {dtype} | {f.unit} | {f.frame} |"
+            )
+            refs[f"{name}.{f.name}"] = f
+    for alias, parts in PAPER_ALIASES.items():
+        width = sum(refs[p].size for p in parts)
+        lines.append(
+            f"| `{alias}` | ({width},) | | | float32 | | concatenation of {' + '.join(f'`{p}`' for p in parts)} |"
+        )
+    return "\n".join(lines) + "\n"
