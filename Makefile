@@ -111,7 +111,8 @@ $(LEROBOT_STAMP): host/pyproject.toml
 	$(LEROBOT_VENV)/bin/pip install --quiet 'datasets>=4.0.0,<5.0.0' 'huggingface-hub>=0.34.2,<0.36.0' \
 	  'av>=15.0.0,<16.0.0' 'accelerate>=1.10.0,<2.0.0' 'draccus==0.10.0' 'jsonlines>=4.0.0,<5.0.0' \
 	  'packaging>=24.2,<26.0' 'termcolor>=2.4.0,<4.0.0' 'deepdiff>=7.0.1,<9.0.0' 'einops>=0.8.0,<0.9.0' \
-	  'imageio[ffmpeg]>=2.34.0,<3.0.0' pandas pyarrow Pillow
+	  'imageio[ffmpeg]>=2.34.0,<3.0.0' pandas pyarrow Pillow 'numpy<2.3'
+# numpy < 2.3: lerobot 0.4.4 hands shape-(1,) features to `datasets` as 1-element arrays, which newer numpy refuses
 	@touch $@
 
 test-lerobot: $(LEROBOT_STAMP) $(GL_STAMP)

@@ -7,7 +7,10 @@ LeRobot's fps is an integer and its `timestamp` is frame_index / fps, so:
   table rate the episode is resampled again from the native streams onto that grid
   (the same resampler as the table), so the time axis stays true;
 - the monotonic and wall-clock time of every frame are kept as their own float64
-  features, `observation.t_s` and `observation.wall_time_s`.
+  features, `observation.t_s` and `observation.wall_time_s` (exact in the parquet files),
+  and the wall clock once more as int64 microseconds, `observation.wall_time_us`:
+  LeRobotDataset's __getitem__ turns float64 values into float32 tensors, which cannot
+  hold a Unix time to the millisecond (float32 steps are 128 s at 1.8e9 s).
 
 Feature names: the table's `agent_pose` becomes `observation.state`, `action` stays
 `action`, every other low-dim key `observation.<key>`, images `observation.images.<key>`.
@@ -87,6 +90,7 @@ def export_lerobot(
     features: dict[str, dict] = {
         "observation.t_s": {"dtype": "float64", "shape": (1,), "names": None},
         "observation.wall_time_s": {"dtype": "float64", "shape": (1,), "names": None},
+        "observation.wall_time_us": {"dtype": "int64", "shape": (1,), "names": None},
     }
     for key, v in cols0.items():
         if key in TIME_KEYS:
@@ -122,6 +126,7 @@ def export_lerobot(
                     "task": task,
                     "observation.t_s": np.array([cols["t_s"][k]], dtype=np.float64),
                     "observation.wall_time_s": np.array([cols["timestamp"][k]], dtype=np.float64),
+                    "observation.wall_time_us": np.array([round(cols["timestamp"][k] * 1e6)], dtype=np.int64),
                 }
                 for key, v in cols.items():
                     if key not in TIME_KEYS:
