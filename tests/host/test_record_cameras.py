@@ -2,7 +2,6 @@
 
 import os
 import threading
-import time
 from types import SimpleNamespace
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # before mujoco is imported: headless
@@ -10,7 +9,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")  # before mujoco is imported: headless
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
-from record_helpers import wait_until  # noqa: E402
+from record_helpers import wait_for  # noqa: E402
 
 from glovity.record import Dataset, Recorder, RecorderConfig  # noqa: E402
 from glovity.record import schema as S  # noqa: E402
@@ -83,7 +82,8 @@ def test_a_mujoco_camera_streams_into_a_recorded_episode(world, tmp_path):
         st = rec.stream("camera_0", S.camera(48, 64, 30.0))
         with CameraStreamer(MujocoCamera(m, d, lock, camera="front", width=64, height=48, fps=30.0), st) as cs:
             rec.start_episode()
-            wait_until(time.monotonic() + 0.6)
+            n0 = cs.frames
+            assert wait_for(lambda: cs.frames >= n0 + 12, 20.0)  # llvmpipe renders slower on a loaded machine
             rep = rec.save_episode()
         assert cs.error is None
     frames = Dataset(tmp_path / "ds").native(0)["camera_0"]

@@ -22,6 +22,7 @@ from __future__ import annotations
 import collections
 import dataclasses
 import logging
+import os
 import queue
 import threading
 import time
@@ -40,7 +41,8 @@ from glovity.record.store import DatasetWriter
 
 log = logging.getLogger(__name__)
 
-PAPER_TABLE_RATE_HZ = 150.0 / 13.0  # the paper's page flip: 150 steps in about 13 s
+PAPER_TABLE_RATE_HZ = 150.0 / 13.0
+WRITER_NICE = 10  # the paper's page flip: 150 steps in about 13 s
 
 
 class RecorderError(GlovityError):
@@ -381,6 +383,10 @@ class Recorder:
 
     # -- the writer thread -------------------------------------------------------------------
     def _run(self) -> None:
+        try:  # Linux: a nicer writer thread yields the CPU to the device threads of this process
+            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), WRITER_NICE)
+        except (AttributeError, OSError):
+            pass
         wep: _Episode | None = None
         while True:
             try:

@@ -6,7 +6,8 @@ already laid out as the episode's native zarr group:
     .zgroup, .zattrs            {"glovity_episode": manifest: start time, wall-clock anchor, task, ...}
     <stream>/.zgroup, .zattrs   {"schema": ..., "counters": ...}
     <stream>/raw.f64            low-dim: rows of float64 [t_s, values...]; image: one t_s per frame
-    <stream>/rgb/               image frames, a zarr array grown by one chunk per frame
+    <stream>/rgb/               image frames, one chunk per frame, in a zarr array whose shape is a
+                                capacity (doubled when full; cut to the frame count at the end)
 
 Every append is a plain write (a torn last row after SIGKILL is cut off), so a crashed
 episode can still be read back; `finalize` turns the raw files into `<stream>/t_s` and
@@ -29,6 +30,7 @@ from glovity.record.store import _zarr, compressor, lowdim_chunk_rows, write_jso
 log = logging.getLogger(__name__)
 
 RAW = "raw.f64"
+IMAGE_CAPACITY = 1024  # frames before the staging image array is first enlarged (34 s at 30 fps)
 MANIFEST_KEY = "glovity_episode"
 
 
@@ -69,7 +71,7 @@ class StagingEpisode:
                 self._images[name] = zarr.open_array(
                     str(self.path / name / f.name),
                     mode="w",
-                    shape=(0, *f.shape),
+                    shape=(IMAGE_CAPACITY, *f.shape),
                     chunks=(1, *f.shape),
                     dtype=f.dtype,
                     compressor=compressor("default"),
@@ -88,7 +90,11 @@ class StagingEpisode:
         self._files[name].write(np.ascontiguousarray(rows, dtype="<f8").tobytes())
 
     def add_frame(self, name: str, t_s: float, frame: np.ndarray) -> None:
-        self._images[name].append(frame[None])  # the frame first, then its time: a time never lacks its frame
+        arr = self._images[name]
+        i = self.counts[name]
+        if i >= arr.shape[0]:
+            arr.resize(2 * arr.shape[0], *arr.shape[1:])  # rewriting the shape per frame would cost more
+        arr[i] = frame  # the frame first, then its time: a time never lacks its frame
         self._note_time(name, np.array([t_s]))
         self._files[name].write(np.float64(t_s).astype("<f8").tobytes())
 

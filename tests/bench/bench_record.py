@@ -1,0 +1,272 @@
+"""Benchmark: what recording costs a control path, and 640x480 RGB at 30 fps stored without drops.
+
+1. Control path. The wrench path on its twins (FT300 and forearm twins in their own
+   processes, as in bench_wrench.py): FT frame arrival -> Eq. 1-2 -> sync-write bytes.
+   One run alternates phases without and with the recorder. With it, an FT listener that
+   runs BEFORE the path on the FT reader thread appends every sample (so the append is
+   inside the measured arrival -> bytes window), the forearm commands are appended after
+   each write, a 100 Hz glove-like stream comes from another thread, and a 640x480 RGB
+   30 fps camera stream is recorded at the same time (the writer thread compresses
+   about 27 MB/s). Each "with" phase is one episode; its save runs in a pause that is not
+   measured. Target: p99 with the recorder - p99 without < 0.5 ms (also printed as a ratio).
+2. Camera storage. 640x480 RGB frames at 30 fps appended for --camera-s seconds, then
+   saved. Target: every frame appended is stored (0 dropped by the recorder, the stored
+   count equals the appended count).
+
+Usage: .venv/bin/python tests/bench/bench_record.py [--phase-s 10] [--phases 3] [--camera-s 20]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import shutil
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(REPO / "host" / "src"))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from bench_wrench import cpu_split, spawn_twin, stop_twin  # noqa: E402
+
+TARGET_ADDED_P99_MS = 0.5
+H, W, FPS = 480, 640, 30.0
+
+
+def frame_pool(n: int = 16) -> list[np.ndarray]:
+    """Camera-like frames: a smooth scene, sensor noise, a moving bar (not trivially compressible)."""
+    rng = np.random.default_rng(1)
+    yy, xx = np.mgrid[0:H, 0:W]
+    base = np.stack([xx * 255 // W, yy * 255 // H, (xx + yy) * 255 // (W + H)], axis=-1).astype(np.int16)
+    out = []
+    for k in range(n):
+        f = base + rng.integers(-6, 7, size=base.shape)
+        f[:, (k * 37) % W : (k * 37) % W + 40] = 240
+        out.append(np.clip(f, 0, 255).astype(np.uint8))
+    return out
+
+
+class Producer(threading.Thread):
+    """Appends frames at FPS and a 100 Hz low-dim stream while `on` is set."""
+
+    def __init__(self, cam, glove=None):
+        super().__init__(daemon=True)
+        self.cam, self.glove = cam, glove
+        self.on = threading.Event()
+        self.quit = threading.Event()
+        self.frames_sent = []  # t_s of every frame appended and accepted
+        self.refused = 0
+        self.pool = frame_pool()
+
+    def run(self):
+        k = 0
+        nxt = time.monotonic()
+        period = 1.0 / FPS
+        g_next = nxt
+        while not self.quit.is_set():
+            now = time.monotonic()
+            if self.on.is_set():
+                if now >= nxt:
+                    t = time.monotonic()
+                    if self.cam.append(t, self.pool[k % len(self.pool)].copy()):
+                        self.frames_sent.append(t)
+                    else:
+                        self.refused += 1
+                    k += 1
+                    nxt += period
+                    if nxt < now - period:
+                        nxt = now  # fell behind: no burst
+                if self.glove is not None and now >= g_next:
+                    self.glove.append(now, (1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 0.5, 1500000, 0, 0, 0, 0, 0, now))
+                    g_next += 0.01
+            else:
+                nxt = g_next = now
+            wake = min(nxt, g_next) if self.glove is not None else nxt
+            time.sleep(max(0.0005, min(0.01, wake - time.monotonic())))
+
+
+def control_path(phase_s: float, phases: int, root: Path) -> dict:
+    from glovity.devices.forearm.bus import Forearm, ForearmConfig
+    from glovity.devices.forearm.calibration import default_calibration
+    from glovity.devices.ft300 import FT300, FT300Config
+    from glovity.paths.wrench_filter import DynamicWindowFilter
+    from glovity.paths.wrench_map import WrenchMapper, load_map_config
+    from glovity.paths.wrench_path import WrenchPath, WrenchPathConfig
+    from glovity.record import Recorder, RecorderConfig
+    from glovity.record import schema as S
+    from glovity.record.taps import ft_values
+
+    split = cpu_split()
+    if split:
+        os.sched_setaffinity(0, split[0])
+    twin_cpus = split[1] if split else None
+    ft_proc, ft_info = spawn_twin(["ft300", "--wrench", "4,2,3,0.1,0.05,0.3", "--noise-force-n", "0.3"], twin_cpus)
+    fa_proc, fa_info = spawn_twin(["forearm", "--baud", "1000000", "--return-delay-time", "0"], twin_cpus)
+    rec = Recorder(RecorderConfig(out_dir=str(root / "path"), task="bench")).open()
+    try:
+        ft = FT300(FT300Config(port=ft_info["port"]))
+        fa = Forearm(
+            ForearmConfig(port=fa_info["port"], baud=1000000, ramp_s=0.5),
+            calibration=default_calibration([1, 2, 3, 4], "bench"),
+        )
+        ft.connect()
+        fa.connect()
+        cfg = load_map_config()
+        path = WrenchPath(
+            ft,
+            fa,
+            WrenchMapper(cfg.with_servo_limits(fa.neutral_deg, fa.min_deg, fa.max_deg)),
+            DynamicWindowFilter(cfg.filter),
+            config=WrenchPathConfig(latency_window=int(2 * phases * phase_s * 110) + 100),
+        )
+        st_ft = rec.stream("ft", S.ft(100.0))
+        st_fc = rec.stream("forearm_cmd", S.forearm_cmd(100.0))
+        st_glove = rec.stream("glove", S.glove(100.0))
+        st_cam = rec.stream("camera_0", S.camera(H, W, FPS))
+        # before the path's own listener: the append is inside the arrival -> bytes window
+        ft.add_listener(lambda s: st_ft.append(s.t_s, ft_values(s.wrench, s.wrench)))
+        samples: list[tuple[float, float, str]] = []
+        phase = {"name": "settle"}
+
+        def on_cycle(info):
+            samples.append((info["t_s"], info["latency_s"], phase["name"]))
+            if path.last_command_deg is not None:
+                st_fc.append(fa.last_write_t, tuple(float(x) for x in path.last_command_deg))
+
+        path.on_cycle = on_cycle
+        prod = Producer(st_cam, st_glove)
+        prod.start()
+        path.start()
+        time.sleep(2.0)  # ramp and filter settle; not measured
+        saves = []
+        for _ in range(phases):
+            phase["name"] = "off"
+            time.sleep(phase_s)
+            rec.start_episode()
+            prod.on.set()
+            phase["name"] = "on"
+            time.sleep(phase_s)
+            phase["name"] = "save"
+            prod.on.clear()
+            t0 = time.monotonic()
+            rep = rec.save_episode()
+            saves.append((time.monotonic() - t0, rep))
+            time.sleep(0.5)  # let the disk settle before the next unrecorded phase
+        path.stop()
+        prod.quit.set()
+        fa.close()
+        ft.close()
+    finally:
+        rec.close()
+        stop_twin(ft_proc)
+        stop_twin(fa_proc)
+    lat = {p: np.array([ms * 1000 for _, ms, ph in samples if ph == p]) for p in ("off", "on")}
+
+    def pct(a, q):
+        return float(np.percentile(a, q)) if a.size else float("nan")
+
+    cam_stored = sum(r.quality["streams"]["camera_0"]["samples"] for _, r in saves)
+    cam_dropped = sum(r.quality["streams"]["camera_0"]["dropped"] for _, r in saves)
+    return {
+        "cycles_off": int(lat["off"].size),
+        "cycles_on": int(lat["on"].size),
+        "p50_off_ms": pct(lat["off"], 50),
+        "p50_on_ms": pct(lat["on"], 50),
+        "p99_off_ms": pct(lat["off"], 99),
+        "p99_on_ms": pct(lat["on"], 99),
+        "max_off_ms": pct(lat["off"], 100),
+        "max_on_ms": pct(lat["on"], 100),
+        "save_s": [round(s, 2) for s, _ in saves],
+        "camera_frames_stored_during_path_phases": cam_stored,
+        "camera_frames_dropped_during_path_phases": cam_dropped,
+        "pinned": bool(split),
+    }
+
+
+def camera_storage(seconds: float, root: Path) -> dict:
+    from glovity.record import Dataset, Recorder, RecorderConfig
+    from glovity.record import schema as S
+
+    with Recorder(RecorderConfig(out_dir=str(root / "cam"), task="camera")) as rec:
+        st = rec.stream("camera_0", S.camera(H, W, FPS))
+        prod = Producer(st)
+        prod.start()
+        rec.start_episode()
+        prod.on.set()
+        t0 = time.monotonic()
+        peak_queue = 0
+        while time.monotonic() - t0 < seconds:
+            peak_queue = max(peak_queue, st.queued)
+            time.sleep(0.01)
+        prod.on.clear()
+        t1 = time.monotonic()
+        rep = rec.save_episode()
+        save_s = time.monotonic() - t1
+        prod.quit.set()
+    nat = Dataset(root / "cam").native(0)["camera_0"]
+    r = rep.quality["streams"]["camera_0"]
+    size = sum(f.stat().st_size for f in (root / "cam").rglob("*") if f.is_file())
+    return {
+        "seconds": seconds,
+        "appended": len(prod.frames_sent),
+        "refused": prod.refused,
+        "stored": int(nat.n),
+        "dropped": r["dropped"],
+        "rate_hz": r["rate_hz"],
+        "late_intervals": r["late"],
+        "peak_queue_frames": peak_queue,
+        "save_s": round(save_s, 2),
+        "disk_mb": round(size / 1e6, 1),
+        "raw_mb": round(nat.n * H * W * 3 * 2 / 1e6, 1),  # native + table copies, uncompressed
+    }
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--phase-s", type=float, default=10.0, help="length of each phase without / with the recorder")
+    ap.add_argument("--phases", type=int, default=3, help="pairs of phases")
+    ap.add_argument("--camera-s", type=float, default=20.0, help="length of the camera storage run")
+    args = ap.parse_args(argv)
+    root = Path(tempfile.mkdtemp(prefix="bench_record_"))
+    ok = True
+    try:
+        c = control_path(args.phase_s, args.phases, root)
+        added = c["p99_on_ms"] - c["p99_off_ms"]
+        print(f"== control path: FT300 twin -> wrench path -> forearm twin, {args.phases} x {args.phase_s:g} s per phase")
+        print(f"   cycles without / with the recorder: {c['cycles_off']} / {c['cycles_on']}  (pinned: {c['pinned']})")
+        print(f"   p50  {c['p50_off_ms']:.3f} ms / {c['p50_on_ms']:.3f} ms")
+        print(f"   p99  {c['p99_off_ms']:.3f} ms / {c['p99_on_ms']:.3f} ms   ratio {c['p99_on_ms'] / c['p99_off_ms']:.2f}")
+        print(f"   max  {c['max_off_ms']:.3f} ms / {c['max_on_ms']:.3f} ms")
+        print(
+            f"   while recording: ft + forearm_cmd 100 Hz, glove 100 Hz, camera {W}x{H} at {FPS:g} fps "
+            f"({c['camera_frames_stored_during_path_phases']} frames stored, "
+            f"{c['camera_frames_dropped_during_path_phases']} dropped); saves {c['save_s']} s"
+        )
+        verdict = added < TARGET_ADDED_P99_MS
+        ok &= verdict
+        print(f"   added p99 {added:+.3f} ms (target < {TARGET_ADDED_P99_MS} ms): {'met' if verdict else 'MISSED'}")
+
+        s = camera_storage(args.camera_s, root)
+        print(f"== camera storage: {W}x{H} RGB at {FPS:g} fps for {s['seconds']:g} s")
+        print(
+            f"   appended {s['appended']}  stored {s['stored']}  dropped {s['dropped']}  refused {s['refused']}  "
+            f"rate {s['rate_hz']:.2f} Hz  late intervals {s['late_intervals']}  peak queue {s['peak_queue_frames']}"
+        )
+        print(f"   save {s['save_s']} s  disk {s['disk_mb']} MB (uncompressed {s['raw_mb']} MB)")
+        verdict = s["dropped"] == 0 and s["refused"] == 0 and s["stored"] == s["appended"]
+        ok &= verdict
+        print(f"   every frame stored (target: 0 dropped): {'met' if verdict else 'MISSED'}")
+    finally:
+        shutil.rmtree(root, ignore_errors=True)
+    print("ALL TARGETS MET" if ok else "SOME TARGETS MISSED")
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
