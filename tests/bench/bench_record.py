@@ -7,8 +7,11 @@
    inside the measured arrival -> bytes window), the forearm commands are appended after
    each write, a 100 Hz glove-like stream comes from another thread, and a 640x480 RGB
    30 fps camera stream is recorded at the same time (the writer thread compresses
-   about 27 MB/s). Each "with" phase is one episode; its save runs in a pause that is not
-   measured. Target: p99 with the recorder - p99 without < 0.5 ms (also printed as a ratio).
+   about 27 MB/s). Short phases alternate (so a change in the machine's load falls on
+   both); each "with" phase is one episode, its save runs in a pause that is not
+   measured. Target: p99 with the recorder - p99 without < 0.5 ms (also printed as a
+   ratio). The time spent inside the FT listener's append on the control thread (the
+   recorder's direct cost) is printed too.
 2. Camera storage. 640x480 RGB frames at 30 fps appended for --camera-s seconds, then
    saved. Target: every frame appended is stored (0 dropped by the recorder, the stored
    count equals the appended count).
@@ -129,8 +132,14 @@ def control_path(phase_s: float, phases: int, root: Path) -> dict:
         st_fc = rec.stream("forearm_cmd", S.forearm_cmd(100.0))
         st_glove = rec.stream("glove", S.glove(100.0))
         st_cam = rec.stream("camera_0", S.camera(H, W, FPS))
-        # before the path's own listener: the append is inside the arrival -> bytes window
-        ft.add_listener(lambda s: st_ft.append(s.t_s, ft_values(s.wrench, s.wrench)))
+        direct: list[float] = []
+
+        def tap(s):  # before the path's own listener: the append is inside the arrival -> bytes window
+            t0 = time.perf_counter()
+            if st_ft.append(s.t_s, ft_values(s.wrench, s.wrench)):
+                direct.append(time.perf_counter() - t0)
+
+        ft.add_listener(tap)
         samples: list[tuple[float, float, str]] = []
         phase = {"name": "settle"}
 
@@ -157,7 +166,7 @@ def control_path(phase_s: float, phases: int, root: Path) -> dict:
             t0 = time.monotonic()
             rep = rec.save_episode()
             saves.append((time.monotonic() - t0, rep))
-            time.sleep(0.5)  # let the disk settle before the next unrecorded phase
+            time.sleep(0.3)  # the save's writes drain before the next unrecorded phase
         path.stop()
         prod.quit.set()
         fa.close()
@@ -186,6 +195,8 @@ def control_path(phase_s: float, phases: int, root: Path) -> dict:
         "camera_frames_stored_during_path_phases": cam_stored,
         "camera_frames_dropped_during_path_phases": cam_dropped,
         "pinned": bool(split),
+        "direct_p99_us": float(np.percentile(np.array(direct) * 1e6, 99)) if direct else float("nan"),
+        "direct_max_us": float(np.max(direct) * 1e6) if direct else float("nan"),
     }
 
 
@@ -229,20 +240,28 @@ def camera_storage(seconds: float, root: Path) -> dict:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--phase-s", type=float, default=10.0, help="length of each phase without / with the recorder")
-    ap.add_argument("--phases", type=int, default=3, help="pairs of phases")
+    ap.add_argument("--phase-s", type=float, default=2.0, help="length of each phase without / with the recorder")
+    ap.add_argument("--phases", type=int, default=15, help="pairs of phases")
     ap.add_argument("--camera-s", type=float, default=20.0, help="length of the camera storage run")
     args = ap.parse_args(argv)
     root = Path(tempfile.mkdtemp(prefix="bench_record_"))
     ok = True
+    print(f"load average at the start: {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs")
     try:
         c = control_path(args.phase_s, args.phases, root)
         added = c["p99_on_ms"] - c["p99_off_ms"]
-        print(f"== control path: FT300 twin -> wrench path -> forearm twin, {args.phases} x {args.phase_s:g} s per phase")
+        print(
+            f"== control path: FT300 twin -> wrench path -> forearm twin, {args.phases} x {args.phase_s:g} s per phase"
+        )
         print(f"   cycles without / with the recorder: {c['cycles_off']} / {c['cycles_on']}  (pinned: {c['pinned']})")
         print(f"   p50  {c['p50_off_ms']:.3f} ms / {c['p50_on_ms']:.3f} ms")
-        print(f"   p99  {c['p99_off_ms']:.3f} ms / {c['p99_on_ms']:.3f} ms   ratio {c['p99_on_ms'] / c['p99_off_ms']:.2f}")
+        print(
+            f"   p99  {c['p99_off_ms']:.3f} ms / {c['p99_on_ms']:.3f} ms   ratio {c['p99_on_ms'] / c['p99_off_ms']:.2f}"
+        )
         print(f"   max  {c['max_off_ms']:.3f} ms / {c['max_on_ms']:.3f} ms")
+        print(
+            f"   inside append on the control thread: p99 {c['direct_p99_us']:.1f} us, max {c['direct_max_us']:.1f} us"
+        )
         print(
             f"   while recording: ft + forearm_cmd 100 Hz, glove 100 Hz, camera {W}x{H} at {FPS:g} fps "
             f"({c['camera_frames_stored_during_path_phases']} frames stored, "
@@ -264,6 +283,7 @@ def main(argv=None) -> int:
         print(f"   every frame stored (target: 0 dropped): {'met' if verdict else 'MISSED'}")
     finally:
         shutil.rmtree(root, ignore_errors=True)
+    print(f"load average at the end: {os.getloadavg()[0]:.2f}")
     print("ALL TARGETS MET" if ok else "SOME TARGETS MISSED")
     return 0 if ok else 1
 
