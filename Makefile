@@ -116,7 +116,7 @@ $(LEROBOT_STAMP): host/pyproject.toml
 	@touch $@
 
 test-lerobot: $(LEROBOT_STAMP) $(GL_STAMP)
-	HF_HUB_OFFLINE=1 $(LEROBOT_VENV)/bin/python -m pytest -c tests/pytest.ini tests/lerobot/lerobot_export_check.py $(PYTEST_ARGS)
+	HF_HUB_OFFLINE=1 $(LEROBOT_VENV)/bin/python -m pytest -c tests/pytest.ini tests/lerobot_export/lerobot_export_check.py $(PYTEST_ARGS)
 
 gen: $(STAMP)
 	$(PY) protocol/generate.py

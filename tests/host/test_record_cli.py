@@ -69,13 +69,12 @@ def test_dataset_commands_fail_with_one_line_on_a_bad_directory_or_episode(datas
 
 
 def test_export_without_lerobot_names_the_extra(dataset, tmp_path, capsys):
-    pytest.importorskip("glovity")  # always present; lerobot is the optional part checked below
     try:
-        import lerobot  # noqa: F401
+        import lerobot.datasets.lerobot_dataset  # noqa: F401
     except ImportError:
         assert main(["dataset", "export", str(dataset), "--format", "lerobot", "--out", str(tmp_path / "lr")]) == 1
         assert "glovity[lerobot]" in capsys.readouterr().err
-    else:  # the lerobot venv: the export itself is checked by tests/lerobot
+    else:  # the lerobot venv: the export itself is checked by tests/lerobot_export_export
         assert main(["dataset", "export", str(dataset), "--format", "lerobot", "--out", str(tmp_path / "lr")]) == 0
 
 

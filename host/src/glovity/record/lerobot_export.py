@@ -73,8 +73,7 @@ def export_lerobot(
     progress: bool = True,
 ) -> dict:
     """Write the dataset at `src` as a LeRobot v3.0 dataset at `out` (must not exist); returns a summary."""
-    require_package("lerobot", "lerobot", "LeRobot export")
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    LeRobotDataset = require_package("lerobot.datasets.lerobot_dataset", "lerobot", "LeRobot export").LeRobotDataset
 
     ds = Dataset(src)
     if ds.n_episodes == 0:
