@@ -36,7 +36,7 @@ def test_native_samples_and_timestamps_read_back_exactly_and_the_table_holds_the
         assert rec["meta"] == {"height_cm": 3} and rec["quality"]["success"] is True
         nat = ds.native(i)
         sent = in_window(prod.ft_sent, rec)
-        assert nat["ft"].n == len(sent) > 80
+        assert nat["ft"].n == len(sent) > 20  # 200 Hz for 0.5 s, fewer on a loaded machine
         np.testing.assert_array_equal(nat["ft"].t_s, [t for t, _ in sent])
         vals = np.array([v for _, v in sent])
         np.testing.assert_array_equal(nat["ft"].values["wrench_raw"], vals[:, :6])

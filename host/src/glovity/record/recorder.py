@@ -202,6 +202,8 @@ class Recorder:
     # -- lifecycle -----------------------------------------------------------------------
     def open(self) -> Recorder:
         """Create or repair the dataset, deal with a partial episode, start the writer thread."""
+        if self._thread is not None:
+            raise RecorderError(f"the recorder for {self.root} is already open")
         self._writer.open()
         try:
             for partial in self._writer.repair():
@@ -232,8 +234,9 @@ class Recorder:
             else:
                 self.discard_episode()
         if self._thread is not None:
-            self._call("quit")
-            self._thread.join(timeout=10.0)
+            if self._thread.is_alive():
+                self._call("quit")
+                self._thread.join(timeout=10.0)
             self._thread = None
         self._writer.close()
         return report
@@ -542,7 +545,7 @@ class Recorder:
             "timestamp": anchor["unix_s"] + (t_grid - anchor["monotonic_s"]),
             **cols,
         }
-        images = {key: (key, idx) for key, idx in frames.items()}
+        images = {key: (f"{key}/{native[key].schema.fields[0].name}", idx) for key, idx in frames.items()}
         record = {
             "task": man["task"],
             "t_start_s": t0,

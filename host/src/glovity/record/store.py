@@ -302,15 +302,15 @@ class DatasetWriter:
         record: dict,
         dataset_attrs: dict,
     ) -> int:
-        """Append one episode; returns its index. `images`: key -> (native stream name, frame indices)."""
+        """Append one episode; returns its index. `images`: key -> ("stream/field" of the native frames, indices)."""
         zarr = _zarr()
         steps = {v.shape[0] for v in table.values()} | {idx.shape[0] for _, idx in images.values()}
         if len(steps) != 1:
             raise DatasetError(f"table columns of different lengths: {sorted(steps)}")
         t_rows = steps.pop()
         keys = {k: (tuple(v.shape[1:]), str(v.dtype)) for k, v in table.items()}
-        for key, (stream, _) in images.items():
-            src = zarr.open_array(str(native_dir / stream / "rgb"), mode="r")
+        for key, (frames, _) in images.items():
+            src = zarr.open_array(str(native_dir / frames), mode="r")
             keys[key] = (tuple(src.shape[1:]), str(src.dtype))
         self.check_table(keys)
         if not self.store_path.exists():
@@ -330,12 +330,10 @@ class DatasetWriter:
             arr = zarr.open_array(held.store, path=f"data/{key}", mode="r+")
             arr.resize(start + t_rows, *arr.shape[1:])
             arr[start:] = v
-        for key, (stream, idx) in images.items():
+        for key, (frames, idx) in images.items():
             arr = zarr.open_array(held.store, path=f"data/{key}", mode="r+")
             arr.resize(start + t_rows, *arr.shape[1:])
-            self._copy_frames(
-                ds, dest / stream / "rgb", f"native/{dest.name}/{stream}/rgb", arr, f"data/{key}", start, idx
-            )
+            self._copy_frames(ds, dest / frames, f"native/{dest.name}/{frames}", arr, f"data/{key}", start, idx)
         for key in [*table, *images]:  # 3. publish shapes, then the records
             held.publish(f"data/{key}/.zarray")
         meta = zarr.open_group(ds, path="meta", mode="a")
@@ -362,8 +360,8 @@ class DatasetWriter:
         for key, v in table.items():
             rows = lowdim_chunk_rows(int(np.prod(v.shape[1:], dtype=np.int64)) * v.dtype.itemsize)
             data.array(key, v, chunks=(rows, *v.shape[1:]), compressor=comp)
-        for key, (stream, idx) in images.items():
-            src = zarr.open_array(str(dest / stream / "rgb"), mode="r")
+        for key, (frames, idx) in images.items():
+            src = zarr.open_array(str(dest / frames), mode="r")
             arr = data.zeros(
                 key,
                 shape=(t_rows, *src.shape[1:]),
@@ -371,7 +369,7 @@ class DatasetWriter:
                 dtype=src.dtype,
                 compressor=compressor("default"),
             )
-            self._copy_frames(ds, dest / stream / "rgb", f"native/{dest.name}/{stream}/rgb", arr, f"data/{key}", 0, idx)
+            self._copy_frames(ds, dest / frames, f"native/{dest.name}/{frames}", arr, f"data/{key}", 0, idx)
         meta.array("episode_ends", np.array([t_rows], dtype=np.int64), chunks=(EPISODE_ENDS_CHUNK,), compressor=None)
         meta.attrs["episodes"] = [record]
         os.rename(scratch, self.store_path)  # the whole store appears at once
