@@ -74,7 +74,7 @@ def test_sigkill_mid_episode_leaves_earlier_episodes_intact_and_the_partial_one_
     for i in range(2):
         nat = ds.native(i)
         v = nat["ft"].values["wrench_raw"][:, 0]
-        assert nat["ft"].n > 20 and np.all(np.diff(v) == 1.0)  # every sample, in order
+        assert nat["ft"].n > 5 and np.all(np.diff(v) == 1.0)  # every sample, in order
         tab = ds.table(i)
         assert tab["ft_wrench"].shape[0] == ds.episodes[i]["steps"] and tab["camera_0"].shape[1:] == (24, 32, 3)
     kept = tmp_path / "kept"

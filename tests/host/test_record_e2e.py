@@ -85,9 +85,9 @@ def test_an_episode_recorded_on_the_twin_rig_reads_back_with_the_same_values_and
     np.testing.assert_array_equal(g["erm_applied"], [st.erm_duty for st in states])
     np.testing.assert_array_equal(g["t_device_s"], [st.t_device_s for st in states])
     np.testing.assert_array_equal(nat["ft"].values["wrench_raw"], [v[:6] for _, v in truth.window("ft", rec)])
-    # glove at its 100 Hz, FT300 at 100 Hz: the rates the report shows are the twins' rates
-    assert rep.quality["streams"]["glove"]["rate_hz"] == pytest.approx(100, rel=0.15)
-    assert rep.quality["streams"]["ft"]["rate_hz"] == pytest.approx(100, rel=0.15)
+    for name in ("glove", "ft"):  # the rate in the report is the one the samples show
+        t = [t for t, _ in truth.window(name, rec)]
+        assert rep.quality["streams"][name]["rate_hz"] == pytest.approx((len(t) - 1) / (t[-1] - t[0]))
     tab = ds.table(0)
     assert tab["glove_bend_deg"].shape == (rep.steps, 4) and tab["forearm_cmd_goal_deg"].shape == (rep.steps, 4)
     assert rep.steps == pytest.approx(1.5 * 150 / 13, abs=2)
