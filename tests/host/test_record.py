@@ -28,7 +28,9 @@ def test_native_samples_and_timestamps_read_back_exactly_and_the_table_holds_the
             for _ in range(2):
                 rec.start_episode(meta={"height_cm": 3})
                 wait_until(time.monotonic() + 0.5)
-                reports.append(rec.save_episode(success=True))
+                calls = []
+                reports.append(rec.save_episode(success=True, progress=lambda d, n, c=calls: c.append((d, n))))
+                assert calls and calls[0][0] == 0 and calls[0][1] == reports[-1].steps  # a live counter
     ds = Dataset(tmp_path / "ds")
     assert ds.n_episodes == 2
     for i, rep in enumerate(reports):

@@ -26,6 +26,7 @@ import os
 import queue
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -314,8 +315,14 @@ class Recorder:
             # refused; the writer leaves samples queued until it sees this time.
             ep.t_start_s = time.monotonic()
 
-    def save_episode(self, success: bool | None = None, meta: dict | None = None) -> EpisodeReport:
-        """End the episode now, store it (blocks the caller, not the device threads) and return its report."""
+    def save_episode(
+        self, success: bool | None = None, meta: dict | None = None, progress: Callable[[int, int], None] | None = None
+    ) -> EpisodeReport:
+        """End the episode now, store it (blocks the caller, not the device threads) and return its report.
+
+        `progress(done, total)` is called (on the writer thread) while camera frames are copied into
+        the table, for a live counter on long episodes.
+        """
         with self._ctl:
             self._check_alive()
             ep = self._require_episode()
@@ -323,8 +330,10 @@ class Recorder:
             time.sleep(self.config.end_grace_s)  # samples stamped before the end, still on their way
             self._active = False
             try:
+                self._writer.progress = progress
                 report: EpisodeReport = self._call("save", success=success, meta=meta or {})
             finally:
+                self._writer.progress = None
                 self._ep = None
             self._saved = report.index + 1
             self.last_report = report

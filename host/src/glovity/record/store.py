@@ -161,6 +161,7 @@ class DatasetWriter:
         self.root = Path(root)
         self.compressor_kind = compressor_kind
         self._lock_fd: int | None = None
+        self.progress = None  # optional callable(done, total) while table frames are copied (long saves)
 
     # -- paths -------------------------------------------------------------------
     @property
@@ -375,8 +376,7 @@ class DatasetWriter:
         os.rename(scratch, self.store_path)  # the whole store appears at once
         return 0
 
-    @staticmethod
-    def _copy_frames(ds, src_dir: Path, src_path: str, dst, dst_path: str, start: int, idx: np.ndarray) -> None:
+    def _copy_frames(self, ds, src_dir: Path, src_path: str, dst, dst_path: str, start: int, idx: np.ndarray) -> None:
         """Frames idx of the native image array into rows start.. of dst (one frame per chunk).
 
         When both arrays have the same codec, dtype and chunk shape, the encoded chunk bytes
@@ -396,6 +396,8 @@ class DatasetWriter:
         )
         tail = ".".join("0" * (len(src.shape) - 1))
         for k, j in enumerate(idx.tolist()):
+            if self.progress is not None and k % 25 == 0:
+                self.progress(k, len(idx))
             if j < 0:
                 dst[start + k] = 0  # stream never delivered a frame (flagged stale)
                 continue
