@@ -82,3 +82,20 @@ def test_the_readme_key_table_is_the_one_the_code_generates():
     text = README.read_text()
     table = text.split("<!-- keys:begin -->\n", 1)[1].split("<!-- keys:end -->", 1)[0]
     assert table == S.key_table_markdown(), "regenerate the table with glovity.record.schema.key_table_markdown()"
+
+
+def test_dataset_repair_trims_a_crashed_save_and_recovers_on_request(dataset, tmp_path, capsys):
+    import shutil
+
+    import zarr
+
+    d = tmp_path / "ds"
+    shutil.copytree(dataset, d)
+    arr = zarr.open_array(str(d / "replay.zarr" / "data" / "ft_wrench"), mode="r+")
+    n = arr.shape[0]
+    arr.resize(n + 5, 6)  # what a crash inside the publish step leaves: rows beyond episode_ends
+    assert main(["dataset", "info", str(d)]) == 0
+    assert '"table_rows_beyond_episode_ends": {"ft_wrench": 5}' in capsys.readouterr().out
+    assert main(["dataset", "repair", str(d)]) == 0
+    assert "2 episodes; nothing uncommitted left" in capsys.readouterr().out
+    assert zarr.open_array(str(d / "replay.zarr" / "data" / "ft_wrench"), mode="r").shape[0] == n

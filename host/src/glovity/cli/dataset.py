@@ -27,6 +27,19 @@ def register(cli) -> None:
 
     p = cli.add(
         "dataset",
+        "repair",
+        help="finish what a crash left: trim uncommitted rows, discard or --recover a partial episode",
+        description="Open the dataset for writing as the recorder does on start: trim data/ arrays and\n"
+        "records beyond meta/episode_ends (a crash while saving), and discard an episode cut off by a\n"
+        "crash, or with --recover turn it into an episode flagged 'recovered'.",
+        epilog=INFO_EPILOG,
+    )
+    p.add_argument("dir", metavar="DIR", help="dataset directory")
+    p.add_argument("--recover", action="store_true", help="keep a partial episode (flagged) instead of discarding it")
+    p.set_defaults(func=_repair)
+
+    p = cli.add(
+        "dataset",
         "plot",
         help="PNG of one episode: wrench, finger angles, pinch, servo commands, ERM levels",
         description="Plot one episode at the streams' native rates (matplotlib, no display needed).",
@@ -109,6 +122,21 @@ def _info(args) -> int:
             "\nleft by a crash (not part of the dataset; the next recording repairs it, "
             f"recover_partial keeps it): {json.dumps(left)}"
         )
+    return 0
+
+
+def _repair(args) -> int:
+    from glovity.record import Recorder, RecorderConfig
+
+    _open(args.dir)  # refuses a directory that is not a dataset
+    with Recorder(RecorderConfig(out_dir=args.dir, recover_partial=args.recover)) as rec:
+        for rep in rec.recovered:
+            print(f"recovered {rep.summary()}")
+        for what in rec.discarded_partials:
+            print(f"discarded partial episode {what}")
+        n = rec.episodes_saved
+    left = _open(args.dir).uncommitted()
+    print(f"{args.dir}: {n} episodes; nothing uncommitted left" if not any(left.values()) else json.dumps(left))
     return 0
 
 
