@@ -94,7 +94,12 @@ class Producer(threading.Thread):
             time.sleep(max(0.0005, min(0.01, wake - time.monotonic())))
 
 
-def control_path(phase_s: float, phases: int, root: Path) -> dict:
+class _Null:
+    def append(self, t, v):
+        return True
+
+
+def control_path(phase_s: float, phases: int, root: Path, camera: bool = True, writer_apart: bool = False) -> dict:
     from glovity.devices.forearm.bus import Forearm, ForearmConfig
     from glovity.devices.forearm.calibration import default_calibration
     from glovity.devices.ft300 import FT300, FT300Config
@@ -111,7 +116,10 @@ def control_path(phase_s: float, phases: int, root: Path) -> dict:
     twin_cpus = split[1] if split else None
     ft_proc, ft_info = spawn_twin(["ft300", "--wrench", "4,2,3,0.1,0.05,0.3", "--noise-force-n", "0.3"], twin_cpus)
     fa_proc, fa_info = spawn_twin(["forearm", "--baud", "1000000", "--return-delay-time", "0"], twin_cpus)
-    rec = Recorder(RecorderConfig(out_dir=str(root / "path"), task="bench")).open()
+    # By default the writer shares the path's CPU, as on a rig without twins; --writer-apart puts it
+    # beside the twins (RecorderConfig.writer_cpus), which then compete with it.
+    writer_cpus = tuple(sorted(split[1])) if split and writer_apart else None
+    rec = Recorder(RecorderConfig(out_dir=str(root / "path"), task="bench", writer_cpus=writer_cpus)).open()
     try:
         ft = FT300(FT300Config(port=ft_info["port"]))
         fa = Forearm(
@@ -149,7 +157,7 @@ def control_path(phase_s: float, phases: int, root: Path) -> dict:
                 st_fc.append(fa.last_write_t, tuple(float(x) for x in path.last_command_deg))
 
         path.on_cycle = on_cycle
-        prod = Producer(st_cam, st_glove)
+        prod = Producer(st_cam if camera else _Null(), st_glove)
         prod.start()
         path.start()
         time.sleep(2.0)  # ramp and filter settle; not measured
@@ -243,12 +251,14 @@ def main(argv=None) -> int:
     ap.add_argument("--phase-s", type=float, default=2.0, help="length of each phase without / with the recorder")
     ap.add_argument("--phases", type=int, default=15, help="pairs of phases")
     ap.add_argument("--camera-s", type=float, default=20.0, help="length of the camera storage run")
+    ap.add_argument("--no-camera", action="store_true", help="control path phases without the camera stream")
+    ap.add_argument("--writer-apart", action="store_true", help="pin the writer thread to the twins' CPU")
     args = ap.parse_args(argv)
     root = Path(tempfile.mkdtemp(prefix="bench_record_"))
     ok = True
     print(f"load average at the start: {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs")
     try:
-        c = control_path(args.phase_s, args.phases, root)
+        c = control_path(args.phase_s, args.phases, root, not args.no_camera, args.writer_apart)
         added = c["p99_on_ms"] - c["p99_off_ms"]
         print(
             f"== control path: FT300 twin -> wrench path -> forearm twin, {args.phases} x {args.phase_s:g} s per phase"

@@ -43,7 +43,7 @@ from glovity.record.store import DatasetWriter
 log = logging.getLogger(__name__)
 
 PAPER_TABLE_RATE_HZ = 150.0 / 13.0
-WRITER_NICE = 10  # the paper's page flip: 150 steps in about 13 s
+WRITER_NICE = int(os.environ.get("GLOVITY_WRITER_NICE", "0"))  # the paper's page flip: 150 steps in about 13 s
 
 
 class RecorderError(GlovityError):
@@ -63,6 +63,9 @@ class RecorderConfig:
     end_grace_s: float = 0.05  # after save: samples stamped before the end may still arrive this long
     compressor: str = "default"  # "default" (Blosc lz4) or "disk" (Blosc zstd, bit shuffle)
     recover_partial: bool = False  # on open: turn an episode cut off by a crash into a flagged episode
+    # Linux: CPUs the writer thread may run on (None: any). Keep it off the control threads' CPUs:
+    # it compresses and writes camera frames (27 MB/s at 640x480x30 fps).
+    writer_cpus: tuple[int, ...] | None = None
     quality: QualityConfig = field(default_factory=QualityConfig)
 
     def validate(self) -> None:
@@ -395,10 +398,16 @@ class Recorder:
 
     # -- the writer thread -------------------------------------------------------------------
     def _run(self) -> None:
-        try:  # Linux: a nicer writer thread yields the CPU to the device threads of this process
-            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), WRITER_NICE)
-        except (AttributeError, OSError):
-            pass
+        if self.config.writer_cpus:
+            try:
+                os.sched_setaffinity(threading.get_native_id(), set(self.config.writer_cpus))
+            except (AttributeError, OSError) as exc:
+                log.warning("recorder: cannot pin the writer thread to CPUs %s: %s", self.config.writer_cpus, exc)
+        if WRITER_NICE:
+            try:
+                os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), WRITER_NICE)
+            except (AttributeError, OSError):
+                pass
         wep: _Episode | None = None
         while True:
             try:

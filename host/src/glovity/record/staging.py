@@ -54,6 +54,8 @@ class StagingEpisode:
         self.compressor_kind = compressor_kind
         self._files: dict[str, object] = {}
         self._images: dict[str, object] = {}
+        self._codec = compressor("default")
+        self._chunk_tail: dict[str, str] = {}
         self.last_t: dict[str, float] = {}
         self.counts: dict[str, int] = {}
         self.out_of_order: dict[str, int] = {}
@@ -74,8 +76,11 @@ class StagingEpisode:
                     shape=(IMAGE_CAPACITY, *f.shape),
                     chunks=(1, *f.shape),
                     dtype=f.dtype,
-                    compressor=compressor("default"),
+                    compressor=self._codec,
+                    order="C",
+                    filters=None,
                 )
+                self._chunk_tail[name] = ".".join("0" * len(f.shape))
 
     def _note_time(self, name: str, t: np.ndarray) -> None:
         last = self.last_t.get(name, -np.inf)
@@ -94,7 +99,14 @@ class StagingEpisode:
         i = self.counts[name]
         if i >= arr.shape[0]:
             arr.resize(2 * arr.shape[0], *arr.shape[1:])  # rewriting the shape per frame would cost more
-        arr[i] = frame  # the frame first, then its time: a time never lacks its frame
+        # The chunk file written directly: a zarr format-2 chunk with no filters is the compressor's
+        # encoding of the C-ordered frame. Compression and the file calls run without the GIL,
+        # so this thread barely holds it while the device threads need it.
+        d = self.path / name / self.streams[name].fields[0].name
+        tmp = d / f".{i}.partial"
+        with open(tmp, "wb") as f:
+            f.write(self._codec.encode(np.ascontiguousarray(frame)))
+        os.replace(tmp, d / f"{i}.{self._chunk_tail[name]}")  # the frame first, then its time
         self._note_time(name, np.array([t_s]))
         self._files[name].write(np.float64(t_s).astype("<f8").tobytes())
 
