@@ -12,6 +12,8 @@
    measured. Target: p99 with the recorder - p99 without < 0.5 ms (also printed as a
    ratio). The time spent inside the FT listener's append on the control thread (the
    recorder's direct cost) is printed too.
+   The same load is also run against an in-process 500 Hz control thread (the arm's servoJ rate)
+   running the real Eq. 1-2 mapper: no twins, so their faults under load cannot void it.
 2. Camera storage. 640x480 RGB frames at 30 fps appended for --camera-s seconds, then
    saved. Target: every frame appended is stored (0 dropped by the recorder, the stored
    count equals the appended count).
@@ -208,6 +210,92 @@ def control_path(phase_s: float, phases: int, root: Path, camera: bool = True, w
     }
 
 
+def inproc_loop(
+    phase_s: float, phases: int, root: Path, rate_hz: float = 500.0, camera: bool = True, source_only: bool = False
+) -> dict:
+    """A 500 Hz control thread (the arm's servoJ rate) running the real Eq. 1-2 mapper on a wrench.
+
+    Latency: the thread's scheduled tick -> the command computed (and, with the recorder, the FT
+    sample and the command appended). No twins: immune to their faults, same recorder load
+    (camera 640x480 at 30 fps and a 100 Hz stream from other threads) as the path phases.
+    """
+    from glovity.paths.wrench_map import WrenchMapper, load_map_config
+    from glovity.record import Recorder, RecorderConfig
+    from glovity.record import schema as S
+    from glovity.record.taps import ft_values
+
+    split = cpu_split()
+    if split:
+        os.sched_setaffinity(0, split[0])
+    cfg = load_map_config()
+    mapper = WrenchMapper(cfg.with_servo_limits(np.full(4, 180.0), np.full(4, 120.0), np.full(4, 240.0)))
+    rec = Recorder(
+        RecorderConfig(
+            out_dir=str(root / "loop"), task="bench", image_compressor=os.environ.get("BENCH_IMAGES", "default")
+        )
+    ).open()
+    st_ft = rec.stream("ft", S.ft(rate_hz))
+    st_fc = rec.stream("forearm_cmd", S.forearm_cmd(rate_hz))
+    cam = rec.stream("camera_0", S.camera(H, W, FPS)) if camera and not source_only else _Null()
+    prod = Producer(cam, rec.stream("glove", S.glove(100.0)))
+    prod.start()
+    lat: dict[str, list[float]] = {"off": [], "on": []}
+    state = {"phase": "settle", "rec": False}
+    quit_ = threading.Event()
+
+    def loop():
+        period = 1.0 / rate_hz
+        nxt = time.monotonic()
+        k = 0
+        while not quit_.is_set():
+            nxt += period
+            delay = nxt - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+            elif delay < -period:
+                nxt = time.monotonic()  # fell behind: a tick, not a backlog
+            t = time.monotonic()
+            w = np.array([4.0, 2.0, 3.0 + np.sin(k * 0.01), 0.1, 0.05, 0.3])
+            cmd = mapper.map(w)
+            if state["rec"]:
+                st_ft.append(t, ft_values(w, w))
+                st_fc.append(time.monotonic(), tuple(float(x) for x in cmd))
+            done = time.monotonic()
+            if state["phase"] in lat:
+                lat[state["phase"]].append(max(0.0, done - nxt))  # from the scheduled tick to the command
+            k += 1
+
+    th = threading.Thread(target=loop, daemon=True)
+    th.start()
+    try:
+        time.sleep(1.0)
+        for _ in range(phases):
+            state["phase"] = "off"
+            time.sleep(phase_s)
+            rec.start_episode()
+            prod.on.set()
+            state["rec"] = True
+            state["phase"] = "on"
+            time.sleep(phase_s)
+            state["phase"] = "save"
+            state["rec"] = False
+            prod.on.clear()
+            rec.save_episode()
+            time.sleep(0.3)
+    finally:
+        quit_.set()
+        th.join()
+        prod.quit.set()
+        rec.close()
+    a = {p: np.array(v) * 1000 for p, v in lat.items()}
+    return {
+        "rate_hz": rate_hz,
+        "cycles_off": int(a["off"].size),
+        "cycles_on": int(a["on"].size),
+        **{f"p{q}_{p}_ms": float(np.percentile(a[p], q)) for p in ("off", "on") for q in (50, 99)},
+    }
+
+
 def camera_storage(seconds: float, root: Path) -> dict:
     from glovity.record import Dataset, Recorder, RecorderConfig
     from glovity.record import schema as S
@@ -246,40 +334,72 @@ def camera_storage(seconds: float, root: Path) -> dict:
     }
 
 
+def report_path(c: dict, args) -> bool:
+    """Print the twin path figures; False when a valid run missed the target."""
+    ok = True
+    added = c["p99_on_ms"] - c["p99_off_ms"]
+    print(f"== control path: FT300 twin -> wrench path -> forearm twin, {args.phases} x {args.phase_s:g} s per phase")
+    print(f"   cycles without / with the recorder: {c['cycles_off']} / {c['cycles_on']}  (pinned: {c['pinned']})")
+    print(f"   p50  {c['p50_off_ms']:.3f} ms / {c['p50_on_ms']:.3f} ms")
+    print(f"   p99  {c['p99_off_ms']:.3f} ms / {c['p99_on_ms']:.3f} ms   ratio {c['p99_on_ms'] / c['p99_off_ms']:.2f}")
+    print(f"   max  {c['max_off_ms']:.3f} ms / {c['max_on_ms']:.3f} ms")
+    print(f"   inside append on the control thread: p99 {c['direct_p99_us']:.1f} us, max {c['direct_max_us']:.1f} us")
+    print(
+        f"   while recording: ft + forearm_cmd 100 Hz, glove 100 Hz, camera {W}x{H} at {FPS:g} fps "
+        f"({c['camera_frames_stored_during_path_phases']} frames stored, "
+        f"{c['camera_frames_dropped_during_path_phases']} dropped); saves {c['save_s']} s"
+    )
+    valid = min(c["cycles_off"], c["cycles_on"]) > 0.8 * args.phases * args.phase_s * 100
+    verdict = added < TARGET_ADDED_P99_MS
+    if valid:
+        ok &= verdict
+    print(
+        f"   added p99 {added:+.3f} ms (target < {TARGET_ADDED_P99_MS} ms): {'met' if verdict else 'MISSED'}"
+        + ("" if valid else "  (INVALID run: the path or its twins lost frames in a phase; see the loop below)")
+    )
+    return ok
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--phase-s", type=float, default=2.0, help="length of each phase without / with the recorder")
     ap.add_argument("--phases", type=int, default=15, help="pairs of phases")
     ap.add_argument("--camera-s", type=float, default=20.0, help="length of the camera storage run")
     ap.add_argument("--no-camera", action="store_true", help="control path phases without the camera stream")
+    ap.add_argument("--skip-path", action="store_true", help="only the in-process loop and the camera storage")
+    ap.add_argument(
+        "--camera-source-only",
+        action="store_true",
+        help="in the loop phases, make the camera frames but do not record them (the source's own cost)",
+    )
     ap.add_argument("--writer-apart", action="store_true", help="pin the writer thread to the twins' CPU")
     args = ap.parse_args(argv)
     root = Path(tempfile.mkdtemp(prefix="bench_record_"))
     ok = True
     print(f"load average at the start: {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs")
     try:
-        c = control_path(args.phase_s, args.phases, root, not args.no_camera, args.writer_apart)
-        added = c["p99_on_ms"] - c["p99_off_ms"]
-        print(
-            f"== control path: FT300 twin -> wrench path -> forearm twin, {args.phases} x {args.phase_s:g} s per phase"
+        c = (
+            None
+            if args.skip_path
+            else control_path(args.phase_s, args.phases, root, not args.no_camera, args.writer_apart)
         )
-        print(f"   cycles without / with the recorder: {c['cycles_off']} / {c['cycles_on']}  (pinned: {c['pinned']})")
-        print(f"   p50  {c['p50_off_ms']:.3f} ms / {c['p50_on_ms']:.3f} ms")
-        print(
-            f"   p99  {c['p99_off_ms']:.3f} ms / {c['p99_on_ms']:.3f} ms   ratio {c['p99_on_ms'] / c['p99_off_ms']:.2f}"
+        if c is not None:
+            ok &= report_path(c, args)
+
+        lp = inproc_loop(
+            args.phase_s, args.phases, root, camera=not args.no_camera, source_only=args.camera_source_only
         )
-        print(f"   max  {c['max_off_ms']:.3f} ms / {c['max_on_ms']:.3f} ms")
+        added_l = lp["p99_on_ms"] - lp["p99_off_ms"]
+        print(f"== control loop in process: {lp['rate_hz']:g} Hz thread, Eq. 1-2 mapper, same recorder load")
+        print(f"   cycles without / with the recorder: {lp['cycles_off']} / {lp['cycles_on']}")
+        print(f"   tick -> command p50 {lp['p50_off_ms']:.3f} ms / {lp['p50_on_ms']:.3f} ms")
         print(
-            f"   inside append on the control thread: p99 {c['direct_p99_us']:.1f} us, max {c['direct_max_us']:.1f} us"
+            f"   tick -> command p99 {lp['p99_off_ms']:.3f} ms / {lp['p99_on_ms']:.3f} ms   "
+            f"ratio {lp['p99_on_ms'] / max(lp['p99_off_ms'], 1e-9):.2f}"
         )
-        print(
-            f"   while recording: ft + forearm_cmd 100 Hz, glove 100 Hz, camera {W}x{H} at {FPS:g} fps "
-            f"({c['camera_frames_stored_during_path_phases']} frames stored, "
-            f"{c['camera_frames_dropped_during_path_phases']} dropped); saves {c['save_s']} s"
-        )
-        verdict = added < TARGET_ADDED_P99_MS
+        verdict = added_l < TARGET_ADDED_P99_MS
         ok &= verdict
-        print(f"   added p99 {added:+.3f} ms (target < {TARGET_ADDED_P99_MS} ms): {'met' if verdict else 'MISSED'}")
+        print(f"   added p99 {added_l:+.3f} ms (target < {TARGET_ADDED_P99_MS} ms): {'met' if verdict else 'MISSED'}")
 
         s = camera_storage(args.camera_s, root)
         print(f"== camera storage: {W}x{H} RGB at {FPS:g} fps for {s['seconds']:g} s")

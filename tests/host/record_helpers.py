@@ -87,6 +87,7 @@ def check_replay_buffer_contract(path) -> None:
         assert arr.chunks[1:] == arr.shape[1:], f"data/{key} is chunked along time only"
         if arr.dtype == np.uint8 and arr.ndim == 4:
             assert arr.shape[3] == 3 and arr.chunks[0] == 1, f"data/{key}: images (T, H, W, 3), one frame per chunk"
+            assert arr.compressor is None or arr.compressor.codec_id == "blosc", f"data/{key}: raw or Blosc"
         else:
             assert arr.compressor is not None and arr.compressor.codec_id == "blosc", f"data/{key}: Blosc"
     for key, arr in root["meta"].items():  # the in-memory copy reads every meta entry as an array

@@ -19,8 +19,9 @@ def make(tmp_path, **kw):
     return Recorder(RecorderConfig(out_dir=str(tmp_path / "ds"), task="test", **kw))
 
 
-def test_native_samples_and_timestamps_read_back_exactly_and_the_table_holds_the_last_sample(tmp_path):
-    with make(tmp_path, table_rate_hz=20.0) as rec:
+@pytest.mark.parametrize("images", ["none", "default"])
+def test_native_samples_and_timestamps_read_back_exactly_and_the_table_holds_the_last_sample(tmp_path, images):
+    with make(tmp_path, table_rate_hz=20.0, image_compressor=images) as rec:
         ft = rec.stream("ft", S.ft(200.0))
         cam = rec.stream("camera_0", SMALL_CAM)
         reports = []
@@ -56,6 +57,9 @@ def test_native_samples_and_timestamps_read_back_exactly_and_the_table_holds_the
             jf = max(jj for jj, (ts, _) in enumerate(frames) if ts <= t)
             np.testing.assert_array_equal(tab["camera_0"][k], frames[jf][1])
         assert rep.steps == tab["t_s"].shape[0] and rep.index == i
+    check_replay_buffer_contract(ds.path)
+    cam = ds.root["data"]["camera_0"]
+    assert (cam.compressor is None) == (images == "none")
 
 
 def test_store_opens_with_zarr_2_and_matches_the_replay_buffer_layout(tmp_path):

@@ -61,7 +61,11 @@ class RecorderConfig:
     queue_frames: int = 60  # per image stream: 2 s of 30 fps frames
     writer_period_s: float = 0.02  # the writer wakes this often (and on every command)
     end_grace_s: float = 0.05  # after save: samples stamped before the end may still arrive this long
-    compressor: str = "default"  # "default" (Blosc lz4) or "disk" (Blosc zstd, bit shuffle)
+    compressor: str = "default"  # low-dim arrays: "default" (Blosc lz4) or "disk" (Blosc zstd, bit shuffle)
+    # camera frames: "none" (raw chunks: measured on a loaded 2-core machine, compressing 640x480 at
+    # 30 fps in the control process added 1.4 ms to a control loop's p99, raw chunks 0.16 ms) or
+    # "default" (Blosc lz4: a rendered scene shrinks 5-10x, a noisy sensor image about 5 %)
+    image_compressor: str = "none"
     recover_partial: bool = False  # on open: turn an episode cut off by a crash into a flagged episode
     # Linux: CPUs the writer thread may run on (None: any). Keep it off the control threads' CPUs:
     # it compresses and writes camera frames (27 MB/s at 640x480x30 fps).
@@ -85,6 +89,8 @@ class RecorderConfig:
             raise ConfigError(f"end_grace_s: {self.end_grace_s} out of 0..5")
         if self.compressor not in ("default", "disk"):
             raise ConfigError(f"compressor: must be 'default' or 'disk', got {self.compressor!r}")
+        if self.image_compressor not in ("default", "none"):
+            raise ConfigError(f"image_compressor: must be 'default' or 'none', got {self.image_compressor!r}")
         for alias, parts in self.aliases.items():
             if not parts or any("." not in p for p in parts):
                 raise ConfigError(f"aliases.{alias}: expected a list of 'stream.field', got {list(parts)!r}")
@@ -190,7 +196,7 @@ class Recorder:
         config.validate()
         self.config = config
         self.root = Path(config.out_dir)
-        self._writer = DatasetWriter(self.root, config.compressor)
+        self._writer = DatasetWriter(self.root, config.compressor, config.image_compressor)
         self._streams: dict[str, Stream] = {}
         self._ctl = threading.Lock()  # serialises the lifecycle calls
         self._active = False  # read by Stream.append without a lock
@@ -518,7 +524,9 @@ class Recorder:
             "meta": meta,
             "table_rate_hz": self.config.table_rate_hz,
         }
-        st = stg.StagingEpisode(self._writer.new_staging_dir(), streams, man, self.config.compressor)
+        st = stg.StagingEpisode(
+            self._writer.new_staging_dir(), streams, man, self.config.compressor, self.config.image_compressor
+        )
         st.create()
         return _Episode(st, t_start_s=np.inf, task=task)  # the control thread sets the start
 

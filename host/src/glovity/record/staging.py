@@ -47,14 +47,21 @@ def read_manifest(path: Path) -> dict:
 class StagingEpisode:
     """Writer-thread side of the episode being recorded (not thread-safe: one writer thread)."""
 
-    def __init__(self, path: Path, streams: dict[str, StreamSchema], manifest: dict, compressor_kind: str = "default"):
+    def __init__(
+        self,
+        path: Path,
+        streams: dict[str, StreamSchema],
+        manifest: dict,
+        compressor_kind: str = "default",
+        image_compressor_kind: str = "default",
+    ):
         self.path = path
         self.streams = streams
         self.manifest = dict(manifest, final=False)
         self.compressor_kind = compressor_kind
         self._files: dict[str, object] = {}
         self._images: dict[str, object] = {}
-        self._codec = compressor("default")
+        self._codec = compressor(image_compressor_kind)
         self._chunk_tail: dict[str, str] = {}
         self.last_t: dict[str, float] = {}
         self.counts: dict[str, int] = {}
@@ -104,8 +111,9 @@ class StagingEpisode:
         # so this thread barely holds it while the device threads need it.
         d = self.path / name / self.streams[name].fields[0].name
         tmp = d / f".{i}.partial"
+        frame = np.ascontiguousarray(frame)
         with open(tmp, "wb") as f:
-            f.write(self._codec.encode(np.ascontiguousarray(frame)))
+            f.write(frame.data if self._codec is None else self._codec.encode(frame))
         os.replace(tmp, d / f"{i}.{self._chunk_tail[name]}")  # the frame first, then its time
         self._note_time(name, np.array([t_s]))
         self._files[name].write(np.float64(t_s).astype("<f8").tobytes())

@@ -77,7 +77,9 @@ def compressor(kind: str = "default"):
         return numcodecs.Blosc(cname="lz4", clevel=5, shuffle=numcodecs.Blosc.NOSHUFFLE)
     if kind == "disk":
         return numcodecs.Blosc(cname="zstd", clevel=5, shuffle=numcodecs.Blosc.BITSHUFFLE)
-    raise DatasetError(f"compressor: must be 'default' or 'disk', got {kind!r}")
+    if kind == "none":
+        return None
+    raise DatasetError(f"compressor: must be 'default', 'disk' or 'none', got {kind!r}")
 
 
 def lowdim_chunk_rows(per_row_bytes: int) -> int:
@@ -157,9 +159,10 @@ class _HeldMetadata:
 class DatasetWriter:
     """Creates, repairs and appends to one dataset directory (one writer at a time: DIR/.lock)."""
 
-    def __init__(self, root: str | Path, compressor_kind: str = "default"):
+    def __init__(self, root: str | Path, compressor_kind: str = "default", image_compressor_kind: str = "default"):
         self.root = Path(root)
         self.compressor_kind = compressor_kind
+        self.image_compressor_kind = image_compressor_kind
         self._lock_fd: int | None = None
         self.progress = None  # optional callable(done, total) while table frames are copied (long saves)
 
@@ -368,7 +371,7 @@ class DatasetWriter:
                 shape=(t_rows, *src.shape[1:]),
                 chunks=(1, *src.shape[1:]),
                 dtype=src.dtype,
-                compressor=compressor("default"),
+                compressor=compressor(self.image_compressor_kind),
             )
             self._copy_frames(ds, dest / frames, f"native/{dest.name}/{frames}", arr, f"data/{key}", 0, idx)
         meta.array("episode_ends", np.array([t_rows], dtype=np.int64), chunks=(EPISODE_ENDS_CHUNK,), compressor=None)
