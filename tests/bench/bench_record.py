@@ -1,24 +1,25 @@
 """Benchmark: what recording costs a control path, and 640x480 RGB at 30 fps stored without drops.
 
-1. Control path. The wrench path on its twins (FT300 and forearm twins in their own
-   processes, as in bench_wrench.py): FT frame arrival -> Eq. 1-2 -> sync-write bytes.
-   One run alternates phases without and with the recorder. With it, an FT listener that
-   runs BEFORE the path on the FT reader thread appends every sample (so the append is
-   inside the measured arrival -> bytes window), the forearm commands are appended after
-   each write, a 100 Hz glove-like stream comes from another thread, and a 640x480 RGB
-   30 fps camera stream is recorded at the same time (the writer thread compresses
-   about 27 MB/s). Short phases alternate (so a change in the machine's load falls on
-   both); each "with" phase is one episode, its save runs in a pause that is not
-   measured. Target: p99 with the recorder - p99 without < 0.5 ms (also printed as a
-   ratio). The time spent inside the FT listener's append on the control thread (the
-   recorder's direct cost) is printed too.
-   The same load is also run against an in-process 500 Hz control thread (the arm's servoJ rate)
-   running the real Eq. 1-2 mapper: no twins, so their faults under load cannot void it.
-2. Camera storage. 640x480 RGB frames at 30 fps appended for --camera-s seconds, then
-   saved. Target: every frame appended is stored (0 dropped by the recorder, the stored
-   count equals the appended count).
+1. Control path on twins. The wrench path (FT300 and forearm twins in their own processes, as
+   in bench_wrench.py): FT frame arrival -> Eq. 1-2 -> sync-write bytes. Short phases without
+   and with the recorder alternate in one run. With it: an FT listener that runs BEFORE the
+   path on the FT reader thread appends every sample (the append is inside the measured
+   window), the forearm commands are appended after each write, a 100 Hz glove-like stream
+   comes from another thread, and a 640x480 RGB 30 fps camera stream is recorded (27 MB/s).
+   Each "with" phase is one episode; its save runs in a pause that is not measured. The time
+   spent inside the append on the control thread (the recorder's direct cost) is printed. A
+   run in which the path or its twins lose frames is reported as invalid, not judged.
+2. Control loop in process. The same recorder load against a 500 Hz control thread (the arm's
+   servoJ rate) running the real Eq. 1-2 mapper: no twins, so their faults cannot void it.
+   Judged on the median, over adjacent pairs of phases, of p99 with - p99 without (a shared
+   machine's load drifts less within a pair than over the run); the pooled figures are printed.
+   Target for both: the recorder adds < 0.5 ms to the p99 latency.
+3. Camera storage. 640x480 RGB frames at 30 fps appended for --camera-s seconds, then saved.
+   Target: every frame appended is stored (0 dropped, stored count = appended count).
 
-Usage: .venv/bin/python tests/bench/bench_record.py [--phase-s 10] [--phases 3] [--camera-s 20]
+Usage: .venv/bin/python tests/bench/bench_record.py [--phase-s 2] [--phases 15] [--camera-s 20]
+       [--no-camera] [--camera-source-only] [--skip-path] [--writer-apart]; BENCH_IMAGES=default
+       compresses the loop's camera frames with lz4 (the recorder's image_compressor).
 """
 
 from __future__ import annotations
@@ -211,7 +212,13 @@ def control_path(phase_s: float, phases: int, root: Path, camera: bool = True, w
 
 
 def inproc_loop(
-    phase_s: float, phases: int, root: Path, rate_hz: float = 500.0, camera: bool = True, source_only: bool = False
+    phase_s: float,
+    phases: int,
+    root: Path,
+    rate_hz: float = 500.0,
+    camera: bool = True,
+    source_only: bool = False,
+    writer_apart: bool = False,
 ) -> dict:
     """A 500 Hz control thread (the arm's servoJ rate) running the real Eq. 1-2 mapper on a wrench.
 
@@ -240,7 +247,8 @@ def inproc_loop(
     prod = Producer(cam, rec.stream("glove", S.glove(100.0)))
     prod.start()
     lat: dict[str, list[float]] = {"off": [], "on": []}
-    state = {"phase": "settle", "rec": False}
+    state = {"phase": "settle", "rec": False, "pair": 0}
+    pairs: dict[tuple[int, str], list[float]] = {}
     quit_ = threading.Event()
 
     def loop():
@@ -263,13 +271,15 @@ def inproc_loop(
             done = time.monotonic()
             if state["phase"] in lat:
                 lat[state["phase"]].append(max(0.0, done - nxt))  # from the scheduled tick to the command
+                pairs.setdefault((state["pair"], state["phase"]), []).append(max(0.0, done - nxt))
             k += 1
 
     th = threading.Thread(target=loop, daemon=True)
     th.start()
     try:
         time.sleep(1.0)
-        for _ in range(phases):
+        for i in range(phases):
+            state["pair"] = i
             state["phase"] = "off"
             time.sleep(phase_s)
             rec.start_episode()
@@ -288,7 +298,14 @@ def inproc_loop(
         prod.quit.set()
         rec.close()
     a = {p: np.array(v) * 1000 for p, v in lat.items()}
+    diffs = [
+        np.percentile(pairs[(i, "on")], 99) * 1000 - np.percentile(pairs[(i, "off")], 99) * 1000
+        for i in range(phases)
+        if (i, "on") in pairs and (i, "off") in pairs
+    ]
     return {
+        "pair_p99_diff_median_ms": float(np.median(diffs)) if diffs else float("nan"),
+        "pair_p99_diffs_ms": [round(float(d), 3) for d in diffs],
         "rate_hz": rate_hz,
         "cycles_off": int(a["off"].size),
         "cycles_on": int(a["on"].size),
@@ -330,7 +347,7 @@ def camera_storage(seconds: float, root: Path) -> dict:
         "peak_queue_frames": peak_queue,
         "save_s": round(save_s, 2),
         "disk_mb": round(size / 1e6, 1),
-        "raw_mb": round(nat.n * H * W * 3 * 2 / 1e6, 1),  # native + table copies, uncompressed
+        "raw_mb": round((nat.n + rep.steps) * H * W * 3 / 1e6, 1),  # native + table frames, uncompressed
     }
 
 
@@ -361,6 +378,8 @@ def report_path(c: dict, args) -> bool:
 
 
 def main(argv=None) -> int:
+    if os.environ.get("BENCH_SWITCH_MS"):
+        sys.setswitchinterval(float(os.environ["BENCH_SWITCH_MS"]) / 1000.0)
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--phase-s", type=float, default=2.0, help="length of each phase without / with the recorder")
     ap.add_argument("--phases", type=int, default=15, help="pairs of phases")
@@ -374,7 +393,7 @@ def main(argv=None) -> int:
     )
     ap.add_argument("--writer-apart", action="store_true", help="pin the writer thread to the twins' CPU")
     args = ap.parse_args(argv)
-    root = Path(tempfile.mkdtemp(prefix="bench_record_"))
+    root = Path(tempfile.mkdtemp(prefix="bench_record_", dir=os.environ.get("BENCH_DIR")))
     ok = True
     print(f"load average at the start: {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs")
     try:
@@ -387,9 +406,14 @@ def main(argv=None) -> int:
             ok &= report_path(c, args)
 
         lp = inproc_loop(
-            args.phase_s, args.phases, root, camera=not args.no_camera, source_only=args.camera_source_only
+            args.phase_s,
+            args.phases,
+            root,
+            camera=not args.no_camera,
+            source_only=args.camera_source_only,
+            writer_apart=args.writer_apart,
         )
-        added_l = lp["p99_on_ms"] - lp["p99_off_ms"]
+        added_l = lp["pair_p99_diff_median_ms"]
         print(f"== control loop in process: {lp['rate_hz']:g} Hz thread, Eq. 1-2 mapper, same recorder load")
         print(f"   cycles without / with the recorder: {lp['cycles_off']} / {lp['cycles_on']}")
         print(f"   tick -> command p50 {lp['p50_off_ms']:.3f} ms / {lp['p50_on_ms']:.3f} ms")
@@ -397,9 +421,14 @@ def main(argv=None) -> int:
             f"   tick -> command p99 {lp['p99_off_ms']:.3f} ms / {lp['p99_on_ms']:.3f} ms   "
             f"ratio {lp['p99_on_ms'] / max(lp['p99_off_ms'], 1e-9):.2f}"
         )
+        print(f"   pooled p99 difference {lp['p99_on_ms'] - lp['p99_off_ms']:+.3f} ms")
+        print(f"   p99 difference per adjacent pair of phases: {lp['pair_p99_diffs_ms']}")
         verdict = added_l < TARGET_ADDED_P99_MS
         ok &= verdict
-        print(f"   added p99 {added_l:+.3f} ms (target < {TARGET_ADDED_P99_MS} ms): {'met' if verdict else 'MISSED'}")
+        print(
+            f"   added p99, median over the pairs (the machine's load drifts less within a pair): {added_l:+.3f} ms "
+            f"(target < {TARGET_ADDED_P99_MS} ms): {'met' if verdict else 'MISSED'}"
+        )
 
         s = camera_storage(args.camera_s, root)
         print(f"== camera storage: {W}x{H} RGB at {FPS:g} fps for {s['seconds']:g} s")

@@ -62,9 +62,9 @@ class RecorderConfig:
     writer_period_s: float = 0.02  # the writer wakes this often (and on every command)
     end_grace_s: float = 0.05  # after save: samples stamped before the end may still arrive this long
     compressor: str = "default"  # low-dim arrays: "default" (Blosc lz4) or "disk" (Blosc zstd, bit shuffle)
-    # camera frames: "none" (raw chunks: measured on a loaded 2-core machine, compressing 640x480 at
-    # 30 fps in the control process added 1.4 ms to a control loop's p99, raw chunks 0.16 ms) or
-    # "default" (Blosc lz4: a rendered scene shrinks 5-10x, a noisy sensor image about 5 %)
+    # camera frames: "none" (raw chunks, the least CPU in the control process) or "default"
+    # (Blosc lz4, which encodes without the GIL: a rendered scene shrinks 5-10x, a noisy sensor
+    # image about 5 %); bench_record.py measures both (BENCH_IMAGES=default)
     image_compressor: str = "none"
     recover_partial: bool = False  # on open: turn an episode cut off by a crash into a flagged episode
     # Linux: CPUs the writer thread may run on (None: any). Keep it off the control threads' CPUs:

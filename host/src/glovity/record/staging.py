@@ -110,11 +110,19 @@ class StagingEpisode:
         # encoding of the C-ordered frame. Compression and the file calls run without the GIL,
         # so this thread barely holds it while the device threads need it.
         d = self.path / name / self.streams[name].fields[0].name
-        tmp = d / f".{i}.partial"
+        tmp = f"{d}/.{i}.partial"
         frame = np.ascontiguousarray(frame)
-        with open(tmp, "wb") as f:
-            f.write(frame.data if self._codec is None else self._codec.encode(frame))
-        os.replace(tmp, d / f"{i}.{self._chunk_tail[name]}")  # the frame first, then its time
+        data = frame.data if self._codec is None else self._codec.encode(frame)
+        # os.open/os.write rather than open(): measured, the io objects' set-up held the GIL long
+        # enough to add milliseconds to a control thread's p99; os.write releases it
+        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+        try:
+            view = memoryview(data).cast("B")
+            while view:
+                view = view[os.write(fd, view) :]
+        finally:
+            os.close(fd)
+        os.replace(tmp, f"{d}/{i}.{self._chunk_tail[name]}")  # the frame first, then its time
         self._note_time(name, np.array([t_s]))
         self._files[name].write(np.float64(t_s).astype("<f8").tobytes())
 
