@@ -378,8 +378,6 @@ def report_path(c: dict, args) -> bool:
 
 
 def main(argv=None) -> int:
-    if os.environ.get("BENCH_SWITCH_MS"):
-        sys.setswitchinterval(float(os.environ["BENCH_SWITCH_MS"]) / 1000.0)
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--phase-s", type=float, default=2.0, help="length of each phase without / with the recorder")
     ap.add_argument("--phases", type=int, default=15, help="pairs of phases")
