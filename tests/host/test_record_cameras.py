@@ -189,3 +189,17 @@ def test_realsense_camera_names_missing_devices_and_counts_dropped_frames():
     assert rs.enabled == ("color", 6, 4, "rgb8", 30) and rs.device == "a"
     frames = [cam.read() for _ in range(3)]
     assert [f.seq for f in frames] == [10, 11, 14] and cam.dropped == 2 and frames[0].rgb.shape == (4, 6, 3)
+
+
+def test_the_world_twins_page_flip_scene_renders_through_the_mujoco_camera():
+    from glovity.world.world import World
+
+    w = World()  # the world's own model, data and lock (not started: no twin ports needed here)
+    cam = MujocoCamera(w.model, w.data, w.lock, camera="scene", width=160, height=120, fps=30.0)
+    cam.connect()
+    try:
+        f = cam.read()
+    finally:
+        cam.close()
+    assert f.rgb.shape == (120, 160, 3) and int(f.rgb.max()) - int(f.rgb.min()) > 50
+    assert len(np.unique(f.rgb.reshape(-1, 3), axis=0)) > 50  # arm, hand, album and table, not a flat fill
