@@ -40,6 +40,7 @@ sys.path.insert(0, str(REPO / "host" / "src"))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from bench_wrench import cpu_split, spawn_twin, stop_twin  # noqa: E402
+from targets import Report  # noqa: E402
 
 TARGET_ADDED_P99_MS = 0.5
 H, W, FPS = 480, 640, 30.0
@@ -351,7 +352,7 @@ def camera_storage(seconds: float, root: Path) -> dict:
     }
 
 
-def report_path(c: dict, args) -> bool:
+def report_path(c: dict, args, rep) -> bool:
     """Print the twin path figures; False when a valid run missed the target."""
     ok = True
     added = c["p99_on_ms"] - c["p99_off_ms"]
@@ -368,8 +369,12 @@ def report_path(c: dict, args) -> bool:
     )
     valid = min(c["cycles_off"], c["cycles_on"]) > 0.8 * args.phases * args.phase_s * 100
     verdict = added < TARGET_ADDED_P99_MS
+    rep.figure("twin path p99 without the recorder", c["p99_off_ms"], "ms")
+    rep.figure("twin path p99 with the recorder", c["p99_on_ms"], "ms")
     if valid:
-        ok &= verdict
+        ok &= rep.check("twin path: added p99", added, "<", TARGET_ADDED_P99_MS, "ms")
+    else:
+        rep.figure("twin path: added p99 (INVALID run, not judged)", added, "ms")
     print(
         f"   added p99 {added:+.3f} ms (target < {TARGET_ADDED_P99_MS} ms): {'met' if verdict else 'MISSED'}"
         + ("" if valid else "  (INVALID run: the path or its twins lost frames in a phase; see the loop below)")
@@ -393,6 +398,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     root = Path(tempfile.mkdtemp(prefix="bench_record_", dir=os.environ.get("BENCH_DIR")))
     ok = True
+    rep = Report("recording: control-path latency and camera storage")
     print(f"load average at the start: {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs")
     try:
         c = (
@@ -401,7 +407,7 @@ def main(argv=None) -> int:
             else control_path(args.phase_s, args.phases, root, not args.no_camera, args.writer_apart)
         )
         if c is not None:
-            ok &= report_path(c, args)
+            ok &= report_path(c, args, rep)
 
         lp = inproc_loop(
             args.phase_s,
@@ -421,7 +427,9 @@ def main(argv=None) -> int:
         )
         print(f"   pooled p99 difference {lp['p99_on_ms'] - lp['p99_off_ms']:+.3f} ms")
         print(f"   p99 difference per adjacent pair of phases: {lp['pair_p99_diffs_ms']}")
-        verdict = added_l < TARGET_ADDED_P99_MS
+        rep.figure("500 Hz loop p99 without the recorder (pooled)", lp["p99_off_ms"], "ms")
+        rep.figure("500 Hz loop p99 with the recorder (pooled)", lp["p99_on_ms"], "ms")
+        verdict = rep.check("500 Hz loop: added p99, median over pairs", added_l, "<", TARGET_ADDED_P99_MS, "ms")
         ok &= verdict
         print(
             f"   added p99, median over the pairs (the machine's load drifts less within a pair): {added_l:+.3f} ms "
@@ -435,14 +443,15 @@ def main(argv=None) -> int:
             f"rate {s['rate_hz']:.2f} Hz  late intervals {s['late_intervals']}  peak queue {s['peak_queue_frames']}"
         )
         print(f"   save {s['save_s']} s  disk {s['disk_mb']} MB (uncompressed {s['raw_mb']} MB)")
+        rep.check("camera 640x480 at 30 fps: frames dropped or refused", s["dropped"] + s["refused"], "==", 0, "")
+        rep.check("camera: frames stored - appended", s["stored"] - s["appended"], "==", 0, "")
         verdict = s["dropped"] == 0 and s["refused"] == 0 and s["stored"] == s["appended"]
         ok &= verdict
         print(f"   every frame stored (target: 0 dropped): {'met' if verdict else 'MISSED'}")
     finally:
         shutil.rmtree(root, ignore_errors=True)
     print(f"load average at the end: {os.getloadavg()[0]:.2f}")
-    print("ALL TARGETS MET" if ok else "SOME TARGETS MISSED")
-    return 0 if ok else 1
+    return rep.finish()
 
 
 if __name__ == "__main__":
