@@ -51,10 +51,12 @@ VERDICT_WORDS = ("MISS", "FAIL", "PASS")
 def bench_exit_problems(source: str) -> list[str]:
     """Why a benchmark could print a missed target and exit 0 (empty: it cannot, structurally).
 
-    The rules: targets are checked with targets.Report (`.check(...)`), which alone prints verdicts; the
-    script ends in `sys.exit(...)` / `raise SystemExit(...)` of `<report>.finish()` or of a function of its
-    own whose every return is a `.finish()` result (or a non-zero constant), and that never falls off
-    its end (an implicit None would exit 0)."""
+    The rules: targets are checked with targets.Report (`.check(...)`); a printed verdict (PASS, FAIL,
+    MISSED) comes from a check's result in the same function; the script ends in `sys.exit(...)` /
+    `raise SystemExit(...)` of `<report>.finish()` or of a function of its own whose every return is a
+    `.finish()` result (or a non-zero constant), and that never falls off its end (an implicit None would
+    exit 0). One exception: `if args.json: ... return 0`, the machine-readable rows a parent process
+    (the same bench) checks."""
     tree = ast.parse(source)
     problems = []
     funcs = {n.name: n for n in tree.body if isinstance(n, ast.FunctionDef)}
@@ -69,17 +71,35 @@ def bench_exit_problems(source: str) -> list[str]:
         isinstance(n, ast.Call) and isinstance(n.func, ast.Attribute) and n.func.attr == "check" for n in ast.walk(tree)
     ):
         problems.append("checks no target (no Report.check call)")
-    for n in ast.walk(tree):
-        if isinstance(n, ast.Call) and isinstance(n.func, ast.Name) and n.func.id == "print":
+
+    def check_call(e) -> bool:
+        return any(
+            isinstance(c, ast.Call) and isinstance(c.func, ast.Attribute) and c.func.attr == "check"
+            for c in ast.walk(e)
+        )
+
+    scopes = [tree, *[n for n in ast.walk(tree) if isinstance(n, (ast.FunctionDef, ast.AsyncFunctionDef))]]
+    for scope in scopes:
+        body = scope.body
+        # names that carry a Report check's verdict in this function: `ok = rep.check(...)`, `ok &= rep.check(...)`
+        backed = {
+            t.id
+            for n in body
+            for n in ast.walk(n)
+            if isinstance(n, (ast.Assign, ast.AugAssign)) and check_call(n.value)
+            for t in (n.targets if isinstance(n, ast.Assign) else [n.target])
+            if isinstance(t, ast.Name)
+        }
+        for n in (n for stmt in body for n in ast.walk(stmt)):
+            if not (isinstance(n, ast.Call) and isinstance(n.func, ast.Name) and n.func.id == "print"):
+                continue
             words = [
-                c.value
-                for arg in n.args
-                for c in ast.walk(arg)
-                if isinstance(c, ast.Constant) and isinstance(c.value, str)
+                c.value for a in n.args for c in ast.walk(a) if isinstance(c, ast.Constant) and isinstance(c.value, str)
             ]
             hit = [w for w in VERDICT_WORDS if any(w in s for s in words)]
-            if hit:
-                problems.append(f"line {n.lineno}: prints its own verdict ({', '.join(hit)}); Report prints verdicts")
+            names = {c.id for a in n.args for c in ast.walk(a) if isinstance(c, ast.Name)}
+            if hit and not names & backed:
+                problems.append(f"line {n.lineno}: prints a verdict ({', '.join(hit)}) that no Report check decided")
 
     def finish_call(e) -> bool:
         return isinstance(e, ast.Call) and isinstance(e.func, ast.Attribute) and e.func.attr == "finish"
@@ -106,7 +126,15 @@ def bench_exit_problems(source: str) -> list[str]:
             for t in n.targets
             if isinstance(t, ast.Name)
         }
-        returns = [n for n in ast.walk(f) if isinstance(n, ast.Return)]
+        # `if args.json: ...; return 0`: rows for a parent process that checks them (bench_wrench per baud)
+        json_rows = {
+            id(r)
+            for n in ast.walk(f)
+            if isinstance(n, ast.If) and isinstance(n.test, ast.Attribute) and n.test.attr == "json"
+            for r in n.body
+            if isinstance(r, ast.Return) and isinstance(r.value, ast.Constant) and r.value.value == 0
+        }
+        returns = [n for n in ast.walk(f) if isinstance(n, ast.Return) and id(n) not in json_rows]
         for r in returns:
             v = r.value
             if v is None or not (exit_value_ok(v, seen) or (isinstance(v, ast.Name) and v.id in finished)):
@@ -189,6 +217,20 @@ rep.check("rate", 5.0, ">=", 1.0)
 if __name__ == "__main__":
     rep.finish()
     sys.exit(0)
+""",
+    "prints a verdict no check decided": """
+import sys
+from targets import Report
+
+def main():
+    rep = Report("x")
+    rep.check("frames", 10, ">=", 1)
+    rate = 0.5
+    print("rate >= 1 Hz: " + ("PASS" if rate >= 1 else "FAIL"))
+    return rep.finish()
+
+if __name__ == "__main__":
+    sys.exit(main())
 """,
     "checks nothing": """
 import sys

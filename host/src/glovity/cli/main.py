@@ -39,6 +39,7 @@ NOUN_HELP = {
     "tracker": "wrist tracking",
     "record": "recording demonstrations",
     "ports": "list serial ports and which device each is; save which adapter is which (--assign)",
+    "dataset": "recorded demonstrations: info, plot, export to LeRobot",
 }
 
 VERBOSE_HELP = "more log output and tracebacks (-v info, -vv debug)"

@@ -119,19 +119,16 @@ class SafeReport:
     """What stopping the rig read back from the devices, and every step that failed."""
 
     erm_duty: tuple[float, ...] | None = None  # applied duty in the glove's STATE after haptics off
-    forearm: object = None  # runtime.readback.ForearmReadback
-    neutral_deg: list[float] | None = None  # the forearm's neutral, to compare the read-back positions with
+    forearm: object = None  # devices.forearm.bus.SafeReadback: Torque Enable and position of every servo
     twin_exit: dict[str, int | None] = field(default_factory=dict)
     problems: list[str] = field(default_factory=list)
-
-    NEUTRAL_TOL_DEG = 3.0
 
     @property
     def at_neutral(self) -> bool | None:
         fa = self.forearm
-        if fa is None or self.neutral_deg is None or any(p is None for p in fa.present_deg):
+        if fa is None or any(sv.at_neutral is None for sv in fa.servos):
             return None
-        return all(abs(p - n) <= self.NEUTRAL_TOL_DEG for p, n in zip(fa.present_deg, self.neutral_deg))
+        return fa.at_neutral
 
 
 class Rig:
@@ -146,7 +143,7 @@ class Rig:
         self.report: SafeReport | None = None
 
     def start(self) -> Rig:
-        from glovity.devices.forearm.bus import Forearm, ForearmConfig
+        from glovity.devices.forearm.bus import Forearm, ForearmConfig, min_watchdog_ms
         from glovity.devices.ft300 import FT300, FT300Config
         from glovity.devices.ft300.twin import FT300Twin, scripted_contact
         from glovity.devices.glove.link import GloveLink, GloveLinkConfig
@@ -187,7 +184,12 @@ class Rig:
             self.ft.connect()
             # The forearm twin is another process: on a loaded machine its reply can be late.
             self.forearm = Forearm(
-                ForearmConfig(port=self.twins["forearm"].port, device_id="twin", rx_timeout_floor_ms=1000.0)
+                ForearmConfig(
+                    port=self.twins["forearm"].port,
+                    device_id="twin",
+                    rx_timeout_floor_ms=400.0,
+                    bus_watchdog_ms=min_watchdog_ms(400.0),  # one late reply must not trip it (800 ms)
+                )
             )
             self.forearm.connect()
             map_cfg = load_map_config()
@@ -254,7 +256,7 @@ class Rig:
                 log.debug("%s failed", what, exc_info=True)
                 return None
 
-        from glovity.runtime.readback import forearm_registers, glove_erms_after_off
+        from glovity.runtime.readback import glove_erms_after_off
 
         if self.hand_path is not None:
             step("stopping the hand path (ERMs off)", self.hand_path.stop)
@@ -267,26 +269,12 @@ class Rig:
             step("stopping the wrench path (servos to neutral)", self.wrench_path.stop)
         if self.forearm is not None:
             fa = self.forearm
-            rep.neutral_deg = [round(float(v), 2) for v in fa.neutral_deg]
-            was_open = fa.connected
-            step("forearm neutral and torque off", fa.close)
-            if was_open:
-                rb = forearm_registers(fa.port, fa.config.baud, fa.config.servo_ids, fa.config.rx_timeout_floor_ms)
-                rep.forearm = rb
-                if rb.error is not None:
-                    rep.problems.append(f"forearm on {rb.port}: could not read the servos back: {rb.error}")
-                else:
-                    for sid, t in zip(rb.servo_ids, rb.torque_enable):
-                        if t != 0:
-                            rep.problems.append(
-                                f"forearm on {rb.port}: servo {sid} "
-                                + ("did not answer the read-back" if t is None else "still has torque ON (read back)")
-                            )
-                    if rep.at_neutral is False:
-                        rep.problems.append(
-                            f"forearm on {rb.port}: servos at {rb.present_deg} deg, not at neutral "
-                            f"{rep.neutral_deg} (read back)"
-                        )
+            step("forearm neutral and torque off", fa.close)  # the driver reads every servo back
+            rep.forearm = fa.last_readback
+            if fa.safe_error is not None:
+                rep.problems.append(str(fa.safe_error))
+            elif rep.forearm is None:
+                rep.problems.append(f"forearm on {fa.port}: nothing was read back, so safe is not confirmed")
         for what, dev in (("FT300", self.ft), ("RH56", self.hand), ("glove", self.glove)):
             if dev is not None:
                 step(f"closing the {what}", dev.close)
@@ -398,12 +386,10 @@ def summary_lines(st: dict, rep: SafeReport, loop_hz: int, peak_force_g, peak_du
     fa = rep.forearm
     if fa is None:
         lines.append("    servos       not read back (the forearm was not connected)")
-    elif fa.error is not None:
-        lines.append(f"    servos       could not be read back: {fa.error}")
     else:
-        te = " ".join("-" if t is None else str(t) for t in fa.torque_enable)
-        pos = " ".join("-" if p is None else f"{p:.1f}" for p in fa.present_deg)
-        neutral = " ".join(f"{n:.1f}" for n in rep.neutral_deg or [])
+        te = " ".join("-" if sv.torque_enable is None else str(sv.torque_enable) for sv in fa.servos)
+        pos = " ".join("-" if sv.present_deg is None else f"{sv.present_deg:.1f}" for sv in fa.servos)
+        neutral = " ".join(f"{sv.neutral_deg:.1f}" for sv in fa.servos)
         where = {True: "at neutral", False: "NOT at neutral", None: "position unknown"}[rep.at_neutral]
         lines.append(f"    servos       Torque Enable {te}; present {pos} deg, {where} ({neutral} deg)")
     if rep.twin_exit:

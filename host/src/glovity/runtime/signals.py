@@ -10,8 +10,11 @@ import threading
 
 @contextlib.contextmanager
 def sigterm_as_interrupt():
-    """SIGTERM unwinds like Ctrl-C, so every device is still left safe on the way out."""
-    if threading.current_thread() is not threading.main_thread():
+    """SIGTERM unwinds like Ctrl-C, so every device is still left safe on the way out. Inside
+    `stop_on_signals` (every `glovity` command) it changes nothing: that handler already does it, once."""
+    if threading.current_thread() is not threading.main_thread() or getattr(
+        signal.getsignal(signal.SIGTERM), "glovity_once", False
+    ):
         yield
         return
 
@@ -44,6 +47,7 @@ def stop_on_signals(notice=None):
             return
         raise KeyboardInterrupt
 
+    _handler.glovity_once = True
     old_int = signal.signal(signal.SIGINT, _handler)
     old_term = signal.signal(signal.SIGTERM, _handler)
     try:
