@@ -47,7 +47,26 @@ def rz(a):
 
 
 def mm(a, b):
-    return tuple(tuple(sum(a[i][k] * b[k][j] for k in range(3)) for j in range(3)) for i in range(3))
+    # written out (not sum() over generators): the model runs for minutes of samples in the bench
+    a0, a1, a2 = a
+    b0, b1, b2 = b
+    return (
+        (
+            a0[0] * b0[0] + a0[1] * b1[0] + a0[2] * b2[0],
+            a0[0] * b0[1] + a0[1] * b1[1] + a0[2] * b2[1],
+            a0[0] * b0[2] + a0[1] * b1[2] + a0[2] * b2[2],
+        ),
+        (
+            a1[0] * b0[0] + a1[1] * b1[0] + a1[2] * b2[0],
+            a1[0] * b0[1] + a1[1] * b1[1] + a1[2] * b2[1],
+            a1[0] * b0[2] + a1[1] * b1[2] + a1[2] * b2[2],
+        ),
+        (
+            a2[0] * b0[0] + a2[1] * b1[0] + a2[2] * b2[0],
+            a2[0] * b0[1] + a2[1] * b1[1] + a2[2] * b2[1],
+            a2[0] * b0[2] + a2[1] * b1[2] + a2[2] * b2[2],
+        ),
+    )
 
 
 def mv(a, v):
@@ -145,6 +164,45 @@ def m_pinch(t, p):
     p.pinch_mm = 40.0 * (1.0 - c)
 
 
+def m_fast_flexion_continuous(t, p):
+    """2 Hz +-40 deg about 45 deg, no holds (peak 503 deg/s, 6300 deg/s^2): the fingertip IMU
+    never sees gravity alone. Thumb bend at 2 Hz too; thumb rotation a slow sweep from 0."""
+    w = 2 * math.pi * 2.0
+    for k in range(4):
+        p.bends_deg[k] = 45.0 + 40.0 * math.sin(w * t + 0.3 * k)
+    p.thumb_bend_deg = 25.0 + 15.0 * math.sin(w * t)
+    p.thumb_rot_deg = 12.0 * (1 - math.cos(2 * math.pi * t / 3.0))
+
+
+# The thumb-index pinch pose of the modelled user (what a per-user calibration measures)
+PINCH_THUMB_ROT_DEG = 40.0
+PINCH_THUMB_BEND_DEG = 35.0
+PINCH_INDEX_DEG = 45.0
+THUMB_SESSION_PERIOD_S = 10.0
+
+
+def m_thumb_session(t, p):
+    """Minutes of thumb work with the hand nearly flat (gravity cannot see the rotation):
+    the thumb rotates continuously (two incommensurate sweeps), the fingers flex slowly,
+    and every THUMB_SESSION_PERIOD_S the thumb and index close to the pinch pose, touch
+    (Hall contact) for 0.8 s and open again. Each pinch lands within +-2 deg of the
+    calibrated rotation (a real hand does not repeat exactly)."""
+    rot = 22.0 * (1 - math.cos(2 * math.pi * t / 5.3)) + 6.0 * math.sin(2 * math.pi * t / 2.1)
+    bend = 20.0 + 10.0 * math.sin(2 * math.pi * t / 3.7)
+    for k in range(4):
+        p.bends_deg[k] = 20.0 + 15.0 * math.sin(2 * math.pi * t / (4.1 + 0.7 * k) + k)
+    p.roll_deg = 6.0 * math.sin(2 * math.pi * t / 7.3)
+    p.pitch_deg = 5.0 * math.sin(2 * math.pi * t / 9.1)
+    n = int(t // THUMB_SESSION_PERIOD_S)
+    u = t - n * THUMB_SESSION_PERIOD_S
+    c = _smooth((u - 7.0) / 0.8) - _smooth((u - 8.8) / 0.8)  # close 7.0-7.8 s, touch to 8.8 s, open
+    pr = PINCH_THUMB_ROT_DEG + 2.0 * math.sin(1.7 * n + 0.5)
+    p.thumb_rot_deg = rot + (pr - rot) * c
+    p.thumb_bend_deg = bend + (PINCH_THUMB_BEND_DEG - bend) * c
+    p.bends_deg[0] = p.bends_deg[0] + (PINCH_INDEX_DEG - p.bends_deg[0]) * c
+    p.pinch_mm = 40.0 * (1.0 - c)
+
+
 def m_demo(t, p):
     seg = int(t // 8.0) % 4
     u = t % 8.0
@@ -157,6 +215,8 @@ MOTIONS = {
     "fast_flexion": m_fast_flexion,
     "hand_rotation": m_hand_rotation,
     "pinch": m_pinch,
+    "fast_flexion_continuous": m_fast_flexion_continuous,
+    "thumb_session": m_thumb_session,
     "demo": m_demo,
 }
 
