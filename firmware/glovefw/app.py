@@ -12,7 +12,7 @@ from glovefw import wire
 from glovefw import filters as F
 from glovefw import selftest
 from glovefw.compat import const, sleep_ms, sleep_us, ticks_add, ticks_diff, ticks_us
-from glovefw.config import BAD_ARGUMENT, FAILED, OK, Config, ConfigError
+from glovefw.config import BAD_ARGUMENT, FAILED, OK, Config, ConfigError, deep_copy
 from glovefw.erm import Erm
 from glovefw.fusion import Fusion
 from glovefw.hall import Hall
@@ -85,6 +85,8 @@ class App:
         self.cal_sum = 0
         self.cal_open = None
         self.cal_pinched = None
+        self.cal_rot_sum = 0  # thumb rotation during the pinched capture (pinch anchor)
+        self.cal_rot = None
         self.loop_us = 0
         self.st = selftest.Result()
         self._fusion_cfg = None
@@ -104,12 +106,13 @@ class App:
         self.period_us = 1000000 // c["loop_hz"]
         self.wd_us = c["erm"]["watchdog_ms"] * 1000
         f = c["fusion"]
-        if f != self._fusion_cfg:
+        key = (f, c["loop_hz"])  # windows in seconds become loop counts at the loop rate
+        if key != self._fusion_cfg:
             if self.fusion is None:
-                self.fusion = Fusion(f)
+                self.fusion = Fusion(f, c["loop_hz"])
             else:
-                self.fusion.configure(f)
-            self._fusion_cfg = dict(f)
+                self.fusion.configure(f, c["loop_hz"])
+            self._fusion_cfg = (deep_copy(f), c["loop_hz"])
         imus = c["imus"]
         key = [(m["bus"], m["addr"]) for m in imus] + [f["imu_retry_loops"]]
         if key != self._imu_cfg:
@@ -173,7 +176,7 @@ class App:
         hall.read()
         pinch = self.pinch.update(hall.uv)
         fu = self.fusion
-        fu.update(self.imus, dt)
+        fu.update(self.imus, dt, pinch)  # a Hall contact anchors the thumb rotation
         link = self.link
         for _ in range(_MAX_CMDS_PER_LOOP):
             t = link.poll()
@@ -321,6 +324,7 @@ class App:
             self.cal_n = n
             self.cal_left = n
             self.cal_sum = 0
+            self.cal_rot_sum = 0
             self.cal_seq = seq
         elif step == 3:
             if self.cal_left > 0:
@@ -337,14 +341,16 @@ class App:
             try:
                 self.cfg.set("hall.h_low_uv", lo)
                 self.cfg.set("hall.h_high_uv", hi)
+                if self.cal_rot is not None:  # the thumb rotation at contact anchors it later
+                    self.cfg.set("fusion.pinch_rot_deg", self.cal_rot)
             except ConfigError:
                 link.send_ack(mt, seq, FAILED, 0)
                 return
             self.apply_config()
             link.send_log(
                 20,
-                "hall calibrated: open %d uV, pinched %d uV -> h_low_uv=%d h_high_uv=%d "
-                "(CONFIG_SAVE to keep)" % (o, p, lo, hi),
+                "hall calibrated: open %d uV, pinched %d uV -> h_low_uv=%d h_high_uv=%d, "
+                "pinch_rot_deg=%s (CONFIG_SAVE to keep)" % (o, p, lo, hi, self.cfg.data["fusion"]["pinch_rot_deg"]),
             )
             link.send_ack(mt, seq, OK, hi)
         else:
@@ -352,6 +358,7 @@ class App:
 
     def _cal_sample(self, uv):
         self.cal_sum += uv
+        self.cal_rot_sum += self.fusion.thumb_rot_e4
         self.cal_left -= 1
         if self.cal_left == 0:
             n = self.cal_n
@@ -360,6 +367,8 @@ class App:
                 self.cal_open = mean
             else:
                 self.cal_pinched = mean
+                r = self.cal_rot_sum / n / F.DEG_E4  # float: outside the streaming path
+                self.cal_rot = -90.0 if r < -90 else (90.0 if r > 90 else round(r, 2))
             self.link.send_ack(wire.MSG_CALIBRATE, self.cal_seq, OK, mean)
             self.cal_seq = -1
 

@@ -49,12 +49,24 @@ DEFAULTS = {
         "max_total_duty": 3.5,
     },
     # Finger and thumb fusion (filters.py, fusion.py; equations in firmware/README.md).
+    # Every time constant and window is in seconds (the same behaviour at 100 and 200 Hz).
     "fusion": {
-        # alpha of the complementary filter when the accelerometer is fully
-        # trusted (per loop step); 1 - alpha is the accelerometer's weight.
-        "alpha_min": 0.98,
-        # adaptive alpha: the accelerometer weight falls linearly to 0 (alpha -> 1,
-        # gyro only) as |a| leaves 1 g (tolerance low..high, in g) ...
+        # complementary-filter time constant when the accelerometer is fully trusted:
+        # its weight per step is dt / time_constant_s
+        "time_constant_s": 0.5,
+        # start-up (boot, config change): the time constant falls from
+        # startup_time_constant_s to time_constant_s over startup_s, and no bias is learnt
+        "startup_s": 1.0,
+        "startup_time_constant_s": 0.1,
+        # fingertip IMU position about its effective flexion axis (thumb, index, middle,
+        # ring, little): distance along the finger and height above it (m). The lever-arm
+        # acceleration (centripetal and tangential) is removed from the accelerometer
+        # before its angle is taken (0 = no compensation). Defaults: least-squares fit on
+        # the hand model (tests/bench/bench_glove.py prints it); measure on a real hand.
+        "imu_distance_m": [0.045, 0.045, 0.050, 0.048, 0.039],
+        "imu_height_m": [0.008, 0.017, 0.018, 0.018, 0.016],
+        # adaptive weight: the accelerometer weight falls linearly to 0 as |a| (after the
+        # compensation) leaves 1 g (tolerance low..high, in g) ...
         "acc_mag_tol_low_g": 0.1,
         "acc_mag_tol_high_g": 0.5,
         # ... as the relative flexion rate rises (deg/s) ...
@@ -64,13 +76,13 @@ DEFAULTS = {
         "hand_rate_low_dps": 30.0,
         "hand_rate_high_dps": 150.0,
         # ... and as the angular acceleration of the hand / of the finger's
-        # flexion rises (deg/s^2: lever-arm accelerations corrupt the angle).
+        # flexion rises (deg/s^2: the compensation's residual grows with it).
         "hand_accel_low_dps2": 150.0,
         "hand_accel_high_dps2": 300.0,
         "rate_accel_low_dps2": 3000.0,
         "rate_accel_high_dps2": 12000.0,
         # The motion tests above never take the accelerometer weight below this
-        # fraction of 1 - alpha_min: over minutes the gyro bias drifts without
+        # fraction of the full weight: over minutes the gyro bias drifts without
         # bound, while the motion's accelerometer error averages out (0 = pure gyro).
         "acc_weight_floor": 0.1,
         # ... and as gravity's projection on the flexion plane shrinks (g;
@@ -87,17 +99,33 @@ DEFAULTS = {
         # (a flat hand: gravity is along the rotation axis, gyro only)
         "rot_proj_low_g": 0.2,
         "rot_proj_high_g": 0.4,
-        # rest calibration: when every IMU is still for rest_loops loops (each raw
-        # gyro axis within rest_gyro_span_dps, each acc axis within rest_acc_span_g),
-        # every gyro bias is set to the window mean if no axis exceeds
-        # rest_bias_max_dps (0 loops = off)
-        "rest_loops": 100,
+        # thumb-rotation anchors. Pinch: while the Hall sensor reads contact the
+        # rotation is pulled to pinch_rot_deg (per user: CALIBRATE step 3 sets it from
+        # the pinched capture) with time constant pinch_anchor_s (0 = off); the error
+        # found at each new contact, over the time since the last one, corrects the
+        # rotation-rate bias by pinch_bias_gain of it. Flat hand: a rest calibration
+        # with every bend within flat_bend_deg sets the rotation to 0 (the ZERO pose).
+        "pinch_rot_deg": 40.0,
+        "pinch_anchor_s": 0.1,
+        "pinch_bias_gain": 0.5,
+        "flat_anchor": True,
+        "flat_bend_deg": 10.0,
+        # STATE thumb_rot_drift: grows by rot_drift_dps while nothing references the
+        # rotation, shrinks with gravity, is pinch_rot_tol_deg after an anchor
+        "rot_drift_dps": 0.5,
+        "pinch_rot_tol_deg": 2.0,
+        # rest calibration: when every IMU is still for rest_s (each raw gyro axis
+        # within rest_gyro_span_dps, each acc axis within rest_acc_span_g), every gyro
+        # bias is set to the window mean if no axis exceeds rest_bias_max_dps (0 s = off)
+        "rest_s": 1.0,
         "rest_gyro_span_dps": 1.0,
         "rest_acc_span_g": 0.05,
         "rest_bias_max_dps": 10.0,
-        "moving_average_n": 6,  # samples (window of the output moving average)
+        # output moving average window (s; 0 = off). The paper's 6 samples at 100 Hz is
+        # 0.06 s; a window of n samples lags by (n - 1) / 2 samples (25 ms for 6 at 100 Hz)
+        "moving_average_s": 0.0,
         "thumb_rot_limit_deg": 90.0,  # thumb rotation estimate clamped to +-this
-        "zero_samples": 50,  # loops averaged by ZERO (flat hand, held still), 1..256
+        "zero_s": 0.5,  # averaged by ZERO (flat hand, held still), at most 256 loops
         "imu_retry_loops": 50,  # a failed IMU is retried every this many loops
     },
     # 49E Hall pinch sensor (hall.py; pinch in filters.Pinch).

@@ -184,14 +184,17 @@ _BIAS_MAX_Q6 = const(20972)  # 20 deg/s in 1/64 LSB
 
 
 class CompFilter:
-    """theta = alpha*(theta + d_theta_gyro) + (1 - alpha)*theta_acc, in 1e-4 deg.
+    """theta = theta + d_theta_gyro + beta * (theta_acc - theta), in 1e-4 deg.
 
-    beta = 1 - alpha (Q15). Adaptive mode: beta = beta_max * reliability,
-    reliability (Q15) in [0, 1] from the accelerometer tests done by the
-    caller, plus an online estimate of the rate bias (1/64 LSB) fed by the
-    accelerometer corrections (bias_k_q16 = 0 turns it off). Other modes (the
-    benchmark's baselines): fixed beta_max, gyro only (beta 0), accelerometer
-    only (beta 1); they keep no bias estimate.
+    beta (Q15) is this step's accelerometer weight: beta_max (set by the caller
+    every step from dt and the time constant, beta = dt / tau) times the
+    reliability (Q15) of the accelerometer angle. theta_acc is the angle at
+    the previous sample (the caller compensates it with the rate history, so it
+    lags one sample); it is compared with the estimate of that sample.
+    Adaptive mode keeps an online estimate of the rate bias (1/64 LSB) fed by
+    the accelerometer corrections (bias_k_q16 = 0 or learn = False: off).
+    Other modes (the benchmark's reference modes): fixed beta_max, gyro only
+    (beta 0), accelerometer only (beta 1); they keep no bias estimate.
     """
 
     def __init__(self, beta_max_q15, deadband_lsb=0, mode=MODE_ADAPTIVE, bias_k_q16=0):
@@ -201,6 +204,7 @@ class CompFilter:
         self.mode = mode
         self.beta = 0
         self.bias_k = bias_k_q16
+        self.learn = True
         self.bias = 0  # rate bias estimate, 1/64 LSB
         self.bias_carry = 0
         self.gyro = GyroIntegrator()
@@ -209,11 +213,12 @@ class CompFilter:
     def update(self, rate, dt_us, theta_acc, reliability_q15):
         db = self.deadband
         b = self.bias
+        th0 = self.theta
         r0 = rate - (b >> 6)
         if -db <= r0 <= db:
-            pred = self.theta
+            pred = th0
         else:
-            pred = self.theta + self.gyro.step(rate, dt_us) - self.bint.step(b, dt_us)
+            pred = th0 + self.gyro.step(rate, dt_us) - self.bint.step(b, dt_us)
         mode = self.mode
         if mode == MODE_ADAPTIVE:
             beta = mul_q15(reliability_q15, self.beta_max)
@@ -224,13 +229,12 @@ class CompFilter:
         else:
             beta = ONE_Q15
         self.beta = beta
-        e = wrap_e4(theta_acc - pred)
-        corr = mul_q15(beta, e)
+        corr = mul_q15(beta, wrap_e4(theta_acc - th0))
         th = wrap_e4(pred + corr)
         self.theta = th
-        if reliability_q15 == ONE_Q15 and self.bias_k > 0 and mode == MODE_ADAPTIVE:
-            # learn only when every accelerometer test passes (no lever-arm or motion error)
-            # integral term: the bias absorbs corrections with time constant T_i
+        if self.learn and self.bias_k > 0 and mode == MODE_ADAPTIVE:
+            # integral term: the bias absorbs corrections with time constant T_i (PI filter);
+            # corr already carries the reliability, so unreliable samples teach little
             x = corr * self.bias_k + self.bias_carry
             self.bias_carry = x & 0xFFFF
             b -= x >> 16
@@ -247,6 +251,33 @@ class CompFilter:
         self.bias_carry = 0
         self.gyro.reset()
         self.bint.reset()
+
+
+class PerTime:
+    """A rate per microsecond as an integer multiplier: value(dt_us) = (dt_us * k) >> shift.
+
+    Built outside the loop from a float `per_us` (e.g. Q15 weight per us = 32768 / tau_us);
+    dt_us is clamped to `dt_max_us` and k kept below 2**13 so the product stays a small int.
+    """
+
+    def __init__(self, per_us, dt_max_us=131071):
+        self.dt_max = dt_max_us
+        sh = 0
+        k = per_us
+        while k > 0 and k * 2 < 8192 and sh < 40:
+            k *= 2
+            sh += 1
+        self.k = int(k + 0.5) if per_us > 0 else 0
+        self.shift = sh
+        if self.k >= 8192:  # a very large rate: shorten the dt range instead of overflowing
+            self.dt_max = (1 << 30) // self.k
+
+    def value(self, dt_us):
+        if dt_us > self.dt_max:
+            dt_us = self.dt_max
+        elif dt_us < 0:
+            dt_us = 0
+        return (dt_us * self.k) >> self.shift
 
 
 class MovingAverage:
