@@ -70,21 +70,21 @@ DEFAULTS = {
         "acc_mag_tol_low_g": 0.1,
         "acc_mag_tol_high_g": 0.5,
         # ... as the relative flexion rate rises (deg/s) ...
-        "rate_low_dps": 300.0,
-        "rate_high_dps": 400.0,
+        "rate_low_dps": 600.0,
+        "rate_high_dps": 1200.0,
         # ... as the back of the hand turns faster (largest axis, deg/s) ...
-        "hand_rate_low_dps": 30.0,
-        "hand_rate_high_dps": 150.0,
+        "hand_rate_low_dps": 60.0,
+        "hand_rate_high_dps": 200.0,
         # ... and as the angular acceleration of the hand / of the finger's
         # flexion rises (deg/s^2: the compensation's residual grows with it).
         "hand_accel_low_dps2": 150.0,
         "hand_accel_high_dps2": 300.0,
-        "rate_accel_low_dps2": 3000.0,
-        "rate_accel_high_dps2": 12000.0,
+        "rate_accel_low_dps2": 10000.0,
+        "rate_accel_high_dps2": 30000.0,
         # The motion tests above never take the accelerometer weight below this
         # fraction of the full weight: over minutes the gyro bias drifts without
         # bound, while the motion's accelerometer error averages out (0 = pure gyro).
-        "acc_weight_floor": 0.1,
+        "acc_weight_floor": 0.25,
         # ... and as gravity's projection on the flexion plane shrinks (g;
         # hand on its side: the accelerometer cannot see the bend).
         "proj_low_g": 0.25,
