@@ -224,6 +224,7 @@ class App:
             d[2] >> 8,
             d[3] >> 8,
             d[4] >> 8,
+            _cd(fu.thumb_drift_e4),
         )
         self.loops += 1
 

@@ -162,6 +162,7 @@ class Link:
         e_middle,
         e_ring,
         e_little,
+        thumb_rot_drift=0,
     ):
         n = wire.pack_state(
             self._frame,
@@ -184,6 +185,7 @@ class Link:
             e_middle,
             e_ring,
             e_little,
+            thumb_rot_drift,
         )
         self._finish(n, self._state_mv)
 

@@ -12,7 +12,7 @@ except ImportError:
 from struct import pack_into
 
 PROTO_MAJOR = const(1)
-PROTO_MINOR = const(0)
+PROTO_MINOR = const(1)
 HEADER_LEN = const(4)
 CRC_LEN = const(2)
 MAX_FRAME = const(240)
@@ -38,7 +38,7 @@ MSG_CALIBRATE = const(71)
 MSG_SELFTEST = const(72)
 MSG_REPL = const(73)
 
-STATE_LEN = const(39)  # without text
+STATE_LEN = const(41)  # without text
 STATUS_LEN = const(23)  # without text
 LOG_LEN = const(7)  # without text
 LOG_TEXT_MAX = const(200)
@@ -63,7 +63,7 @@ REPL_LEN = const(10)  # without text
 H2D_LENGTHS = ((65, 8, 8), (66, 11, 11), (67, 6, 70), (68, 6, 206), (69, 6, 6), (70, 6, 6), (71, 7, 7), (72, 6, 6), (73, 10, 10),)
 
 
-def pack_state(buf, seq, t_us, loop_us, overruns, imu_ok, flags, bend_index, bend_middle, bend_ring, bend_little, thumb_bend, thumb_rot, pinch, hall_uv, erm_thumb, erm_index, erm_middle, erm_ring, erm_little):
+def pack_state(buf, seq, t_us, loop_us, overruns, imu_ok, flags, bend_index, bend_middle, bend_ring, bend_little, thumb_bend, thumb_rot, pinch, hall_uv, erm_thumb, erm_index, erm_middle, erm_ring, erm_little, thumb_rot_drift):
     """glove state, streamed at the loop rate (100 Hz default, up to 200 Hz). Returns the frame length before the CRC."""
     if t_us < 0:
         t_us = 0
@@ -137,8 +137,12 @@ def pack_state(buf, seq, t_us, loop_us, overruns, imu_ok, flags, bend_index, ben
         erm_little = 0
     elif erm_little > 255:
         erm_little = 255
-    pack_into("<BBHIHHBBhhhhhhHIBBBBB", buf, 0, PROTO_MAJOR, MSG_STATE, seq & 0xFFFF, t_us, loop_us, overruns, imu_ok, flags, bend_index, bend_middle, bend_ring, bend_little, thumb_bend, thumb_rot, pinch, hall_uv, erm_thumb, erm_index, erm_middle, erm_ring, erm_little)
-    return 37
+    if thumb_rot_drift < 0:
+        thumb_rot_drift = 0
+    elif thumb_rot_drift > 18000:
+        thumb_rot_drift = 18000
+    pack_into("<BBHIHHBBhhhhhhHIBBBBBH", buf, 0, PROTO_MAJOR, MSG_STATE, seq & 0xFFFF, t_us, loop_us, overruns, imu_ok, flags, bend_index, bend_middle, bend_ring, bend_little, thumb_bend, thumb_rot, pinch, hall_uv, erm_thumb, erm_index, erm_middle, erm_ring, erm_little, thumb_rot_drift)
+    return 39
 
 def pack_status(buf, seq, reason, imu_present, imu_sane, hall_ok, hall_uv, erm_ok, loop_hz, restarts, free_heap):
     """self-test report: at boot, on SELFTEST, and after a loop restart. Returns the frame length before the CRC."""
@@ -450,6 +454,11 @@ def get_state_erm_ring(buf):
 
 def get_state_erm_little(buf):
     v = buf[36]
+    return v
+
+
+def get_state_thumb_rot_drift(buf):
+    v = buf[37] | (buf[38] << 8)
     return v
 
 

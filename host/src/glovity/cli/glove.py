@@ -61,7 +61,10 @@ def render_table(state, stats) -> str:
     lines.append("finger     bend_deg")
     for name, b in zip(FINGERS, state.bend_deg):
         lines.append(f"  {name:<8} {b:8.2f}")
-    lines.append(f"  thumb    bend {state.thumb_bend_deg:8.2f}   rotation {state.thumb_rot_deg:8.2f}")
+    lines.append(
+        f"  thumb    bend {state.thumb_bend_deg:8.2f}   rotation {state.thumb_rot_deg:8.2f}"
+        f"   drift <= {state.thumb_rot_drift_deg:5.2f}"
+    )
     bar = "#" * int(round(state.pinch * 20))
     lines.append(f"pinch {state.pinch:5.3f} [{bar:<20}]   hall {state.hall_uv / 1000:8.1f} mV")
     lines.append("imu   " + "  ".join(f"{n}:{'ok' if ok else 'FAIL'}" for n, ok in zip(IMUS, state.imu_ok)))

@@ -4,10 +4,10 @@ Change the spec and run `make gen`; tests fail when this file drifts.
 """
 
 PROTO_MAJOR = 1
-PROTO_MINOR = 0
+PROTO_MINOR = 1
 
 SPEC = {'name': 'glovity-glove',
- 'version': {'major': 1, 'minor': 0},
+ 'version': {'major': 1, 'minor': 1},
  'framing': {'encoding': 'COBS',
              'delimiter': 0,
              'device_to_host': '0x00 + COBS(frame) + 0x00 (a leading delimiter ends any REPL text '
@@ -174,7 +174,16 @@ SPEC = {'name': 'glovity-glove',
                            'min': 0,
                            'max': 255,
                            'doc': 'applied ERM duty, after the per-motor gain and the USB power '
-                                  'cap (erm.max_total_duty)'}]},
+                                  'cap (erm.max_total_duty)'},
+                          {'name': 'thumb_rot_drift',
+                           'type': 'u16',
+                           'unit': 'deg',
+                           'scale': 100,
+                           'min': 0,
+                           'max': 18000,
+                           'doc': 'bound of the thumb-rotation drift since its last absolute '
+                                  'reference (Hall-confirmed pinch, flat hand at rest, tilted-hand '
+                                  'gravity); grows while there is none'}]},
               {'name': 'STATUS',
                'id': 2,
                'dir': 'device_to_host',

@@ -48,6 +48,8 @@ class GloveState:
     loop_us: int
     overruns: int
     flags: int
+    # bound of the thumb-rotation drift since its last reference (pinch, flat hand, gravity)
+    thumb_rot_drift_deg: float = 0.0
 
     def as_dict(self) -> dict:
         return {
@@ -64,6 +66,7 @@ class GloveState:
             "loop_us": self.loop_us,
             "overruns": self.overruns,
             "flags": self.flags,
+            "thumb_rot_drift_deg": self.thumb_rot_drift_deg,
         }
 
 
@@ -139,6 +142,7 @@ def state_from_decoded(d: codec.Decoded, seq: int, t_device_s: float, t_host_s: 
         loop_us=v[i["loop_us"]],
         overruns=v[i["overruns"]],
         flags=v[i["flags"]],
+        thumb_rot_drift_deg=v[i["thumb_rot_drift"]] / 100.0,
     )
 
 
