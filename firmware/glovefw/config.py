@@ -186,6 +186,8 @@ def validate(cfg):
     for a in ("hand_accel", "rate_accel"):
         if f[a + "_high_dps2"] <= f[a + "_low_dps2"]:
             raise ConfigError(BAD_ARGUMENT, "fusion.%s_high_dps2 must exceed %s_low_dps2" % (a, a))
+    if 0 < f["bias_time_constant_s"] < 1.0:
+        raise ConfigError(BAD_ARGUMENT, "fusion.bias_time_constant_s: 0 (off) or 1..1000 s")
     if f["proj_high_g"] <= f["proj_low_g"]:
         raise ConfigError(BAD_ARGUMENT, "fusion.proj_high_g must exceed proj_low_g")
     if f["rot_proj_high_g"] <= f["rot_proj_low_g"]:

@@ -235,7 +235,8 @@ class CompFilter:
         if self.learn and self.bias_k > 0 and mode == MODE_ADAPTIVE:
             # integral term: the bias absorbs corrections with time constant T_i (PI filter);
             # corr already carries the reliability, so unreliable samples teach little
-            x = corr * self.bias_k + self.bias_carry
+            c = corr if -65535 <= corr <= 65535 else (65535 if corr > 0 else -65535)  # keeps x a small int
+            x = c * self.bias_k + self.bias_carry
             self.bias_carry = x & 0xFFFF
             b -= x >> 16
             if b > _BIAS_MAX_Q6:

@@ -634,7 +634,7 @@ class Fusion:
             rot += corr
             drift -= F.mul_q15(wq, drift)
             if self.bias_k > 0 and self.age_us >= self.startup_us:
-                x = corr * self.bias_k + self.rot_bias_carry
+                x = _clamp(corr, 65535) * self.bias_k + self.rot_bias_carry
                 self.rot_bias_carry = x & 0xFFFF
                 self.rot_bias = _clamp(self.rot_bias - (x >> 16), _ROT_BIAS_MAX)
         # pinch anchor: at Hall contact the thumb is at the calibrated pinch rotation

@@ -162,7 +162,7 @@ class Link:
         e_middle,
         e_ring,
         e_little,
-        thumb_rot_drift=0,
+        thumb_rot_drift,
     ):
         n = wire.pack_state(
             self._frame,

@@ -88,7 +88,7 @@ def test_full_loop_iteration_allocates_nothing():
 
 
 def test_rest_calibration_iteration_allocates_nothing():
-    # a still glove: every rest_loops loops the window closes and the gyro biases are set
+    # a still glove: every rest_s the window closes and the gyro biases are set
     rig, tx, rx = make(motion="rest", tx=NullTx())
     app = rig.app
     now = run(rig, 5, 0)
@@ -97,7 +97,7 @@ def test_rest_calibration_iteration_allocates_nothing():
     def it():
         app.step(clock[0])
 
-    for _ in range(2 * app.fusion.rest_loops + 5):
+    for _ in range(2 * app.fusion.rest_us // 10000 + 5):
         clock[0] += 10000
         rig.push(clock[0] / 1e6)
         mptest.assert_no_alloc(it)
@@ -252,16 +252,17 @@ def test_ping_answers_version_with_token():
 
 def test_config_set_get_and_invalid_value_leaves_config_unchanged():
     rig, tx, rx = make()
-    rx.feed(host_frame(wire.pack_config_set, b"fusion.alpha_min=0.95"))
-    rx.feed(host_frame(wire.pack_config_set, b"fusion.alpha_min=7"))
+    rx.feed(host_frame(wire.pack_config_set, b"fusion.time_constant_s=0.25"))
+    rx.feed(host_frame(wire.pack_config_set, b"fusion.time_constant_s=700"))
     rx.feed(host_frame(wire.pack_config_set, b"fusion.nope=1"))
-    rx.feed(host_frame(wire.pack_config_get, b"fusion.alpha_min"))
+    rx.feed(host_frame(wire.pack_config_get, b"fusion.time_constant_s"))
     run(rig, 2, 0)
     vals = [f for t, f in decode_frames(tx.take()) if t == wire.MSG_CONFIG_VALUE]
     assert [wire.get_config_value_result(f) for f in vals] == [0, 1, 2, 0]
-    assert text_of(vals[3], wire.CONFIG_VALUE_LEN) == "fusion.alpha_min=0.95"
-    assert rig.app.cfg.data["fusion"]["alpha_min"] == 0.95
-    assert rig.app.fusion.beta_max == int(0.05 * 32768 + 0.5)
+    assert text_of(vals[3], wire.CONFIG_VALUE_LEN) == "fusion.time_constant_s=0.25"
+    assert rig.app.cfg.data["fusion"]["time_constant_s"] == 0.25
+    # the weight per step is dt / tau: 10 ms / 0.25 s = 0.04
+    assert abs(rig.app.fusion.beta_pt.value(10000) - 0.04 * 32768) <= 2
 
 
 def test_unknown_command_and_bad_repl_magic_are_refused():

@@ -22,16 +22,20 @@ def test_dotted_get_and_set_with_list_index():
     assert c.get("imus.2.addr") == 87
     c.set_text("erm.gain.1=0.5")
     assert c.get("erm.gain") == [1.0, 0.5, 1.0, 1.0, 1.0]
-    assert c.get_text("fusion.moving_average_n") == "fusion.moving_average_n=6"
+    assert c.get_text("fusion.imu_distance_m.1") == "fusion.imu_distance_m.1=0.045"
+    c.set_text("fusion.imu_distance_m.1=0.05")
+    assert c.get("fusion.imu_distance_m") == [0.045, 0.05, 0.05, 0.048, 0.039]
 
 
 def test_invalid_values_are_refused_and_config_unchanged():
     c = Config()
     before = c.get_text("fusion")
-    assert _code(c.set_text, "fusion.alpha_min=1.5") == BAD_ARGUMENT
-    assert _code(c.set_text, 'fusion.alpha_min="x"') == BAD_ARGUMENT
-    assert _code(c.set_text, "fusion.alpha_min=") == BAD_ARGUMENT
-    assert _code(c.set_text, "fusion.zero_samples=1.5") == BAD_ARGUMENT
+    assert _code(c.set_text, "fusion.time_constant_s=0.001") == BAD_ARGUMENT  # below 0.02 s
+    assert _code(c.set_text, 'fusion.time_constant_s="x"') == BAD_ARGUMENT
+    assert _code(c.set_text, "fusion.time_constant_s=") == BAD_ARGUMENT
+    assert _code(c.set_text, "fusion.imu_distance_m.0=0.5") == BAD_ARGUMENT  # lever products must fit
+    assert _code(c.set_text, "fusion.flat_anchor=1") == BAD_ARGUMENT  # true/false
+    assert _code(c.set_text, "fusion.moving_average_s=1") == BAD_ARGUMENT
     assert _code(c.set_text, "fusion.rate_high_dps=1") == BAD_ARGUMENT  # below rate_low_dps
     assert _code(c.set_text, "imus.3.addr=81") == BAD_ARGUMENT  # clashes with the thumb IMU
     assert _code(c.set_text, "pins.hall.gpio=2") == BAD_ARGUMENT  # GPIO used twice

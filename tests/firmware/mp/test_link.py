@@ -114,6 +114,7 @@ def test_link_send_state_matches_golden_vector():
         a[15],
         a[16],
         a[17],
+        a[18],
     )
     assert hexlify(bytes(cap.data)).decode() == v["wire_hex"]
 
@@ -178,7 +179,7 @@ def test_send_state_allocates_nothing():
     send = lk.send_state
 
     def step():
-        send(123456, 2100, 1, 63, 0, 4512, 6020, 7000, -150, 2500, -1200, 2500, 1650000, 0, 128, 3, 0, 255)
+        send(123456, 2100, 1, 63, 0, 4512, 6020, 7000, -150, 2500, -1200, 2500, 1650000, 0, 128, 3, 0, 255, 250)
 
     step()
     mptest.assert_no_alloc(step)
