@@ -209,6 +209,9 @@ class CompFilter:
         self.bias_carry = 0
         self.gyro = GyroIntegrator()
         self.bint = GyroIntegrator(6)
+        self.half = GyroIntegrator(1)  # trapezoid correction: half the rate change over the step
+        self.w_prev = 0
+        self.moving = False  # the previous rate was outside the deadband
 
     def update(self, rate, dt_us, theta_acc, reliability_q15):
         db = self.deadband
@@ -217,8 +220,15 @@ class CompFilter:
         r0 = rate - (b >> 6)
         if -db <= r0 <= db:
             pred = th0
+            self.moving = False
         else:
+            # trapezoid rule (w_k + w_k-1)/2 * dt = rectangle - (w_k - w_k-1) * dt/2: the
+            # rectangle alone runs half a step ahead (2.5 deg at 500 deg/s and 100 Hz)
             pred = th0 + self.gyro.step(rate, dt_us) - self.bint.step(b, dt_us)
+            if self.moving:
+                pred -= self.half.step(rate - self.w_prev, dt_us)
+            self.moving = True
+        self.w_prev = rate
         mode = self.mode
         if mode == MODE_ADAPTIVE:
             beta = mul_q15(reliability_q15, self.beta_max)
@@ -252,6 +262,8 @@ class CompFilter:
         self.bias_carry = 0
         self.gyro.reset()
         self.bint.reset()
+        self.half.reset()
+        self.moving = False
 
 
 class PerTime:

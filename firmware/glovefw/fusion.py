@@ -197,6 +197,9 @@ class Fusion:
         self.avg_rot = F.MovingAverage(n)
         self.rot_int = F.GyroIntegrator()
         self.rot_bint = F.GyroIntegrator(6)
+        self.rot_half = F.GyroIntegrator(1)
+        self.rot_w = 0
+        self.rot_moving = False
         self.rot = 0
         self.rot_bias = 0  # thumb-rotation rate bias (1/64 LSB), taught by the anchors and gravity
         self.rot_bias_carry = 0
@@ -595,8 +598,13 @@ class Fusion:
         db = self.deadband
         if -db <= r0 <= db:
             dr = 0
+            self.rot_moving = False
         else:
             dr = self.rot_int.step(rate, dt_us) - self.rot_bint.step(b, dt_us)
+            if self.rot_moving:  # trapezoid, as in CompFilter
+                dr -= self.rot_half.step(rate - self.rot_w, dt_us)
+            self.rot_moving = True
+        self.rot_w = rate
         self.rs_drot += dr
         rot = self.rot + dr
         drift = self.thumb_drift_e4 + self.drift_pt.value(dt_us)

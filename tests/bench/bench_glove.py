@@ -1,18 +1,31 @@
 #!/usr/bin/env python3
-"""Glove benchmark: fusion accuracy, twin stream rate, firmware loop cost.
+"""Glove benchmark: finger fusion against two baselines, twin stream rate, firmware loop cost.
 
-1. Accuracy over scripted motions with JY61P-class noise (bias, white noise,
-   int16 quantisation) from the hand model: slow flexion, fast flexion,
-   whole-hand rotation with fingers still, pinch-and-release. The same
-   recorded sensor data runs through gyro-only, accelerometer-only,
-   fixed-alpha and our adaptive complementary filter (the firmware's own
-   fixed-point code, 100 Hz, with the ZERO procedure at the start).
-2. The glove twin's stream through GloveLink at 100 Hz and 200 Hz for
-   --duration-s (default 60 s): rate, drops, CRC errors, sequence gaps.
-3. The firmware loop on the MicroPython unix port and the 32-bit wasm port:
-   allocations per iteration (heap_lock and gc.mem_alloc) and time per iteration.
+1. Accuracy on synthetic traces with ground truth (firmware/glovefw_sim: JY61P-class
+   noise, gyro bias and its random walk, int16 quantisation) of five motion classes:
+   slow flexion, continuous fast flexion (2 Hz +-40 deg, no holds), whole-hand rotation
+   with still fingers, pinch and release, and a 3-minute thumb session (the thumb rotating
+   with a nearly flat hand, a pinch every 10 s). Each at 100 and 200 Hz, from a cold start
+   (switched on while moving) and after a 2 s rest, over several seeds (mean and worst).
+   Filters on the same recording:
+     ours         the firmware App, one App.step per sample exactly as on the glove (DEFAULTS)
+     fixed-alpha  relative complementary filter, tau 0.5 s, float64; gyro biases from the rest
+                  (none at a cold start); thumb rotation by gyro integration
+     imufusion    x-io Fusion AHRS (PyPI imufusion) per IMU with its gyro-bias estimator; bends
+                  from the relative rotations (the best setting of a small grid, see IMUFUSION)
+   Targets: ours beats both baselines on every row; continuous fast flexion <= 3 deg and
+   slow flexion <= 0.5 deg finger-bend RMS; thumb session thumb-rotation RMS <= 3 deg;
+   cold start converged within 1 s; no bias wind-up.
+2. Ablations on the firmware (what each part buys): no lever-arm compensation, gating
+   instead of compensation, the paper's 6-sample moving average.
+3. The glove twin's stream through GloveLink at 100 and 200 Hz (--duration-s each).
+4. The firmware loop on the MicroPython unix and 32-bit wasm ports: allocations and time.
 
-usage: bench_glove.py [--duration-s 60] [--motion-s 180] [--seeds 3,5,11] [--skip-stream] [--skip-mp]
+Needs imufusion (bench-only): `make bench` installs the `bench` extra of host/.
+Exits non-zero when a target is missed.
+
+usage: bench_glove.py [--seeds 3,5,11] [--motion-s 60] [--session-s 180] [--duration-s 30]
+                      [--skip-ablations] [--skip-stream] [--skip-mp]
 """
 
 from __future__ import annotations
@@ -23,220 +36,339 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
 REPO = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(REPO / "firmware"))
 sys.path.insert(0, str(REPO / "tests" / "firmware"))
+sys.path.insert(0, str(REPO / "host" / "src"))
 
-from glovefw import filters as F  # noqa: E402
 from glovefw.defaults import DEFAULTS  # noqa: E402
-from glovefw.fusion import Fusion  # noqa: E402
-from glovefw_sim.handmodel import MOTIONS, HandModel, Noise, Pose, _smooth  # noqa: E402
+from glovefw_sim.handmodel import NO_NOISE  # noqa: E402
+from glovefw_sim.traces import Recording, run_app  # noqa: E402
 
-HZ = 100
-T_REST = 1.0  # flat hand, still: ZERO runs here
-T_BLEND = 1.0  # flat -> the motion's first pose
-SETTLE = 0.5
-MODES = (
-    ("gyro-only", F.MODE_GYRO),
-    ("acc-only", F.MODE_ACC),
-    ("fixed-alpha", F.MODE_FIXED),
-    ("adaptive", F.MODE_ADAPTIVE),
-)
+LSB_G = 2048.0
+LSB_DPS = 32768.0 / 2000.0
+CLASSES = ("slow_flexion", "fast_flexion_continuous", "hand_rotation", "pinch", "thumb_session")
+SHORT = {
+    "slow_flexion": "slow flexion",
+    "fast_flexion_continuous": "fast flex 2Hz",
+    "hand_rotation": "hand rotation",
+    "pinch": "pinch",
+    "thumb_session": "thumb session",
+}
+REST_S = 2.0
+SKIP_S = 1.0  # the convergence allowance after power-up or the end of the rest blend
+FIXED_TAU_S = 0.5
+# imufusion: gain 1.0 without acceleration rejection was the best mean over these motion
+# classes of gain {0.2, 0.5, 1, 2} x rejection {off, 10 deg, 20 deg} (rejection with its
+# 5 s timeout made fast flexion much worse: 19 deg)
+IMUFUSION = dict(gain=1.0, acceleration_rejection=0, rejection_timeout=0)
+TARGETS = {"fast_flexion_continuous": 3.0, "slow_flexion": 0.5, "thumb_session": 3.0}
 
-
-def with_lead_in(motion):
-    def f(t, p):
-        if t < T_REST:
-            return
-        if t < T_REST + T_BLEND:
-            q = Pose()
-            motion(0.0, q)
-            c = _smooth((t - T_REST) / T_BLEND)
-            p.bends_deg = [c * b for b in q.bends_deg]
-            p.thumb_bend_deg = c * q.thumb_bend_deg
-            p.thumb_rot_deg = c * q.thumb_rot_deg
-            p.pinch_mm = 40.0 + c * (q.pinch_mm - 40.0)
-            return
-        motion(t - T_REST - T_BLEND, p)
-
-    return f
+NOISE_NOTE = """sensor model (glovefw_sim Noise(), per axis and IMU, "JY61P-class"): gyro white 0.08 deg/s rms,
+bias N(0, 0.8 deg/s) + random walk 0.02 deg/s/sqrt(s), 2000 deg/s full scale; acc white 0.004 g rms,
+bias N(0, 0.01 g), 16 g full scale; int16. No JY61P datasheet: MPU-6050-class figures (InvenSense
+PS-MPU-6000A-00), the walk and the acc bias are assumptions (UNCONFIRMED)."""
 
 
-class _Imu:
-    def __init__(self):
-        self.v = [0] * 6
-        self.ok = True
+def rms(x):
+    return float(np.sqrt(np.mean(np.square(x))))
 
 
-def record(name, seconds, seed):
-    m = HandModel(with_lead_in(MOTIONS[name]), seed=seed, noise=Noise())
-    n = int((T_REST + T_BLEND + seconds) * HZ)
-    raw, truth = [], []
-    for i in range(n):
-        r = m.sample(i / HZ)
-        raw.append([list(x) for x in r])
-        p = m.pose
-        truth.append(list(p.bends_deg) + [p.thumb_bend_deg, p.thumb_rot_deg])
-    return raw, truth
+def metric(cls):
+    return "thumb rot" if cls == "thumb_session" else "fingers"
 
 
-# The baselines are the plain methods. Every filter starts from the same ZERO
-# (flat hand, 50 loops: the measured gyro biases and accelerometer offsets, as a
-# user would run it); after that:
-#   gyro-only    integrate the relative gyro (minus the ZERO bias) from the initial angle;
-#                no deadband, no rest calibration, no bias estimate
-#   acc-only     the relative accelerometer angle, nothing else
-#   fixed-alpha  theta = alpha*(theta + d_theta_gyro) + (1 - alpha)*theta_acc with the
-#                constant alpha_min; no deadband, no rest calibration, no bias estimate
-#   adaptive     ours, as shipped (DEFAULTS): adaptive alpha, the gyro_deadband_dps
-#                deadband, the online bias integral and the rest calibration
-# Thumb rotation is gyro-only in every baseline (gravity cannot observe it with a
-# flat hand); only the adaptive filter adds the gravity correction.
-BASELINE_OFF = {"gyro_deadband_dps": 0.0, "rest_loops": 0, "bias_time_constant_s": 0.0}
+def errors(rec, out):
+    """RMS errors from SKIP_S after the motion starts: fingers (all four), thumb bend, thumb rotation."""
+    truth = np.asarray(rec.truth)
+    out = np.asarray(out)
+    i0 = int((rec.t0_s + SKIP_S) * rec.hz)
+    e = out[i0:] - truth[i0:]
+    return {
+        "fingers": rms(e[:, :4]),
+        "fingers_max": float(np.abs(e[:, :4]).max()),
+        "thumb bend": rms(e[:, 4]),
+        "thumb rot": rms(e[:, 5]),
+    }
 
 
-def run_filter(raw, mode):
-    cfg = dict(DEFAULTS["fusion"])
-    if mode != F.MODE_ADAPTIVE:
-        cfg.update(BASELINE_OFF)
-    fu = Fusion(cfg)
-    fu.set_mode(mode)
-    imus = [_Imu() for _ in range(6)]
+def convergence(rec, out):
+    """Cold start: RMS over the second after the 1 s allowance vs the RMS of the rest of the run."""
+    truth = np.asarray(rec.truth)
+    out = np.asarray(out)
+    hz = rec.hz
+    e = out[:, :4] - truth[:, :4]
+    return rms(e[hz : 2 * hz]), rms(e[2 * hz :])
+
+
+# -- baselines ---------------------------------------------------------------------
+def rest_bias(rec):
+    if rec.rest_s <= 0:
+        return np.zeros((6, 3))
+    k = int(rec.rest_s * rec.hz)
+    return np.asarray(rec.raw[5:k], dtype=float)[:, :, 3:].mean(axis=0)
+
+
+def run_fixed_alpha(rec):
+    """theta = alpha*(theta + w*dt) + (1 - alpha)*theta_acc with alpha = tau/(tau + dt), float64."""
+    dt = 1.0 / rec.hz
+    alpha = FIXED_TAU_S / (FIXED_TAU_S + dt)
+    raw = np.asarray(rec.raw, dtype=float)
+    acc = (raw[:, :, :3] / LSB_G).tolist()
+    gyr = ((raw[:, :, 3:] - rest_bias(rec)) / LSB_DPS).tolist()
     out = []
-    beta = []
-    for i, r in enumerate(raw):
-        for k in range(6):
-            imus[k].v = r[k]
-        if i == 5:
-            fu.start_zero()
-        fu.update(imus, 1_000_000 // HZ)
-        out.append(
-            [b / 1e4 for b in fu.bend_e4]
-            + [fu.thumb_bend_e4 / 1e4, fu.thumb_rot_e4 / 1e4]
-            + [f.theta / 1e4 for f in fu.filt[1:]]
+    th = [0.0] * 5
+    rot = 0.0
+    d2r = math.pi / 180
+    for i in range(len(raw)):
+        h = acc[i][0]
+        hg = gyr[i][0]
+        row = [0.0] * 6
+        for k in range(4):
+            t = acc[i][2 + k]
+            a = math.degrees(math.atan2(h[0] * t[2] - h[2] * t[0], h[0] * t[0] + h[2] * t[2]))
+            th[k] = alpha * (th[k] + (gyr[i][2 + k][1] - hg[1]) * dt) + (1 - alpha) * a
+            row[k] = th[k]
+        cr, sr = math.cos(rot * d2r), math.sin(rot * d2r)
+        cb, sb = math.cos(th[4] * d2r), math.sin(th[4] * d2r)
+        tg = gyr[i][1]
+        t = acc[i][1]
+        hxr = cr * h[0] + sr * h[1]
+        a = math.degrees(math.atan2(hxr * t[2] - h[2] * t[0], hxr * t[0] + h[2] * t[2]))
+        th[4] = alpha * (th[4] + (tg[1] - (cr * hg[1] - sr * hg[0])) * dt) + (1 - alpha) * a
+        rot += (cb * tg[2] - sb * tg[0] - hg[2]) * dt
+        row[4] = th[4]
+        row[5] = rot
+        out.append(row)
+    return out
+
+
+def run_imufusion(rec):
+    import imufusion
+
+    ahrs, bias = [], []
+    for _ in range(6):
+        a = imufusion.Ahrs()
+        a.set_settings(
+            imufusion.AhrsSettings(
+                sample_rate=rec.hz,
+                convention=imufusion.CONVENTION_NWU,
+                gyroscope_range=2000,
+                magnetic_rejection=0,
+                **IMUFUSION,
+            )
         )
-        beta.append(sum(f.beta for f in fu.filt[1:]) / (4 * 32768.0))
-    return out, beta
+        ahrs.append(a)
+        b = imufusion.Bias()
+        b.set_settings(imufusion.BiasSettings(sample_rate=rec.hz))
+        bias.append(b)
+    raw = np.asarray(rec.raw, dtype=float)
+    acc = raw[:, :, :3] / LSB_G
+    gyr = raw[:, :, 3:] / LSB_DPS
+    out = np.empty((len(raw), 6))
+    R = [None] * 6
+    for i in range(len(raw)):
+        for k in range(6):
+            ahrs[k].update_no_magnetometer(bias[k].update(gyr[i, k]), acc[i, k])
+            R[k] = imufusion.quaternion_to_matrix(ahrs[k].get_quaternion())
+        rh = R[0].T
+        for k in range(4):
+            m = rh @ R[2 + k]  # = R_y(bend)
+            out[i, k] = math.degrees(math.atan2(m[0, 2], m[0, 0]))
+        m = rh @ R[1]  # = R_z(rot) R_y(bend)
+        out[i, 4] = math.degrees(math.atan2(-m[2, 0], m[2, 2]))
+        out[i, 5] = math.degrees(math.atan2(-m[0, 1], m[1, 1]))
+    return out
 
 
-NOISE_NOTE = """   sensor model (glovefw_sim/handmodel.py Noise(), per axis, per IMU; "JY61P-class"):
-     gyro    white 0.08 deg/s rms at 100 Hz, initial bias N(0, 0.8 deg/s), bias random walk
-             0.02 deg/s/sqrt(s), 2000 deg/s full scale (0.061 deg/s LSB), int16
-     acc     white 0.004 g rms at 100 Hz, bias N(0, 0.01 g), 16 g full scale (1/2048 g LSB), int16
-   sources/assumptions: no JY61P datasheet (its chip is UNCONFIRMED); figures of the MPU-6050 class
-   (InvenSense PS-MPU-6000A-00: gyro noise density 0.005 deg/s/sqrt(Hz), total 0.05 deg/s rms at
-   100 Hz; acc noise density 400 ug/sqrt(Hz) = 4 mg rms at 100 Hz; gyro ZRO over temperature
-   +-20 deg/s over -40..85 degC, i.e. ~0.16 deg/s/degC). Gyro white noise rounded up to 0.08 deg/s;
-   the bias random walk stands in for a glove warming by a few degC during a session (assumption,
-   0.22 deg/s per axis after 2 min, UNCONFIRMED); acc bias 0.01 g = after the WIT calibration
-   (assumption). Initial biases are removed by ZERO at the start; the walk is not."""
+def _bias_probe(app):
+    return [f.bias / 64.0 / LSB_DPS for f in app.fusion.filt[1:]]
 
 
-def accuracy(motion_s, seeds):
+# -- 1. accuracy ---------------------------------------------------------------------
+def accuracy(seeds, motion_s, session_s):
     print(
-        "== 1. bend accuracy (deg) on the same JY61P-class data, %d Hz, %.0f s per motion, mean over seeds %s"
-        % (HZ, motion_s, ",".join(map(str, seeds)))
+        "== 1. bend accuracy, deg RMS from %.0f s after the motion starts; mean (worst) over seeds %s" % (SKIP_S, seeds)
     )
     print(NOISE_NOTE)
-    print("   baselines are the plain methods (no deadband, no rest calibration, no bias estimate); the adaptive")
     print(
-        "   filter as shipped uses a %.1f deg/s deadband, the online bias integral and the rest calibration;"
-        % DEFAULTS["fusion"]["gyro_deadband_dps"]
+        "   metric: 'fingers' = the four finger bends; 'thumb rot' = thumb rotation. Columns after 'imufusion':\n"
+        "   our thumb bend / thumb rotation RMS (mean). cold = switched on while moving; rest = 2 s still first."
     )
-    print(
-        "   all start from the same ZERO. rms/max = output (after the 6-sample moving average) over the four fingers;"
-    )
-    print("   pre-MA = rms of the complementary filter itself, before the moving average; thumb bend/rot = rms;")
-    print(
-        "   acc w = mean accelerometer weight 1 - alpha per step over the motion (fixed-alpha: 1 - alpha_min = %.3f)"
-        % (1.0 - DEFAULTS["fusion"]["alpha_min"])
-    )
-    hdr = "%-14s %-12s %8s %8s %8s %10s %9s %7s %11s" % (
+    hdr = "%-14s %4s %-5s %-9s | %-13s %-13s %-13s | %5s %5s | %-7s %s" % (
         "motion",
-        "filter",
-        "rms",
-        "max",
-        "pre-MA",
-        "thumb bend",
-        "thumb rot",
-        "acc w",
-        "change max",
+        "Hz",
+        "start",
+        "metric",
+        "ours",
+        "fixed-alpha",
+        "imufusion",
+        "tbend",
+        "trot",
+        "target",
+        "verdict",
     )
     print(hdr)
     print("-" * len(hdr))
-    start = int((T_REST + T_BLEND + SETTLE) * HZ)
-    t0 = int((T_REST + T_BLEND) * HZ)
-    results = {}
-    for name in ("slow_flexion", "fast_flexion", "hand_rotation", "pinch"):
-        acc = {label: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0] for label, _ in MODES}
-        for seed in seeds:
-            raw, truth = record(name, motion_s, seed)
-            for label, mode in MODES:
-                out, beta = run_filter(raw, mode)
-                errs = [out[i][k] - truth[i][k] for i in range(start, len(out)) for k in range(4)]
-                terr = [out[i][4] - truth[i][4] for i in range(start, len(out))]
-                rerr = [out[i][5] - truth[i][5] for i in range(start, len(out))]
-                a = acc[label]
-                n = len(seeds)
-                a[0] += math.sqrt(sum(e * e for e in errs) / len(errs)) / n
-                a[1] = max(a[1], max(abs(e) for e in errs))
-                a[2] += math.sqrt(sum(e * e for e in terr) / len(terr)) / n
-                a[3] = max(a[3], max(abs(out[i][k] - out[t0][k]) for i in range(t0, len(out)) for k in range(4)))
-                a[4] += math.sqrt(sum(e * e for e in rerr) / len(rerr)) / n
-                a[5] += sum(beta[start:]) / len(beta[start:]) / n
-                perr = [out[i][6 + k] - truth[i][k] for i in range(start, len(out)) for k in range(4)]
-                a[6] += math.sqrt(sum(e * e for e in perr) / len(perr)) / n
-        for label, _ in MODES:
-            rms, mx, trms, change, rrms, bmean, prms = acc[label]
-            results[(name, label)] = (rms, mx, change, trms, rrms)
-            print(
-                "%-14s %-12s %8.2f %8.2f %8.2f %10.2f %9.2f %7.4f %11s"
-                % (name, label, rms, mx, prms, trms, rrms, bmean, "%.2f" % change if name == "hand_rotation" else "-")
-            )
-        print()
     ok = True
-    for name in ("fast_flexion", "hand_rotation", "pinch", "slow_flexion"):
-        a = results[(name, "adaptive")][0]
-        best_other = min(results[(name, lab)][0] for lab, _ in MODES if lab != "adaptive")
-        if a < best_other - 0.005:
-            verdict = "PASS"
-        elif a <= best_other + 0.01:
-            verdict = "TIE"
-        else:
-            verdict = "FAIL"
-        if name in ("fast_flexion", "hand_rotation", "pinch"):
-            ok &= verdict == "PASS"
-        print(
-            "target: adaptive beats every baseline on %-13s: %s (adaptive %.3f, best baseline %.3f)%s"
-            % (name, verdict, a, best_other, "" if name != "slow_flexion" else " [not a dynamic set]")
+    cold = []
+    windup = []
+    t_start = time.monotonic()
+    for cls in CLASSES:
+        seconds = session_s if cls == "thumb_session" else motion_s
+        for hz in (100, 200):
+            for rest in (0.0, REST_S):
+                res = {"ours": [], "fixed-alpha": [], "imufusion": []}
+                extra = []
+                for seed in seeds:
+                    rec = Recording(cls, hz, seconds, seed, rest)
+                    out, probes = run_app(rec, probe=_bias_probe if rest == 0 else None)
+                    e = errors(rec, out)
+                    res["ours"].append(e[metric(cls)])
+                    extra.append((e["thumb bend"], e["thumb rot"]))
+                    if rest == 0 and cls != "thumb_session":
+                        cold.append((cls, hz, seed) + convergence(rec, out))
+                        est = np.asarray(probes)
+                        gb = np.asarray(rec.gyro_bias)
+                        tru = (gb[:, 2:, 1] - gb[:, 0:1, 1]) / LSB_DPS
+                        windup.append((cls, hz, seed, float(np.abs(est - tru).max()), float(np.abs(tru).max())))
+                    res["fixed-alpha"].append(errors(rec, run_fixed_alpha(rec))[metric(cls)])
+                    res["imufusion"].append(errors(rec, run_imufusion(rec))[metric(cls)])
+                mean = {k: float(np.mean(v)) for k, v in res.items()}
+                worst = {k: float(np.max(v)) for k, v in res.items()}
+                best_base = min(mean["fixed-alpha"], mean["imufusion"])
+                verdict = []
+                good = mean["ours"] < best_base
+                verdict.append("beats" if good else "LOSES")
+                lim = TARGETS.get(cls)
+                if lim is not None:
+                    met = mean["ours"] <= lim
+                    good &= met
+                    verdict.append("target %s" % ("met" if met else "MISSED"))
+                ok &= good
+                print(
+                    "%-14s %4d %-5s %-9s | %-13s %-13s %-13s | %5.2f %5.2f | %-7s %s"
+                    % (
+                        SHORT[cls],
+                        hz,
+                        "cold" if rest == 0 else "rest",
+                        metric(cls),
+                        "%.2f (%.2f)" % (mean["ours"], worst["ours"]),
+                        "%.2f (%.2f)" % (mean["fixed-alpha"], worst["fixed-alpha"]),
+                        "%.2f (%.2f)" % (mean["imufusion"], worst["imufusion"]),
+                        float(np.mean([x[0] for x in extra])),
+                        float(np.mean([x[1] for x in extra])),
+                        "<= %.1f" % lim if lim is not None else "-",
+                        ", ".join(verdict) + ("" if good else "  FAIL"),
+                    ),
+                    flush=True,
+                )
+    # cold start: converged within 1 s (the second after it is no worse than the run), no wind-up
+    worst_conv = max(cold, key=lambda c: c[3] - 1.5 * c[4] - 0.5)
+    conv_ok = all(c[3] <= 1.5 * c[4] + 0.5 for c in cold)
+    ok &= conv_ok
+    print(
+        "target: cold start converged within 1 s (fingers RMS over 1..2 s <= 1.5 x the rest of the run + 0.5 deg): "
+        "%s (worst %s %d Hz seed %d: %.2f vs %.2f deg)"
+        % (
+            "PASS" if conv_ok else "FAIL",
+            SHORT[worst_conv[0]],
+            worst_conv[1],
+            worst_conv[2],
+            worst_conv[3],
+            worst_conv[4],
         )
-    for name, lim in (("slow_flexion", 3.0), ("fast_flexion", 6.0)):
-        r = results[(name, "adaptive")][0]
-        ok &= r <= lim
-        print("target: adaptive RMS <= %.0f deg on %-13s: %s (%.2f)" % (lim, name, "PASS" if r <= lim else "FAIL", r))
-    ch = results[("hand_rotation", "adaptive")][2]
-    ok &= ch <= 3.0
+    )
+    w = max(windup, key=lambda x: x[3] - x[4])
+    wind_ok = all(x[3] <= x[4] + 0.25 for x in windup)
+    ok &= wind_ok
     print(
-        "target: whole-hand rotation changes the bend by <= 3 deg: %s (max change %.2f deg over all seeds)"
-        % ("PASS" if ch <= 3.0 else "FAIL", ch)
+        "target: no bias wind-up from a cold start (online relative-bias error never beyond the true bias + 0.25 deg/s): "
+        "%s (worst %s %d Hz seed %d: error %.2f, true %.2f deg/s)"
+        % ("PASS" if wind_ok else "FAIL", SHORT[w[0]], w[1], w[2], w[3], w[4])
     )
-    worst = max(
-        max(results[(n, "adaptive")][3], results[(n, "adaptive")][4])
-        for n in ("slow_flexion", "fast_flexion", "hand_rotation", "pinch")
-    )
-    ok &= worst <= 5.0
-    print(
-        "target: adaptive thumb bend and rotation RMS <= 5 deg on every motion: %s (worst %.2f)"
-        % ("PASS" if worst <= 5.0 else "FAIL", worst)
-    )
+    print("   (section 1 took %.0f s)" % (time.monotonic() - t_start))
     return ok
 
 
+# -- lever-arm fit (the measured default of fusion.imu_distance_m / imu_height_m) -----------
+def lever_fit():
+    """Least squares of the fingertip's own acceleration against the flexion rate and its
+    derivative on noiseless hand-model traces: IMU at (r, h) from the effective flexion axis."""
+    recs = [Recording(m, 200, 8, 1, 0.0, noise=NO_NOISE) for m in ("fast_flexion_continuous", "slow_flexion")]
+    rows = []
+    for col, imu in ((4, 1), (0, 2), (1, 3), (2, 4), (3, 5)):
+        M, y = [], []
+        for rec in recs:
+            raw = np.asarray(rec.raw, dtype=float)
+            th = np.radians(np.asarray(rec.truth)[:, col])
+            w = np.gradient(th, 1 / rec.hz)
+            al = np.gradient(w, 1 / rec.hz)
+            h = raw[:, 0, :3] / LSB_G
+            t = raw[:, imu, :3] / LSB_G
+            c, s = np.cos(th), np.sin(th)
+            rx = (t[:, 0] - (c * h[:, 0] - s * h[:, 2])) * 9.80665
+            rz = (t[:, 2] - (s * h[:, 0] + c * h[:, 2])) * 9.80665
+            sl = slice(20, -20)
+            M += [np.stack([-(w[sl] ** 2), al[sl]], 1), np.stack([-al[sl], -(w[sl] ** 2)], 1)]
+            y += [rx[sl], rz[sl]]
+        M = np.concatenate(M)
+        y = np.concatenate(y)
+        sol = np.linalg.lstsq(M, y, rcond=None)[0]
+        rows.append((sol[0], sol[1], 1 - np.std(y - M @ sol) / np.std(y)))
+    names = ("thumb", "index", "middle", "ring", "little")
+    print("\n   lever-arm fit on the hand model (thumb..little): distance r / height h (m), share of the")
+    print("   fingertip acceleration the model removes; DEFAULTS imu_distance_m / imu_height_m:")
+    for n, (r, h, share), r0, h0 in zip(
+        names, rows, DEFAULTS["fusion"]["imu_distance_m"], DEFAULTS["fusion"]["imu_height_m"]
+    ):
+        print("     %-7s fit %.4f / %.4f  (%.0f %%)   default %.3f / %.3f" % (n, r, h, 100 * share, r0, h0))
+
+
+# -- 2. ablations ----------------------------------------------------------------------
+ABLATIONS = (
+    ("as shipped", {}),
+    ("no lever-arm compensation", {"fusion.imu_distance_m": [0.0] * 5, "fusion.imu_height_m": [0.0] * 5}),
+    (
+        "gating instead (no compensation, weight 0 above 150 deg/s or 1500 deg/s^2, no floor)",
+        {
+            "fusion.imu_distance_m": [0.0] * 5,
+            "fusion.imu_height_m": [0.0] * 5,
+            "fusion.acc_weight_floor": 0.0,
+            "fusion.rate_low_dps": 60.0,
+            "fusion.rate_high_dps": 150.0,
+            "fusion.rate_accel_low_dps2": 500.0,
+            "fusion.rate_accel_high_dps2": 1500.0,
+        },
+    ),
+    ("moving average 0.06 s (the paper's 6 samples at 100 Hz)", {"fusion.moving_average_s": 0.06}),
+)
+
+
+def ablations(seeds, motion_s):
+    print("\n== 2. ablations: finger-bend RMS (deg, mean over seeds), after rest")
+    cols = [(c, hz) for c in ("slow_flexion", "fast_flexion_continuous") for hz in (100, 200)]
+    print("%-82s " % "firmware variant" + " ".join("%14s" % ("%s %d" % (SHORT[c], hz)) for c, hz in cols))
+    recs = {(c, hz, s): Recording(c, hz, motion_s, s, REST_S) for c, hz in cols for s in seeds}
+    for label, over in ABLATIONS:
+        vals = [
+            float(np.mean([errors(recs[(c, hz, s)], run_app(recs[(c, hz, s)], over)[0])["fingers"] for s in seeds]))
+            for c, hz in cols
+        ]
+        print("%-82s " % label + " ".join("%14.2f" % v for v in vals), flush=True)
+    print(
+        "   moving average lag: (n - 1) / 2 samples = 25 ms for 6 samples at 100 Hz, 27.5 ms for 12 at 200 Hz; off: 0"
+    )
+
+
+# -- 3. stream ---------------------------------------------------------------------------
 def stream(duration_s):
     from glovity.devices.glove.link import GloveLink, GloveLinkConfig
     from glovity.devices.glove.twin import GloveTwin
 
-    print("\n== 2. glove twin -> pty -> GloveLink, %.0f s per rate" % duration_s)
+    print("\n== 3. glove twin -> pty -> GloveLink, %.0f s per rate" % duration_s)
     print(
         "%-8s %10s %8s %7s %7s %6s %8s %9s"
         % ("loop_hz", "rate_hz", "states", "drops", "crc", "gaps", "missing", "overruns")
@@ -256,13 +388,13 @@ def stream(duration_s):
 
                 link.add_listener(on_state)
                 s0 = link.latest()
-                st0 = _stats(link)
+                st0 = link.stats
                 t_end = time.monotonic() + duration_s
                 while time.monotonic() < t_end:
                     time.sleep(0.5)
                 s1 = link.latest()
                 link.remove_listener(on_state)
-                st = _stats(link)
+                st = link.stats
                 rate = (s1.seq - s0.seq) / (s1.t_device_s - s0.t_device_s)
                 drops = st["drops"] - st0["drops"]
                 crc = st["crc_errors"] - st0["crc_errors"]
@@ -284,24 +416,6 @@ def stream(duration_s):
                     )
                 )
     return ok
-
-
-def _stats(link):
-    """GloveLink.stats, or its counters directly when stats races the reader thread."""
-    for _ in range(5):
-        try:
-            return link.stats
-        except RuntimeError:  # GloveLink.stats iterates deques the reader thread appends to
-            time.sleep(0.01)
-    dec = link._decoder
-    st = link._stats
-    return {
-        "drops": dec.dropped,
-        "crc_errors": dict(dec.errors)["crc"],
-        "gaps": st.gaps,
-        "missing_frames": st.missing_frames,
-        "states": st.states,
-    }
 
 
 MP_SNIPPET = r"""
@@ -348,11 +462,13 @@ print("RESULT", N, alloc, locked_fail, spent // N)
 
 
 def mp_loop():
+    import tempfile
+
     import run_mp
 
-    print("\n== 3. firmware loop iteration (sensors read from fakes, fusion, STATE frame)")
+    print("\n== 4. firmware loop iteration (sensors read from fakes, fusion, STATE frame)")
     print("%-8s %12s %16s %14s" % ("port", "iterations", "bytes allocated", "us/iteration"))
-    lib = run_mp.compile_tree(Path(__import__("tempfile").mkdtemp()) / "lib")
+    lib = run_mp.compile_tree(Path(tempfile.mkdtemp()) / "lib")
     ok = True
     for interp in ("unix", "wasm"):
         r = run_mp.run_code(MP_SNIPPET, interp, lib, timeout_s=300)
@@ -374,24 +490,32 @@ def mp_loop():
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--duration-s", type=float, default=60.0, help="stream test length per rate (default 60)")
-    ap.add_argument(
-        "--motion-s",
-        type=float,
-        default=180.0,
-        help="length of each scripted motion (default 180: a session of minutes, so gyro drift shows)",
-    )
-    ap.add_argument("--seeds", default="3,5,11", help="sensor-noise seeds averaged (default 3,5,11)")
+    ap.add_argument("--seeds", default="3,5,11", help="sensor-noise seeds (default 3,5,11)")
+    ap.add_argument("--motion-s", type=float, default=60.0, help="length of each motion class (default 60 s)")
+    ap.add_argument("--session-s", type=float, default=180.0, help="length of the thumb session (default 180 s)")
+    ap.add_argument("--duration-s", type=float, default=30.0, help="stream test length per rate (default 30 s)")
+    ap.add_argument("--skip-ablations", action="store_true")
     ap.add_argument("--skip-stream", action="store_true")
     ap.add_argument("--skip-mp", action="store_true")
     args = ap.parse_args(argv)
-    ok = accuracy(args.motion_s, [int(x) for x in args.seeds.split(",")])
+    try:
+        import imufusion  # noqa: F401
+    except ImportError:
+        print("error: the imufusion baseline is missing; run `make bench` or .venv/bin/pip install -e 'host[bench]'")
+        return 2
+    seeds = [int(x) for x in args.seeds.split(",")]
+    t0 = time.monotonic()
+    ok = accuracy(seeds, args.motion_s, args.session_s)
+    lever_fit()
+    if not args.skip_ablations:
+        ablations(seeds, args.motion_s)
     if not args.skip_stream:
         ok &= stream(args.duration_s)
     if not args.skip_mp:
         ok &= mp_loop()
-    print("\nall targets met" if ok else "\nSOME TARGETS MISSED (see FAIL above)")
-    return 0
+    print("\n(%.0f s in all)" % (time.monotonic() - t0))
+    print("all targets met" if ok else "SOME TARGETS MISSED (see FAIL above)")
+    return 0 if ok else 1
 
 
 if __name__ == "__main__":
