@@ -41,6 +41,7 @@ _DW_MAX = const(65535)
 _AGE_MAX = const(0x20000000)  # us; ages saturate (~9 min)
 _PINCH_FULL = const(10000)
 _ROT_BIAS_MAX = const(20972)  # 20 deg/s in 1/64 LSB
+_ABIAS_MAX = const(13107)  # 0.05 g in Q8 of the 1024/g unit: learnt accelerometer biases
 _LEARN_MIN_US = const(2000000)  # pinch-to-pinch time below which the anchor error teaches no bias
 _LSB_PER_DPS = 32768 / 2000
 _RAD_PER_LSB_S = 3.141592653589793 / 180 / _LSB_PER_DPS  # rad/s per gyro LSB
@@ -109,6 +110,9 @@ class _Digit:
         # lever arm of the IMU about the flexion axis: centripetal (w^2) and tangential (dw/dt) terms
         self.cr_k = self.cr_s = self.ch_k = self.ch_s = 0
         self.tr_k = self.th_k = 0
+        self.finger = False  # fingers learn accelerometer biases from the hinge constraint
+        self.bx = 0  # learnt tip accelerometer bias, x and z (Q8 of 1024/g)
+        self.bz = 0
 
     def set_lever(self, r_m, h_m):
         # centripetal: (|w| >> 3)^2 >> 10 is w^2 in units of 2**16 LSB^2
@@ -128,6 +132,10 @@ class Fusion:
         self.sc = [F.ONE_Q14, 0]
         self.bias = [[0, 0, 0] for _ in range(N_IMU)]
         self.dig = [_Digit() for _ in range(5)]  # thumb, index, middle, ring, little
+        for d in self.dig[1:]:
+            d.finger = True
+        self.hbx = 0  # learnt hand accelerometer bias, x and z (Q8 of 1024/g)
+        self.hbz = 0
         self.prev_hand = [0, 0, 0]  # last hand gyro (LSB)
         self.bend_e4 = [0] * N_FINGER
         self.thumb_bend_e4 = 0
@@ -180,6 +188,10 @@ class Fusion:
         self.proj_lo = int(cfg["proj_low_g"] ** 2 * one + 0.5)
         self.proj_hi = int(cfg["proj_high_g"] ** 2 * one + 0.5)
         self.rot_limit = int(cfg["thumb_rot_limit_deg"] * F.DEG_E4)
+        tab = cfg["acc_bias_time_constant_s"]
+        self.ab_pt = F.PerTime(32768 / (tab * 1e6)) if tab > 0 else None
+        self.ab_rate = int(cfg["acc_bias_rate_dps"] * lsb + 0.5)
+        self.ab_accel = F.PerTime(cfg["acc_bias_accel_dps2"] * lsb / 1e6)
         n = int(cfg["moving_average_s"] * loop_hz + 0.5)
         n = 1 if n < 1 else (_MA_MAX if n > _MA_MAX else n)
         self.ma_n = n
@@ -513,10 +525,14 @@ class Fusion:
                     dw = _clamp(w - d.w2, _DW_MAX)
                     x -= (dw * d.th_k) // dts
                     z += (dw * d.tr_k) // dts
-            x = _clamp(x, _ACC_MAX)
-            z = _clamp(z, _ACC_MAX)
+            # minus the accelerometer biases learnt from the hinge (fingers only)
+            x = _clamp(x, _ACC_MAX) - (d.bx >> 8)
+            z = _clamp(z, _ACC_MAX) - (d.bz >> 8)
             hx1 = d.hx1
             hz1 = d.hz1
+            if d.finger:
+                hx1 -= self.hbx >> 8
+                hz1 -= self.hbz >> 8
             d.acc_raw = F.atan2_e4(hx1 * z - hz1 * x, hx1 * x + hz1 * z)
             # the compensated tip must read 1 g again, the flexion must be slow enough
             # (the compensation's residual grows with rate and angular acceleration)
@@ -529,6 +545,17 @@ class Fusion:
                 if a < r:
                     r = a
             d.r_proj = self._proj_rel(hx1, hz1)
+            if (
+                d.finger
+                and r == F.ONE_Q15
+                and self.r_hand == F.ONE_Q15
+                and n > 1
+                and _abs(w1) <= self.ab_rate
+                and _abs(dw) <= self.ab_accel.value(dts)
+                and self.ab_pt is not None
+                and self.age_us >= self.startup_us
+            ):
+                self._learn_acc_bias(d, x, z, hx1, hz1, dt_us)
         d.w2 = d.w1
         d.w1 = w
         d.dt1 = dt_us
@@ -539,6 +566,31 @@ class Fusion:
         d.tz1 = tz
         d.n = n + 1 if n < 2 else 2
         return r
+
+    def _learn_acc_bias(self, d, x, z, hx, hz, dt_us):
+        """Hinge constraint: gravity on the flexion plane has the same length in the hand and
+        the fingertip frame, so |t_xz|^2 - |h_xz|^2 = 2 (t.db_t - h.db_h) for bias errors db.
+        Normalised LMS on both biases (Q8 of the 1024/g unit), weight dt / acc_bias_time_constant_s.
+        As the finger bends the direction t sweeps the plane and the whole tip bias becomes
+        observable; the hand's only as far as the hand tilts."""
+        x = _clamp(x, 2048)
+        z = _clamp(z, 2048)
+        hx = _clamp(hx, 2048)
+        hz = _clamp(hz, 2048)
+        nrm = (x * x + z * z + hx * hx + hz * hz) >> 10
+        if nrm <= 0:
+            return
+        e = _clamp((x * x + z * z - hx * hx - hz * hz) >> 1, 1 << 21)
+        q = _clamp((e << 8) // nrm, 1 << 18)
+        w = self.ab_pt.value(dt_us)
+        if w > F.ONE_Q15:
+            w = F.ONE_Q15
+        lim = _ABIAS_MAX
+        d.bx = _clamp(d.bx + F.mul_q15(w, (q * x) >> 9), lim)
+        d.bz = _clamp(d.bz + F.mul_q15(w, (q * z) >> 9), lim)
+        # the hand's bias is shared by the four fingers: a quarter of the step from each
+        self.hbx = _clamp(self.hbx - (F.mul_q15(w, (q * hx) >> 9) >> 2), lim)
+        self.hbz = _clamp(self.hbz - (F.mul_q15(w, (q * hz) >> 9) >> 2), lim)
 
     def _bend(self, d, w, dt_us, hx, hz, tv):
         """One digit's bend: lever-arm-compensated accelerometer, weights, complementary filter."""
