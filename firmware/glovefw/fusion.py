@@ -232,7 +232,7 @@ class Fusion:
         self.drift_pt = F.PerTime(cfg["rot_drift_dps"] * 1e4 / 1e6)
         self.anchor_tol = int(cfg["pinch_rot_tol_deg"] * F.DEG_E4)
         self.in_pinch = False
-        self.have_anchor = False
+        self.have_anchor = True  # the rotation is relative to the boot pose: boot is the first reference
         self.anchor_age = 0
         self.thumb_drift_e4 = 0
         # rest calibration (0 s = off); spans in raw LSB (acc 2048/g, gyro 16.384/(deg/s))

@@ -18,6 +18,7 @@ def test_monitor_json_prints_one_decoded_state_per_line(capsys):
     first = lines[-1]
     assert set(first["bend_deg"]) == {"index", "middle", "ring", "little"}
     assert all(first["imu_ok"].values())
+    assert 0.0 <= first["thumb_rot_drift_deg"] <= 180.0  # STATE's thumb_rot_drift, decoded
 
 
 def test_monitor_table_shows_state_and_link_stats():
@@ -32,6 +33,7 @@ def test_monitor_table_shows_state_and_link_stats():
         twin.stop()
     assert "\x1b[H\x1b[2J" in out.getvalue()  # refreshing screen
     assert "rate" in table and "pinch" in table and "hand:ok" in table and port in table
+    assert "drift <=" in table  # the thumb-rotation drift bound from STATE
     assert stats["drops"] == 0
 
 
