@@ -315,12 +315,14 @@ class App:
             self.cal_left = 0
             self.cal_seq = -1
             self.cal_open = self.cal_pinched = None
+            self.fusion.anchoring = True
             link.send_ack(mt, seq, OK, 0)
         elif step == 1 or step == 2:
             if self.cal_left > 0:
                 link.send_ack(mt, seq, RES_BUSY, 0)
                 return
             n = self.cfg.data["hall"]["cal_samples"]
+            self.fusion.anchoring = False  # the pinched capture measures the pinch rotation: no anchor
             self.cal_step = step
             self.cal_n = n
             self.cal_left = n
@@ -348,6 +350,7 @@ class App:
                 link.send_ack(mt, seq, FAILED, 0)
                 return
             self.apply_config()
+            self.fusion.anchoring = True
             link.send_log(
                 20,
                 "hall calibrated: open %d uV, pinched %d uV -> h_low_uv=%d h_high_uv=%d, "

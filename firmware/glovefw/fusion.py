@@ -156,6 +156,7 @@ class Fusion:
         self.rs_drot = 0  # gyro part of the thumb rotation change during the rest window
         self.rot_rel = 0  # last thumb-rotation gravity reliability (Q15)
         self.anchors = 0  # thumb-rotation anchors (pinch or flat hand) since boot
+        self.anchoring = True  # off while the Hall calibration captures the pinch rotation itself
         self.mode = F.MODE_ADAPTIVE
         # per-step values shared by the digit steps (set by _hand_step)
         self.hgx = self.hgy = self.hgz = 0
@@ -699,7 +700,7 @@ class Fusion:
                 self.rot_bias = _clamp(self.rot_bias - (x >> 16), _ROT_BIAS_MAX)
         # pinch anchor: at Hall contact the thumb is at the calibrated pinch rotation
         ap = self.anchor_pt
-        if adaptive and ap is not None and pinch >= _PINCH_FULL:
+        if adaptive and ap is not None and self.anchoring and pinch >= _PINCH_FULL:
             e = self.pinch_rot - rot
             if not self.in_pinch:
                 self.in_pinch = True

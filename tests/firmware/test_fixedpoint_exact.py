@@ -23,7 +23,7 @@ def rnd(n):
     s = (s * 1103515245 + 12345) & 0x7FFFFFFF
     return (s >> 8) % n
 
-fu = Fusion(DEFAULTS["fusion"])
+fu = Fusion(DEFAULTS["fusion"], 100)
 pinch = Pinch(1690000, 1900000, 9830)
 imus = [Imu() for _ in range(6)]
 acc = 0
@@ -51,10 +51,11 @@ for step in range(1500):
     imus[3].ok = rnd(10) != 0 or 700 <= step < 950
     if step == 300:
         fu.start_zero()
-    fu.update(imus, 8000 + rnd(4000))
-    p = pinch.update(1600000 + rnd(400000))
+    p = pinch.update(1600000 + rnd(400000) + (400000 if 400 <= step % 500 < 460 else 0))
+    fu.update(imus, 8000 + rnd(4000), p)  # contact now and then: the pinch anchor runs
     out = fu.bend_e4 + [fu.thumb_bend_e4, fu.thumb_rot_e4, p, atan2_e4(v[0] * 3000, v[2] * 3000),
-                        fu.rest_count, fu.rot_rel, fu.bias[1][2]]
+                        fu.rest_count, fu.rot_rel, fu.bias[1][2], fu.thumb_drift_e4, fu.rot_bias,
+                        fu.anchors, fu.hbx, fu.dig[2].bz, fu.filt[3].bias]
     for x in out:
         acc = (acc * 31 + x) & 0xFFFFFFF
     if step % 250 == 0 or step == 1499:

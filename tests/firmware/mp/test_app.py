@@ -102,6 +102,80 @@ def test_rest_calibration_iteration_allocates_nothing():
         rig.push(clock[0] / 1e6)
         mptest.assert_no_alloc(it)
     assert app.fusion.rest_count >= 2
+    assert app.fusion.anchors >= 2  # a flat still hand: the thumb rotation was anchored, heap-locked
+
+
+def test_pinch_anchor_iteration_allocates_nothing():
+    # Hall contact pulls the thumb rotation to the calibrated pinch rotation (and teaches its bias)
+    rig, tx, rx = make(motion="pinch", tx=NullTx())
+    app = rig.app
+    now = run(rig, 5, 0)
+    clock = [now]
+
+    def it():
+        app.step(clock[0])
+
+    contact = 0
+    for _ in range(450):  # 4.5 s: the pinch closes every 3 s
+        clock[0] += 10000
+        rig.push(clock[0] / 1e6)
+        mptest.assert_no_alloc(it)
+        if app.fusion.in_pinch:
+            contact += 1
+    assert contact >= 20 and app.fusion.anchors >= 1
+
+
+def _fusion_keys(data):
+    from glovefw.config import RANGES
+
+    return [k for k in RANGES if k.startswith("fusion.") and "*" not in k]
+
+
+def test_every_accepted_fusion_setting_runs_the_loop_allocation_free():
+    # the config must never crash the glove: each fusion key at the ends of its range (and
+    # the lever arms at their maximum) keeps every product a small int, also over a 1 s stall
+    from glovefw.config import RANGES, ConfigError
+
+    rig, tx, rx = make(motion="fast_flexion_continuous", tx=NullTx())
+    app = rig.app
+    clock = [run(rig, 3, 0)]
+
+    def it():
+        app.step(clock[0])
+
+    base = app.cfg.data
+    tried = 0
+    for key in _fusion_keys(base) + ["fusion.imu_distance_m", "fusion.imu_height_m"]:
+        if key.endswith("_m"):
+            ends = [[RANGES[key + ".*"][1]] * 5]
+        else:
+            lo, hi = RANGES[key]
+            ends = [lo, hi]
+        for v in ends:
+            old = app.cfg.get(key)
+            try:
+                app.cfg.set(key, v)
+            except ConfigError:
+                continue  # refused with a reason (e.g. low above high): nothing to run
+            app.apply_config()
+            for dt in (10000, 10000, 1000000, 5000, 10000):
+                clock[0] += dt
+                rig.push(clock[0] / 1e6)
+                mptest.assert_no_alloc(it)
+            tried += 1
+            app.cfg.set(key, old)
+    app.apply_config()
+    assert tried >= 60
+
+
+def _rotate_and_pinch(t0):
+    def f(t, p):
+        c = 0.0 if t < t0 else (1.0 if t > t0 + 1.0 else t - t0)
+        p.thumb_rot_deg = 30.0 * c
+        p.thumb_bend_deg = 20.0 * c
+        p.pinch_mm = 40.0 * (1 - c)
+
+    return f
 
 
 def _tilted_thumb(t, p):
@@ -376,6 +450,22 @@ def test_hall_calibration_derives_thresholds_between_open_and_pinched():
     h = rig.app.cfg.data["hall"]
     assert open_uv < h["h_low_uv"] < h["h_high_uv"] < pinched_uv
     assert rig.app.pinch.level == 10000  # still pinched: full pinch with the new thresholds
+
+
+def test_hall_calibration_takes_the_pinch_rotation_for_the_thumb_anchor():
+    rig, tx, rx = make(motion="rest")
+    now = run(rig, 2, 0)
+    rx.feed(host_frame(wire.pack_calibrate, 1))
+    now = run(rig, 55, now)  # open hand
+    rig.model.motion = _rotate_and_pinch(rig.t_s + 0.1)  # the thumb turns 30 deg and touches the index
+    now = run(rig, 200, now)
+    rx.feed(host_frame(wire.pack_calibrate, 2))
+    now = run(rig, 55, now)
+    rx.feed(host_frame(wire.pack_calibrate, 3))
+    now = run(rig, 1, now)
+    acks = [f for t, f in decode_frames(tx.take()) if t == wire.MSG_ACK]
+    assert [wire.get_ack_result(a) for a in acks] == [0, 0, 0]
+    assert abs(rig.app.cfg.data["fusion"]["pinch_rot_deg"] - 30.0) <= 1.5
 
 
 def test_bus_that_could_not_be_created_reports_its_imus_absent():
