@@ -70,18 +70,23 @@ def _q15(x):
 
 
 def _kshift(c):
-    """c (float >= 0) as (k, shift) with 8192 <= k < 16384 (or 0): x*c ~ (x*k) >> shift."""
+    """c (float >= 0) as (k, shift) with 512 <= k < 1024 (or 0): x*c ~ (x*k) >> shift."""
     if c <= 0:
         return 0, 0
     sh = 0
-    while c < 8192 and sh < 60:
+    while c < 512 and sh < 60:
         c *= 2
         sh += 1
-    return int(c + 0.5) if c < 16383.5 else 16383, sh
+    return int(c + 0.5) if c < 1023.5 else 1023, sh
 
 
 def _abs(x):
     return x if x >= 0 else -x
+
+
+def _shr(x, s):
+    """x >> s rounded half up (s >= 0)."""
+    return (x + (1 << s >> 1)) >> s
 
 
 def _clamp(x, lim):
@@ -115,8 +120,8 @@ class _Digit:
         self.bz = 0
 
     def set_lever(self, r_m, h_m):
-        # centripetal: (|w| >> 3)^2 >> 10 is w^2 in units of 2**16 LSB^2
-        c = (8 * _RAD_PER_LSB_S) ** 2 * 1024 * _ACC_PER_MS2
+        # centripetal: q = w^2 / 2**12 (LSB^2), times k >> shift
+        c = _RAD_PER_LSB_S**2 * 4096 * _ACC_PER_MS2
         self.cr_k, self.cr_s = _kshift(r_m * c)
         self.ch_k, self.ch_s = _kshift(h_m * c)
         # tangential: dw [LSB] over dts [us]: a = dw * K / (dts * 1e-6) rad/s^2
@@ -514,18 +519,21 @@ class Fusion:
             r = -1
         else:
             w1 = d.w1
-            q = _abs(w1) >> 3
-            q = (q * q) >> 10  # w^2 / 2**16
-            x = d.tx1 + ((q * d.cr_k) >> d.cr_s)
-            z = d.tz1 + ((q * d.ch_k) >> d.ch_s)
+            # rounded, not floored: a floor at each of the three shifts biased the angle ~0.04 deg
+            q = _abs(w1)
+            q = ((q if q < 65534 else 65534) + 1) >> 1
+            q = (q * q + 512) >> 10  # w^2 / 2**12 (< 2**20; times a 10-bit k stays a small int)
+            x = d.tx1 + _shr(q * d.cr_k, d.cr_s)
+            z = d.tz1 + _shr(q * d.ch_k, d.ch_s)
             dw = 0
             dts = 0
             if n > 1:
                 dts = dt_us + d.dt1
                 if dts > 1000:  # central difference of the rate around the previous sample
                     dw = _clamp(w - d.w2, _DW_MAX)
-                    x -= (dw * d.th_k) // dts
-                    z += (dw * d.tr_k) // dts
+                    half = dts >> 1
+                    x -= (dw * d.th_k + half) // dts
+                    z += (dw * d.tr_k + half) // dts
             # minus the accelerometer biases learnt from the hinge (fingers only)
             x = _clamp(x, _ACC_MAX) - (d.bx >> 8)
             z = _clamp(z, _ACC_MAX) - (d.bz >> 8)

@@ -181,10 +181,11 @@ def _ten_minute_inputs(seed: int, hz: int = 100, minutes: float = 10.0):
     acc_t[:, 0] = c * acc_h[:, 0] - s * acc_h[:, 2]
     acc_t[:, 1] = acc_h[:, 1]
     acc_t[:, 2] = s * acc_h[:, 0] + c * acc_h[:, 2]
-    # fingertip linear acceleration (r = 6 cm): tangential along x, centripetal along z
+    # fingertip linear acceleration of an IMU 6 cm out along x from the flexion axis: the
+    # specific force gains -r w^2 on x (centripetal) and -r a on z (tangential)
     r_m = 0.06
-    acc_t[:, 0] += r_m * np.radians(ddtheta) / 9.80665
-    acc_t[:, 2] += r_m * np.radians(dtheta) ** 2 / 9.80665
+    acc_t[:, 0] -= r_m * np.radians(dtheta) ** 2 / 9.80665
+    acc_t[:, 2] -= r_m * np.radians(ddtheta) / 9.80665
     lsb_g, lsb_dps = 2048.0, 32768 / 2000
     raw = {}
     for name, acc, gy in (("hand", acc_h, dpitch), ("tip", acc_t, dpitch + dtheta)):
@@ -201,63 +202,81 @@ def _ramp(x, lo, hi):
 
 
 def _float_reference(raw, cfg, hz):
-    """float64 implementation of fusion.py's finger equations (same thresholds, no fixed point)."""
+    """float64 implementation of fusion.py's finger equations (same thresholds, no fixed point):
+    lever-arm compensation of the previous sample, the weight dt / tau, trapezoid gyro, PI bias.
+    The start-up weights and the hinge accelerometer-bias learning are off in this comparison."""
     h, t = raw["hand"].astype(float), raw["tip"].astype(float)
     n = len(h)
     dt = 1.0 / hz
-    _lsb_g, lsb_dps = 2048.0, 32768 / 2000
-    beta_max = 1 - cfg["alpha_min"]
-    hx, hz_, tx, tz = (np.floor(v / 2) for v in (h[:, 0], h[:, 2], t[:, 0], t[:, 2]))  # the firmware's >> 1
-    acc = np.degrees(np.arctan2(hx * tz - hz_ * tx, hx * tx + hz_ * tz))
+    lsb_g, lsb_dps = 1024.0, 32768 / 2000  # the firmware halves the accelerometer words
+    hx, hz_, tx, ty, tz = (np.floor(v / 2) for v in (h[:, 0], h[:, 2], t[:, 0], t[:, 1], t[:, 2]))
+    hy = np.floor(h[:, 1] / 2)
     rate_raw = t[:, 4] - h[:, 4]
+    r_m, h_m = cfg["imu_distance_m"][1], cfg["imu_height_m"][1]
+    rad = math.pi / 180 / lsb_dps  # rad/s per LSB
+    w2 = (rate_raw * rad) ** 2
+    # central difference around each sample (the firmware's one-sample-late correction)
+    al = np.zeros(n)
+    al[1:-1] = (rate_raw[2:] - rate_raw[:-2]) * rad / (2 * dt)
+    k = lsb_g / 9.80665
+    xc = np.clip(tx + k * r_m * w2 - k * h_m * al, -16384, 16384)
+    zc = np.clip(tz + k * h_m * w2 + k * r_m * al, -16384, 16384)
+    acc = np.degrees(np.arctan2(hx * zc - hz_ * xc, hx * xc + hz_ * zc))
 
-    # As implemented, the magnitude and projection tests use acc // 8 (1/256 g).
-    def mag_rel(v):
-        v8 = np.floor(v[:, :3] / 8)
-        m2 = (v8**2).sum(axis=1) / 256.0**2
+    def mag_rel(x, y, z):
+        m2 = (np.floor(x / 4) ** 2 + np.floor(y / 4) ** 2 + np.floor(z / 4) ** 2) / 256.0**2
         d = np.abs(m2 - 1)
         return _ramp(d, (1 + cfg["acc_mag_tol_low_g"]) ** 2 - 1, (1 + cfg["acc_mag_tol_high_g"]) ** 2 - 1)
 
-    h8 = np.floor(h[:, :3] / 8)
-    proj = (h8[:, 0] ** 2 + h8[:, 2] ** 2) / 256.0**2
+    proj = (np.floor(hx / 4) ** 2 + np.floor(hz_ / 4) ** 2) / 256.0**2
     hg = h[:, 3:6]
-    hand_rate = np.abs(hg).max(axis=1)
-    hand_acc = np.abs(np.diff(hg, axis=0, prepend=np.zeros((1, 3)))).max(axis=1)
-    rate_acc = np.abs(np.diff(rate_raw, prepend=0.0))
-    per_step = lsb_dps * dt
-    motion = np.minimum.reduce(
+    hand = np.minimum.reduce(
         [
-            mag_rel(h),
-            mag_rel(t),
-            _ramp(np.abs(rate_raw), cfg["rate_low_dps"] * lsb_dps, cfg["rate_high_dps"] * lsb_dps),
-            _ramp(hand_rate, cfg["hand_rate_low_dps"] * lsb_dps, cfg["hand_rate_high_dps"] * lsb_dps),
-            _ramp(hand_acc, cfg["hand_accel_low_dps2"] * per_step, cfg["hand_accel_high_dps2"] * per_step),
-            _ramp(rate_acc, cfg["rate_accel_low_dps2"] * per_step, cfg["rate_accel_high_dps2"] * per_step),
+            mag_rel(hx, hy, hz_),
+            _ramp(np.abs(hg).max(axis=1), cfg["hand_rate_low_dps"] * lsb_dps, cfg["hand_rate_high_dps"] * lsb_dps),
+            _ramp(
+                np.abs(np.diff(hg, axis=0, prepend=np.zeros((1, 3)))).max(axis=1),
+                cfg["hand_accel_low_dps2"] * lsb_dps * dt,
+                cfg["hand_accel_high_dps2"] * lsb_dps * dt,
+            ),
         ]
     )
-    # the motion tests never go below the floor; the projection test can
-    rel = np.minimum(
-        np.maximum(motion, cfg["acc_weight_floor"]), 1 - _ramp(proj, cfg["proj_low_g"] ** 2, cfg["proj_high_g"] ** 2)
+    dw = np.zeros(n)
+    dw[1:-1] = np.abs(rate_raw[2:] - rate_raw[:-2])
+    tip1 = np.minimum(  # the first corrected sample has no rate change yet
+        mag_rel(xc, ty, zc), _ramp(np.abs(rate_raw), cfg["rate_low_dps"] * lsb_dps, cfg["rate_high_dps"] * lsb_dps)
     )
+    tip = np.minimum(
+        tip1, _ramp(dw, cfg["rate_accel_low_dps2"] * lsb_dps * 2 * dt, cfg["rate_accel_high_dps2"] * lsb_dps * 2 * dt)
+    )
+    proj_rel = 1 - _ramp(proj, cfg["proj_low_g"] ** 2, cfg["proj_high_g"] ** 2)
+    beta_max = dt / cfg["time_constant_s"]
     theta = np.empty(n)
-    th = 0.0
-    bias = 0.0  # deg/s, the adaptive filter's online estimate
+    th = math.degrees(math.atan2(hx[0] * tz[0] - hz_[0] * tx[0], hx[0] * tx[0] + hz_[0] * tz[0]))  # starts the filter
+    theta[0] = th
+    bias = 0.0  # deg/s, the online estimate
     ti = cfg["bias_time_constant_s"]
     db = round(cfg["gyro_deadband_dps"] * lsb_dps)
-    for i in range(n):
-        if abs(rate_raw[i] - math.floor(bias * lsb_dps)) > db:
-            pred = th + (rate_raw[i] / lsb_dps - bias) * dt
+    moving = False
+    for i in range(1, n):
+        j = i - 1  # the accelerometer sample this step corrects with
+        r = min(tip[j] if i > 1 else tip1[j], hand[i])
+        r = min(max(r, cfg["acc_weight_floor"]), proj_rel[j])
+        w = rate_raw[i]
+        if abs(w - math.floor(bias * lsb_dps)) > db:
+            wp = w if not moving else (w + rate_raw[i - 1]) / 2  # trapezoid
+            pred = th + (wp / lsb_dps - bias) * dt
+            moving = True
         else:
             pred = th
-        e = (acc[i] - pred + 180) % 360 - 180
-        corr = beta_max * rel[i] * e
+            moving = False
+        e = (acc[j] - th + 180) % 360 - 180
+        corr = beta_max * r * e
         th = pred + corr
-        if ti > 0 and rel[i] >= 1.0:  # learns only with every accelerometer test passed
+        if ti > 0:
             bias -= corr / ti
         theta[i] = th
-    k = cfg["moving_average_n"]
-    padded = np.concatenate([np.zeros(k - 1), theta])
-    return np.convolve(padded, np.ones(k) / k, mode="valid")
+    return theta
 
 
 def test_fixed_point_stays_within_the_stated_bound_of_float64_over_ten_minutes():
@@ -265,10 +284,14 @@ def test_fixed_point_stays_within_the_stated_bound_of_float64_over_ten_minutes()
     cfg = dict(DEFAULTS["fusion"])
     # the rest calibration (integer averaging of raw gyro words, no maths to compare)
     # is off here: the reference models the complementary filter only
-    cfg["rest_loops"] = 0
+    cfg["rest_s"] = 0.0
+    cfg["startup_s"] = 0.0
+    cfg["acc_bias_time_constant_s"] = 0.0
+    cfg["imu_distance_m"] = [0.0, 0.06, 0.06, 0.06, 0.06]  # the synthetic tip sits 6 cm out
+    cfg["imu_height_m"] = [0.0] * 5
     raw, truth, burst = _ten_minute_inputs(seed=7, hz=hz)
     ref = _float_reference(raw, cfg, hz)
-    fu = Fusion(cfg)
+    fu = Fusion(cfg, hz)
     imus = [_Imu() for _ in range(6)]
     for i in (1, 3, 4, 5):
         imus[i].ok = False  # only hand and index: the other fingers run the same code
@@ -283,11 +306,8 @@ def test_fixed_point_stays_within_the_stated_bound_of_float64_over_ten_minutes()
     err = np.abs(out - ref)
     print(f"fixed vs float64: max {err.max():.5f} deg, rms {np.sqrt(np.mean(err**2)):.5f} deg")
     assert err.max() < FIXED_VS_FLOAT_BOUND_DEG, f"max {err.max():.4f} deg at sample {err.argmax()}"
-    # and the run is meaningful: the filter tracks the true bend (outside the
-    # 2 Hz clench bursts, where the 6-sample moving average lags by design)
-    calm = ~burst
-    calm[:200] = False
-    assert np.sqrt(np.mean((out[calm] - truth[calm]) ** 2)) < 5.0  # no gyro-bias zeroing in this run
+    # and the run is meaningful: the filter tracks the true bend, the 2 Hz bursts included
+    assert np.sqrt(np.mean((out[200:] - truth[200:]) ** 2)) < 3.0  # no gyro-bias zeroing in this run
 
 
 @settings(max_examples=20)
@@ -295,7 +315,7 @@ def test_fixed_point_stays_within_the_stated_bound_of_float64_over_ten_minutes()
 def test_adaptive_filter_learns_a_constant_gyro_bias_and_settles_on_the_accelerometer(bias_lsb, acc):
     cfg = dict(DEFAULTS["fusion"])
     fu = Fusion(cfg)
-    f = F.CompFilter(fu.beta_max, fu.deadband, F.MODE_ADAPTIVE, fu.bias_k)
+    f = F.CompFilter(fu.beta_pt.value(10_000), fu.deadband, F.MODE_ADAPTIVE, fu.bias_k)
     for _ in range(8000):  # 80 s at 100 Hz, the glove held still
         f.update(bias_lsb, 10_000, acc, 32768)
     assert abs(f.theta - acc) <= 100  # 0.01 deg
