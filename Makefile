@@ -87,6 +87,7 @@ repl: $(STAMP)
 	$(BIN)/mpremote $(MPREMOTE_CONNECT) repl --escape-non-printable
 
 bench: $(STAMP) $(NPM_STAMP)
+	$(PY) -m pip install --quiet -e 'host[bench]'
 	@set -e; for b in tests/bench/bench_*.py; do echo "== $$b"; $(PY) $$b; done
 
 gen: $(STAMP)

@@ -513,7 +513,7 @@ def main(argv=None) -> int:
         ok &= stream(args.duration_s)
     if not args.skip_mp:
         ok &= mp_loop()
-    print("\n(%.0f s in all)" % (time.monotonic() - t0))
+    print("\n(%.0f s in all, %.0f s of CPU)" % (time.monotonic() - t0, time.process_time()))
     print("all targets met" if ok else "SOME TARGETS MISSED (see FAIL above)")
     return 0 if ok else 1
 
