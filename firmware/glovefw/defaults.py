@@ -110,12 +110,14 @@ DEFAULTS = {
         # rotation is pulled to pinch_rot_deg (per user: CALIBRATE step 3 sets it from
         # the pinched capture) with time constant pinch_anchor_s (0 = off); the error
         # found at each new contact, over the time since the last one, corrects the
-        # rotation-rate bias by pinch_bias_gain of it. Flat hand: a rest calibration
-        # with every bend within flat_bend_deg sets the rotation to 0 (the ZERO pose).
+        # rotation-rate bias by pinch_bias_gain of it. Flat hand (off by default): a rest
+        # calibration with every bend within flat_bend_deg sets the rotation to 0 (the ZERO
+        # pose); wrong whenever the thumb rests turned out with a flat hand (measured: a
+        # thumb held at 20 deg then read 14.8 deg RMS off), so only for users who never do.
         "pinch_rot_deg": 40.0,
         "pinch_anchor_s": 0.1,
         "pinch_bias_gain": 0.5,
-        "flat_anchor": True,
+        "flat_anchor": False,
         "flat_bend_deg": 10.0,
         # STATE thumb_rot_drift: grows by rot_drift_dps while nothing references the
         # rotation, shrinks with gravity, is pinch_rot_tol_deg after an anchor

@@ -310,8 +310,7 @@ class Fusion:
         if n == 0:
             self.rs_drot = 0
             self.rs_t = 0
-        else:
-            self.rs_t += dt_us if dt_us < 1000000 else 1000000
+        self.rs_t += dt_us if dt_us < 1000000 else 1000000  # each sample stands for its step
         self.rs_mask = mask
         n += 1
         if self.rs_t < self.rest_us and n < 32000:

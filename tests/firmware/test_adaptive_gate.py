@@ -25,7 +25,7 @@ def test_whole_hand_rotation_leans_on_the_gyro_and_the_accelerometer_returns_aft
     rig = Rig(Link(NullTx(), QueueRx()), motion=rotate_then_stop, seed=2, noise=Noise(), collect=False)
     rig.app.on_tick = None
     fu = rig.app.fusion
-    beta_max = fu.beta_max
+    beta_max = fu.beta_pt.value(10000)  # full weight of a 10 ms step: dt / time_constant_s
     floor = round(DEFAULTS["fusion"]["acc_weight_floor"] * beta_max)
     moving, after, bends = [], [], []
     now = 0

@@ -130,6 +130,6 @@ def test_a_flat_still_hand_anchors_the_thumb_rotation_to_zero():
         p.thumb_rot_deg = 30.0 * math.sin(math.pi * t / 4.0) if t < 4.0 else 0.0
 
     rec = Recording(flat_after_drift, 100, 8.0, seed=3)
-    states, anchors = _states(rec, {"fusion.rest_s": 1.0})
+    states, anchors = _states(rec, {"fusion.rest_s": 1.0, "fusion.flat_anchor": True})
     assert anchors[-1] >= 1
     assert abs(states[-1].thumb_rot_deg) <= 0.5 and states[-1].thumb_rot_drift_deg <= 2.5

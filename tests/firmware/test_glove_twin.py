@@ -93,13 +93,13 @@ def test_haptics_reach_the_pwms_and_the_watchdog_stops_them(twin_link):
 def test_config_commands_validate_and_apply(twin_link):
     twin, link = twin_link
     assert link.config_get("erm.watchdog_ms") == 200
-    assert link.config_set("fusion.alpha_min", 0.97) == 0.97
-    assert twin.rig.app.fusion.beta_max == round(0.03 * 32768)
+    assert link.config_set("fusion.time_constant_s", 0.4) == 0.4
+    assert abs(twin.rig.app.fusion.beta_pt.value(10000) - 0.025 * 32768) <= 2  # dt / tau
     with pytest.raises(CommandError, match="bad argument"):
-        link.config_set("fusion.alpha_min", 3)
+        link.config_set("fusion.time_constant_s", 0.001)
     with pytest.raises(CommandError, match="unknown key"):
         link.config_get("fusion.no_such_key")
-    assert link.config_get("fusion.alpha_min") == 0.97
+    assert link.config_get("fusion.time_constant_s") == 0.4
     link.config_save()
     link.config_set("loop_hz", 200)
     s0 = link.latest()

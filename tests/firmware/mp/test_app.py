@@ -91,6 +91,8 @@ def test_rest_calibration_iteration_allocates_nothing():
     # a still glove: every rest_s the window closes and the gyro biases are set
     rig, tx, rx = make(motion="rest", tx=NullTx())
     app = rig.app
+    app.cfg.set("fusion.flat_anchor", True)  # and a flat hand anchors the thumb rotation
+    app.apply_config()
     now = run(rig, 5, 0)
     clock = [now]
 
