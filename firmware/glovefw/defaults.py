@@ -94,8 +94,8 @@ DEFAULTS = {
         # while every test passes and the finger turns slower than acc_bias_rate_dps with an
         # angular acceleration below acc_bias_accel_dps2 (the compensation's residual)
         "acc_bias_time_constant_s": 2.0,
-        "acc_bias_rate_dps": 30.0,
-        "acc_bias_accel_dps2": 500.0,
+        "acc_bias_rate_dps": 60.0,
+        "acc_bias_accel_dps2": 1000.0,
         # online gyro-bias estimate (adaptive filter): the relative-rate bias
         # absorbs the accelerometer corrections with this time constant (s; 0 = off)
         "bias_time_constant_s": 10.0,
