@@ -10,7 +10,16 @@ from glovity.cli._args import float_vector, int_list
 from glovity.cli.hand import OBJECTS, _virtual_object
 
 
-MOTIONS = ("demo", "rest", "slow_flexion", "fast_flexion", "hand_rotation", "pinch")
+MOTIONS = (
+    "demo",
+    "rest",
+    "slow_flexion",
+    "fast_flexion",
+    "fast_flexion_continuous",
+    "hand_rotation",
+    "pinch",
+    "thumb_session",
+)
 
 
 def _twin_glove(args) -> int:
