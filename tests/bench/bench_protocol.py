@@ -36,7 +36,7 @@ class Rx:
         return self.b[self.i - 1]
 lk = L.Link(Sink(), Rx(b""))
 def enc():
-    lk.send_state(123456, 2100, 1, 63, 0, 4512, 6020, 7000, -150, 2500, -1200, 2500, 1650000, 0, 128, 3, 0, 255)
+    lk.send_state(123456, 2100, 1, 63, 0, 4512, 6020, 7000, -150, 2500, -1200, 2500, 1650000, 0, 128, 3, 0, 255, 250)
 hap = bytes.fromhex(HAPTICS)
 rx = Rx(hap * 4)
 lk2 = L.Link(Sink(), rx)

@@ -99,4 +99,4 @@ class FirmwareLinkGlove(Twin):
         t = (self.wrap_offset_us + int(self.n * self.tick_period_s * 1e6)) % (1 << 30)
         self.t_us = t
         bend = (self.n * 10) % 9000
-        self.link.send_state(t, 500, 0, 63, 0, bend, bend, bend, bend, 100, -100, 5000, 1650000, 0, 0, 0, 0, 0)
+        self.link.send_state(t, 500, 0, 63, 0, bend, bend, bend, bend, 100, -100, 5000, 1650000, 0, 0, 0, 0, 0, 150)
