@@ -53,7 +53,7 @@ DEFAULTS = {
     "fusion": {
         # complementary-filter time constant when the accelerometer is fully trusted:
         # its weight per step is dt / time_constant_s
-        "time_constant_s": 0.5,
+        "time_constant_s": 0.7,
         # start-up (boot, config change): the time constant falls from
         # startup_time_constant_s to time_constant_s over startup_s, and no bias is learnt
         "startup_s": 1.0,
@@ -94,11 +94,11 @@ DEFAULTS = {
         # while every test passes and the finger turns slower than acc_bias_rate_dps with an
         # angular acceleration below acc_bias_accel_dps2 (the compensation's residual)
         "acc_bias_time_constant_s": 2.0,
-        "acc_bias_rate_dps": 60.0,
-        "acc_bias_accel_dps2": 1000.0,
+        "acc_bias_rate_dps": 30.0,
+        "acc_bias_accel_dps2": 500.0,
         # online gyro-bias estimate (adaptive filter): the relative-rate bias
         # absorbs the accelerometer corrections with this time constant (s; 0 = off)
-        "bias_time_constant_s": 10.0,
+        "bias_time_constant_s": 5.0,
         # damping: relative rates within +-deadband are taken as 0 (deg/s)
         "gyro_deadband_dps": 0.5,
         # thumb rotation from gravity: trusted when the hand x component rotated into

@@ -14,6 +14,7 @@ import math
 
 import pytest
 
+from glovefw.defaults import DEFAULTS
 from glovefw.link import Link
 from glovefw_sim.fakes import BufferTx, QueueRx
 from glovefw_sim.handmodel import NO_NOISE, PINCH_THUMB_ROT_DEG, _smooth
@@ -54,11 +55,13 @@ def test_time_constant_is_in_seconds_so_100_and_200_hz_converge_alike():
     tau = {}
     for hz in (100, 200):
         rec = Recording(_jump, hz, 3.0, seed=1, noise=NO_NOISE)
-        out, _ = run_app(rec, {"fusion.startup_s": 0.0})
+        out, _ = run_app(rec, {"fusion.startup_s": 0.0, "fusion.bias_time_constant_s": 0.0})  # P only
         # time from the jump until the bend covers 1 - 1/e of it
         i = next(i for i in range(hz, len(out)) if out[i][0] >= 20.0 * (1 - math.exp(-1)))
         tau[hz] = i / hz - 1.0
-    assert abs(tau[100] - 0.5) <= 0.05 and abs(tau[200] - 0.5) <= 0.05, tau
+    want = DEFAULTS["fusion"]["time_constant_s"]
+    assert abs(tau[100] - want) <= 0.05 and abs(tau[200] - want) <= 0.05, tau
+    assert abs(tau[100] - tau[200]) <= 0.02, tau  # regression: per-step alpha halved it at 200 Hz
 
 
 def _bias_probe(app):
