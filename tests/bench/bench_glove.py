@@ -22,7 +22,7 @@
 4. The firmware loop on the MicroPython unix and 32-bit wasm ports: allocations and time.
 
 Needs imufusion (bench-only): `make bench` installs the `bench` extra of host/.
-Exits non-zero when a target is missed.
+The targets end in one targets.Report table; exits 1 when one is missed.
 
 usage: bench_glove.py [--seeds 3,5,11] [--motion-s 60] [--session-s 180] [--duration-s 30]
                       [--skip-ablations] [--skip-stream] [--skip-mp]
@@ -42,8 +42,10 @@ REPO = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(REPO / "firmware"))
 sys.path.insert(0, str(REPO / "tests" / "firmware"))
 sys.path.insert(0, str(REPO / "host" / "src"))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from glovefw.defaults import DEFAULTS  # noqa: E402
+from targets import Report  # noqa: E402
 from glovefw_sim.handmodel import NO_NOISE  # noqa: E402
 from glovefw_sim.traces import Recording, run_app  # noqa: E402
 
@@ -188,7 +190,7 @@ def _bias_probe(app):
 
 
 # -- 1. accuracy ---------------------------------------------------------------------
-def accuracy(seeds, motion_s, session_s):
+def accuracy(rep, seeds, motion_s, session_s):
     print(
         "== 1. bend accuracy, deg RMS from %.0f s after the motion starts; mean (worst) over seeds %s" % (SKIP_S, seeds)
     )
@@ -212,7 +214,6 @@ def accuracy(seeds, motion_s, session_s):
     )
     print(hdr)
     print("-" * len(hdr))
-    ok = True
     cold = []
     windup = []
     t_start = time.monotonic()
@@ -240,14 +241,14 @@ def accuracy(seeds, motion_s, session_s):
                 worst = {k: float(np.max(v)) for k, v in res.items()}
                 best_base = min(mean["fixed-alpha"], mean["imufusion"])
                 verdict = []
-                good = mean["ours"] < best_base
+                tag = "%s %d Hz %s" % (SHORT[cls], hz, "cold" if rest == 0 else "rest")
+                good = rep.check(tag + ": ours minus the best baseline", mean["ours"] - best_base, "<", 0.0, "deg")
                 verdict.append("beats" if good else "LOSES")
                 lim = TARGETS.get(cls)
                 if lim is not None:
-                    met = mean["ours"] <= lim
+                    met = rep.check(tag + ": ours " + metric(cls) + " RMS", mean["ours"], "<=", lim, "deg")
                     good &= met
                     verdict.append("target %s" % ("met" if met else "MISSED"))
-                ok &= good
                 print(
                     "%-14s %4d %-5s %-9s | %-13s %-13s %-13s | %5.2f %5.2f | %-7s %s"
                     % (
@@ -267,8 +268,13 @@ def accuracy(seeds, motion_s, session_s):
                 )
     # cold start: converged within 1 s (the second after it is no worse than the run), no wind-up
     worst_conv = max(cold, key=lambda c: c[3] - 1.5 * c[4] - 0.5)
-    conv_ok = all(c[3] <= 1.5 * c[4] + 0.5 for c in cold)
-    ok &= conv_ok
+    conv_ok = rep.check(
+        "cold start: worst (RMS 1..2 s) - (1.5 x RMS after + 0.5 deg)",
+        worst_conv[3] - 1.5 * worst_conv[4] - 0.5,
+        "<=",
+        0.0,
+        "deg",
+    )
     print(
         "target: cold start converged within 1 s (fingers RMS over 1..2 s <= 1.5 x the rest of the run + 0.5 deg): "
         "%s (worst %s %d Hz seed %d: %.2f vs %.2f deg)"
@@ -282,15 +288,13 @@ def accuracy(seeds, motion_s, session_s):
         )
     )
     w = max(windup, key=lambda x: x[3] - x[4])
-    wind_ok = all(x[3] <= x[4] + 0.25 for x in windup)
-    ok &= wind_ok
+    wind_ok = rep.check("cold start: worst bias error beyond the true bias", w[3] - w[4], "<=", 0.25, "deg/s")
     print(
         "target: no bias wind-up from a cold start (online relative-bias error never beyond the true bias + 0.25 deg/s): "
         "%s (worst %s %d Hz seed %d: error %.2f, true %.2f deg/s)"
         % ("PASS" if wind_ok else "FAIL", SHORT[w[0]], w[1], w[2], w[3], w[4])
     )
     print("   (section 1 took %.0f s)" % (time.monotonic() - t_start))
-    return ok
 
 
 # -- lever-arm fit (the measured default of fusion.imu_distance_m / imu_height_m) -----------
@@ -364,7 +368,7 @@ def ablations(seeds, motion_s):
 
 
 # -- 3. stream ---------------------------------------------------------------------------
-def stream(duration_s):
+def stream(rep, duration_s):
     from glovity.devices.glove.link import GloveLink, GloveLinkConfig
     from glovity.devices.glove.twin import GloveTwin
 
@@ -373,7 +377,6 @@ def stream(duration_s):
         "%-8s %10s %8s %7s %7s %6s %8s %9s"
         % ("loop_hz", "rate_hz", "states", "drops", "crc", "gaps", "missing", "overruns")
     )
-    ok = True
     for hz in (100, 200):
         with GloveTwin(motion="demo", loop_hz=hz) as twin:
             with GloveLink(GloveLinkConfig(port=twin.path)) as link:
@@ -399,8 +402,8 @@ def stream(duration_s):
                 drops = st["drops"] - st0["drops"]
                 crc = st["crc_errors"] - st0["crc_errors"]
                 gaps = st["gaps"] - st0["gaps"] + seen["gaps"]
-                good = drops == 0 and crc == 0 and gaps == 0 and abs(rate - hz) < 0.02 * hz
-                ok &= good
+                good = rep.check("stream %d Hz: drops + CRC errors + gaps" % hz, drops + crc + gaps, "==", 0)
+                good &= rep.check("stream %d Hz: rate error" % hz, abs(rate - hz) / hz, "<", 0.02)
                 print(
                     "%-8d %10.2f %8d %7d %7d %6d %8d %9d   %s"
                     % (
@@ -415,7 +418,6 @@ def stream(duration_s):
                         "PASS" if good else "FAIL",
                     )
                 )
-    return ok
 
 
 MP_SNIPPET = r"""
@@ -461,7 +463,7 @@ print("RESULT", N, alloc, locked_fail, spent // N)
 """
 
 
-def mp_loop():
+def mp_loop(rep):
     import tempfile
 
     import run_mp
@@ -469,23 +471,21 @@ def mp_loop():
     print("\n== 4. firmware loop iteration (sensors read from fakes, fusion, STATE frame)")
     print("%-8s %12s %16s %14s" % ("port", "iterations", "bytes allocated", "us/iteration"))
     lib = run_mp.compile_tree(Path(tempfile.mkdtemp()) / "lib")
-    ok = True
     for interp in ("unix", "wasm"):
         r = run_mp.run_code(MP_SNIPPET, interp, lib, timeout_s=300)
         line = [ln for ln in r.stdout.splitlines() if ln.startswith("RESULT")]
         if not line:
             print("%-8s failed: %s %s" % (interp, r.stdout[-500:], r.stderr[-500:]))
-            ok = False
+            rep.check("loop on %s: ran" % interp, None, "==", 1)
             continue
         _, n, alloc, fails, us = line[0].split()
-        good = int(alloc) == 0 and int(fails) == 0
-        ok &= good
+        good = rep.check("loop on %s: bytes allocated + heap_lock failures" % interp, int(alloc) + int(fails), "==", 0)
+        rep.figure("loop on %s: time per iteration" % interp, int(us), "us")
         print(
             "%-8s %12s %16s %14s   heap_lock failures %s   %s"
             % (interp, n, alloc, us, fails, "PASS" if good else "FAIL")
         )
     print("   (x86 host; the ESP32-S3 at 240 MHz is slower: time it on first hardware, UNCONFIRMED)")
-    return ok
 
 
 def main(argv=None) -> int:
@@ -505,17 +505,17 @@ def main(argv=None) -> int:
         return 2
     seeds = [int(x) for x in args.seeds.split(",")]
     t0 = time.monotonic()
-    ok = accuracy(seeds, args.motion_s, args.session_s)
+    rep = Report("glove: fusion targets, stream, loop")
+    accuracy(rep, seeds, args.motion_s, args.session_s)
     lever_fit()
     if not args.skip_ablations:
         ablations(seeds, args.motion_s)
     if not args.skip_stream:
-        ok &= stream(args.duration_s)
+        stream(rep, args.duration_s)
     if not args.skip_mp:
-        ok &= mp_loop()
+        mp_loop(rep)
     print("\n(%.0f s in all, %.0f s of CPU)" % (time.monotonic() - t0, time.process_time()))
-    print("all targets met" if ok else "SOME TARGETS MISSED (see FAIL above)")
-    return 0 if ok else 1
+    return rep.finish()
 
 
 if __name__ == "__main__":
