@@ -295,7 +295,7 @@ def _valid_configs(rng: random.Random) -> list[bytes]:
         c = Config()
         for key, val in (
             ("loop_hz", rng.choice((50, 100, 200))),
-            ("fusion.alpha_min", round(rng.uniform(0.9, 0.99), 3)),
+            ("fusion.time_constant_s", round(rng.uniform(0.2, 2.0), 3)),
             ("hall.h_low_uv", rng.randrange(1_500_000, 1_800_000)),
             ("erm.gain.2", round(rng.uniform(0, 2), 2)),
             ("glove_id", "glove-%d" % rng.randrange(1000)),

@@ -100,17 +100,17 @@ def test_calibrate_twin_runs_the_real_command_and_saves_the_span_the_poses_produ
 
 
 def test_config_value_that_is_not_json_is_one_line_exit_2_before_touching_the_glove(capsys):
-    rc = main(["glove", "config", "fusion.alpha_min", "notjson", "--port", "/dev/glovity-no-such-glove"])
+    rc = main(["glove", "config", "fusion.time_constant_s", "notjson", "--port", "/dev/glovity-no-such-glove"])
     err = capsys.readouterr().err
     assert rc == 2 and len(err.strip().splitlines()) == 1
-    assert "glove config fusion.alpha_min: value 'notjson' is not JSON" in err
+    assert "glove config fusion.time_constant_s: value 'notjson' is not JSON" in err
 
 
 def test_config_value_the_glove_refuses_is_exit_2_with_its_reason(capsys):
     rc = main(["glove", "config", "fusion.bias_time_constant_s", "1e-320", "--twin"])
     err = capsys.readouterr().err
     assert rc == 2 and "refused CONFIG_SET fusion.bias_time_constant_s=1e-320: bad argument" in err
-    assert "cannot derive" in err
+    assert "must be 0 (off) or 1..1000 s" in err  # the glove's own reason
     assert main(["glove", "config", "fusion.nope", "1", "--twin"]) == 2
     assert "unknown key fusion.nope" in capsys.readouterr().err
 

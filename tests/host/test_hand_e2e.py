@@ -99,7 +99,10 @@ def test_calibration_captured_from_the_glove_twin_round_trips_through_its_file()
                     return False
                 want = [*pose["bends_deg"], pose["thumb_bend_deg"]]
                 got = [*st.bend_deg, st.thumb_bend_deg]
-                return max(abs(a - b) for a, b in zip(want, got)) < 3.0
+                # the Hall reading too: the fusion now follows the 0.3 s ramp closely (no moving
+                # average), so the bends can settle before the magnet reaches the sensor
+                touching = pose["pinch_mm"] == 0.0
+                return max(abs(a - b) for a, b in zip(want, got)) < 3.0 and (st.pinch >= 0.999) == touching
 
             def before_step(step, text):
                 glove_twin.set_pose(**poses[step])

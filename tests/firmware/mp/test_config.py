@@ -141,14 +141,14 @@ def test_one_bad_key_costs_only_that_key_and_is_reported_by_name(tmp="cfg_mixed.
     saved = {
         "loop_hz": 5000,
         "hall": {"h_low_uv": 1700123, "h_high_uv": 2100456, "oversample": "many"},
-        "fusion": {"bias_time_constant_s": 1e-320, "alpha_min": 0.9, "bogus": 1},
+        "fusion": {"bias_time_constant_s": 1e-320, "time_constant_s": 0.9, "bogus": 1},
         "erm": {"gain": [1.0, 0.5, 1.0, 1.0, 1.0]},
     }
     _write(tmp, json.dumps(saved))
     c = Config(tmp)
     assert c.load()
     assert c.get("hall.h_low_uv") == 1700123 and c.get("hall.h_high_uv") == 2100456  # calibration kept
-    assert c.get("fusion.alpha_min") == 0.9 and c.get("erm.gain.1") == 0.5
+    assert c.get("fusion.time_constant_s") == 0.9 and c.get("erm.gain.1") == 0.5
     assert c.get("loop_hz") == DEFAULTS["loop_hz"]
     assert c.get("hall.oversample") == DEFAULTS["hall"]["oversample"]
     assert c.get("fusion.bias_time_constant_s") == DEFAULTS["fusion"]["bias_time_constant_s"]
