@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 
 from glovity.config import from_mapping
-from glovity.devices.forearm import bus as busmod
 from glovity.devices.forearm import calibration as calib
 from glovity.devices.forearm import xl330
-from glovity.devices.forearm.bus import Forearm, ForearmConfig, ForearmHardwareError, check_latency_timer
+from glovity.devices.forearm.bus import Forearm, ForearmConfig, ForearmHardwareError, min_watchdog_ms
+from glovity.devices.usb import check_latency_timer
 from glovity.devices.forearm.twin import ForearmTwin
 from glovity.errors import ConfigError, DeviceError
 
@@ -41,9 +41,17 @@ def twin():
 def make(twin, clock=None, calibration=None, **kw):
     kw.setdefault("neutral_settle_s", 0.3)
     kw.setdefault("rx_timeout_floor_ms", PATIENT_MS)
+    kw.setdefault("bus_watchdog_ms", min_watchdog_ms(kw["rx_timeout_floor_ms"]))
     cfg = ForearmConfig(port=twin.path, **kw)
     cal = calibration or calib.default_calibration(IDS, "test")
     return Forearm(cfg, calibration=cal, clock=clock or FakeClock())
+
+
+def prime(fa, clock):
+    """Run through the start ramp (ramp_s >= 0.1 s is enforced) with a long time step, so the next
+    command is shaped by neither the ramp nor the slew limit."""
+    fa.set_angles_deg(fa.commanded_deg)
+    clock.t += 11.0
 
 
 def goals(twin):
@@ -99,8 +107,8 @@ def test_torque_on_holds_the_present_position(twin):
 
 def test_commands_are_clamped_to_the_calibrated_range_and_nan_means_neutral(twin):
     clock = FakeClock()
-    with make(twin, clock, ramp_s=0.0, slew_deg_per_s=1e6) as fa:
-        clock.t += 1.0
+    with make(twin, clock) as fa:
+        prime(fa, clock)
         sent = fa.set_angles_deg([0.0, 400.0, float("nan"), 195.0])
         assert np.allclose(sent, [150.0, 210.0, 180.0, 195.0])
         assert goals_reach(twin, sent)
@@ -108,7 +116,9 @@ def test_commands_are_clamped_to_the_calibrated_range_and_nan_means_neutral(twin
 
 def test_slew_limit_bounds_the_step_per_elapsed_time(twin):
     clock = FakeClock()
-    with make(twin, clock, ramp_s=0.0, slew_deg_per_s=100.0) as fa:
+    with make(twin, clock, ramp_s=0.1, slew_deg_per_s=100.0) as fa:
+        prime(fa, clock)
+        fa.set_angles_deg(START_DEG)
         clock.t += 0.01
         sent = fa.set_angles_deg([200.0] * 4)
         assert np.allclose(sent, np.array(START_DEG) + 1.0, atol=PULSE_DEG)
@@ -120,7 +130,7 @@ def test_slew_limit_bounds_the_step_per_elapsed_time(twin):
 
 def test_first_command_ramps_from_the_present_position(twin):
     clock = FakeClock()
-    with make(twin, clock, ramp_s=1.0, slew_deg_per_s=1e6) as fa:
+    with make(twin, clock, ramp_s=1.0, slew_deg_per_s=720.0) as fa:
         start = np.array(START_DEG)
         assert np.allclose(fa.set_angles_deg([200.0] * 4), start, atol=PULSE_DEG)  # t = 0 into the ramp
         clock.t += 0.5
@@ -138,9 +148,9 @@ def test_first_command_ramps_from_the_present_position(twin):
 
 def test_close_goes_to_neutral_then_turns_torque_off_and_is_idempotent(twin):
     clock = FakeClock()
-    fa = make(twin, clock, ramp_s=0.0, slew_deg_per_s=1e6)
+    fa = make(twin, clock)
     fa.connect()
-    clock.t += 1.0
+    prime(fa, clock)
     fa.set_angles_deg([200.0, 160.0, 200.0, 160.0])
     fa.close()
     assert np.allclose(goals(twin), 180.0, atol=PULSE_DEG)
@@ -154,8 +164,8 @@ def test_close_goes_to_neutral_then_turns_torque_off_and_is_idempotent(twin):
 def test_an_exception_or_ctrl_c_inside_the_context_leaves_neutral_and_torque_off(twin, exc):
     clock = FakeClock()
     with pytest.raises(exc):
-        with make(twin, clock, ramp_s=0.0, slew_deg_per_s=1e6) as fa:
-            clock.t += 1.0
+        with make(twin, clock) as fa:
+            prime(fa, clock)
             fa.set_angles_deg([205.0] * 4)
             raise exc()
     assert np.allclose(goals(twin), 180.0, atol=PULSE_DEG)
@@ -220,19 +230,23 @@ def test_latency_timer_check_reads_sysfs_and_gives_the_exact_fix(tmp_path, monke
     d = tmp_path / "ttyUSB7"
     d.mkdir()
     (d / "latency_timer").write_text("16\n")
-    monkeypatch.setattr(busmod, "SYSFS_USB_SERIAL", tmp_path)
-    msg = check_latency_timer("/dev/ttyUSB7")
-    assert f"echo 1 | sudo tee {d / 'latency_timer'}" in msg and "16 ms" in msg
+    msg = check_latency_timer("/dev/ttyUSB7", 1, "forearm", sysfs_root=tmp_path)
+    assert f"echo 1 | sudo tee {d / 'latency_timer'}" in msg and "16 ms" in msg and msg.startswith("forearm:")
     (d / "latency_timer").write_text("1\n")
-    assert check_latency_timer("/dev/ttyUSB7") is None
-    assert check_latency_timer("/dev/pts/9") is None  # a pty has no latency timer: skipped quietly
+    assert check_latency_timer("/dev/ttyUSB7", 1, "forearm", sysfs_root=tmp_path) is None
+    # a pty has no latency timer: skipped quietly
+    assert check_latency_timer("/dev/pts/9", 1, "forearm", sysfs_root=tmp_path) is None
 
 
 def test_saved_calibration_is_loaded_by_device_id(twin):
     cal = calib.ForearmCalibration("rig-7", [calib.ServoCalibration(i, 170.0, 150.0, 190.0) for i in IDS])
     path = calib.save(cal)
     assert path.name == "rig-7.json"
-    fa = Forearm(ForearmConfig(port=twin.path, device_id="rig-7", neutral_settle_s=0.2, rx_timeout_floor_ms=PATIENT_MS))
+    fa = Forearm(
+        ForearmConfig(
+            port=twin.path, device_id="rig-7", neutral_settle_s=0.2, rx_timeout_floor_ms=PATIENT_MS, bus_watchdog_ms=500
+        )
+    )
     with fa:
         assert np.allclose(fa.min_deg, 150.0) and np.allclose(fa.max_deg, 190.0)
         assert np.allclose(fa.neutral_deg, 170.0)
@@ -384,3 +398,51 @@ def test_a_port_that_does_not_exist_fails_connect_naming_the_port_and_the_fix(tm
     port = str(tmp_path / "ttyUSB-nope")
     with pytest.raises(DeviceError, match="cannot open .*ttyUSB-nope.*dialout"):
         Forearm(ForearmConfig(port=port)).connect()
+
+
+def _replay_port_handler(sdk):
+    class ReplayPortHandler(sdk.PortHandler):
+        """The bytes that arrive after each request, from a queue; an empty queue is an instant timeout."""
+
+        def __init__(self):
+            super().__init__("replay")
+            self.is_open, self.baudrate, self.tx_time_per_byte = True, 1_000_000, 0.01
+            self.replies: list[bytes] = []
+            self._rx = b""
+
+        def clearPort(self):  # noqa: N802
+            pass
+
+        def writePort(self, packet):  # noqa: N802
+            self._rx += self.replies.pop(0) if self.replies else b""
+            return len(packet)
+
+        def readPort(self, length):  # noqa: N802
+            out, self._rx = self._rx[:length], self._rx[length:]
+            return out
+
+        def isPacketTimeout(self):  # noqa: N802
+            return not self._rx
+
+    return ReplayPortHandler()
+
+
+def test_a_late_reply_of_another_read_never_passes_for_the_hardware_error_read():
+    """Regression: a late 1-byte reply of the Bus Watchdog read (value 5) was taken as Hardware Error Status
+    0x05 (input voltage + overheating) by the next read and turned every servo off. The reads of a status
+    cycle have distinct reply lengths, and a hardware error is confirmed before it is acted on."""
+    import dynamixel_sdk as sdk
+
+    from glovity.devices.forearm import protocol2 as p2
+
+    fa = Forearm(ForearmConfig(port="replay"), calibration=calib.default_calibration(IDS, "test"))
+    ph = _replay_port_handler(sdk)
+    fa.attach(ph, sdk.PacketHandler(2.0), sdk)
+    late_watchdog = p2.build_fast_sync_read_status([(0, sid, bytes([5])) for sid in IDS])
+    ph.replies = [late_watchdog]
+    assert fa.read_status() is None  # refused: the hardware-error read returns 2 bytes per servo
+    assert fa.hardware_fault is None and fa.status_read_failures == 1
+    # a 2-byte reply that claims an error is asked again; a servo that then reads 0 is not shut down
+    claims = p2.build_fast_sync_read_status([(0, sid, bytes([0, 5 if sid == 2 else 0])) for sid in IDS])
+    ph.replies = [claims, p2.build_status(2, 0, bytes([0]))]
+    assert fa.read_status() is None and fa.hardware_fault is None

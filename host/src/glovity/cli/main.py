@@ -11,7 +11,7 @@ from collections.abc import Callable
 
 from glovity import __version__
 from glovity.cli._args import allow_negative_vectors
-from glovity.errors import GlovityError
+from glovity.errors import ConfigError, GlovityError
 
 NOUN_HELP = {
     "glove": "the haptic glove: monitor, calibrate, haptics test",
@@ -21,6 +21,7 @@ NOUN_HELP = {
     "hand": "the Inspire RH56 dexterous hand: retargeting and haptics",
     "arm": "the UR5e arm and wrist tracking",
     "record": "recording demonstrations",
+    "dataset": "recorded demonstrations: info, plot, export to LeRobot",
 }
 
 
@@ -91,6 +92,9 @@ def main(argv: list[str] | None = None) -> int:
         rc = func(args)
     except KeyboardInterrupt:
         return 130
+    except ConfigError as exc:  # bad input (an argument or a config value): exit 2, as the conventions say
+        print(f"glovity: error: {exc}", file=sys.stderr)
+        return 2
     except GlovityError as exc:
         print(f"glovity: error: {exc}", file=sys.stderr)
         return 1

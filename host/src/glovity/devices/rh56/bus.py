@@ -391,6 +391,10 @@ class HandBus:
         """Called on the bus thread after every good force read."""
         self._listeners.append(fn)
 
+    def remove_listener(self, fn: Callable[[HandFeedback], None]) -> None:
+        if fn in self._listeners:
+            self._listeners.remove(fn)
+
     # -- reading (any thread) -----------------------------------------------------
     def feedback(self) -> HandFeedback:
         snap = self.hand.health.snapshot()
