@@ -104,6 +104,7 @@ repl: $(STAMP)
 	@port=$(GLOVE_PORT) && $(BIN)/mpremote connect "$$port" $(MPREMOTE_OPTS) repl --escape-non-printable
 
 bench: $(STAMP) $(NPM_STAMP)
+	$(PY) -m pip install --quiet -e 'host[bench]'
 	@set -e; for b in tests/bench/bench_*.py; do echo "== $$b"; $(PY) $$b; done
 
 # lerobot 0.4.4 is installed without its pins (torch < 2.11 would be a multi-GB download here),

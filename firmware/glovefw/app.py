@@ -76,6 +76,8 @@ class App:
         self.cal_sum = 0
         self.cal_open = None
         self.cal_pinched = None
+        self.cal_rot_sum = 0  # thumb rotation during the pinched capture (pinch anchor)
+        self.cal_rot = None
         self.loop_us = 0
         self.st = selftest.Result()
         self.stable_loops = -1  # loops after which cfg.boot_ok() is called (-1: not armed)
@@ -98,12 +100,13 @@ class App:
         self.period_us = d.period_us
         self.wd_us = d.wd_us
         f = c["fusion"]
-        if f != self._fusion_cfg:
+        key = (f, c["loop_hz"])  # windows in seconds become loop counts at the loop rate
+        if key != self._fusion_cfg:
             if self.fusion is None:
-                self.fusion = Fusion(f)
+                self.fusion = Fusion(f, c["loop_hz"])
             else:
-                self.fusion.configure(f)
-            self._fusion_cfg = dict(f)
+                self.fusion.configure(f, c["loop_hz"])
+            self._fusion_cfg = (deep_copy(f), c["loop_hz"])
         if d.imu_key != self._imu_cfg:
             buses = self.hw.buses
             nobus = NoBus()
@@ -177,7 +180,7 @@ class App:
         hall.read()
         pinch = self.pinch.update(hall.uv)
         fu = self.fusion
-        fu.update(self.imus, dt)
+        fu.update(self.imus, dt, pinch)  # a Hall contact anchors the thumb rotation
         link = self.link
         for _ in range(_MAX_CMDS_PER_LOOP):
             t = link.poll()
@@ -227,6 +230,7 @@ class App:
             d[2] >> 8,
             d[3] >> 8,
             d[4] >> 8,
+            _cd(fu.thumb_drift_e4),
         )
         self.loops += 1
 
@@ -325,16 +329,19 @@ class App:
             self.cal_left = 0
             self.cal_seq = -1
             self.cal_open = self.cal_pinched = None
+            self.fusion.anchoring = True
             link.send_ack(mt, seq, OK, 0)
         elif step == wire.CAL_OPEN or step == wire.CAL_PINCHED:
             if self.cal_left > 0:
                 link.send_ack(mt, seq, wire.RESULT_BUSY, 0)
                 return
             n = self.cfg.data["hall"]["cal_samples"]
+            self.fusion.anchoring = False  # the pinched capture measures the pinch rotation: no anchor
             self.cal_step = step
             self.cal_n = n
             self.cal_left = n
             self.cal_sum = 0
+            self.cal_rot_sum = 0
             self.cal_seq = seq
         elif step == wire.CAL_APPLY:
             if self.cal_left > 0:
@@ -352,15 +359,18 @@ class App:
             try:
                 self.cfg.set("hall.h_low_uv", lo)
                 self.cfg.set("hall.h_high_uv", hi)
+                if self.cal_rot is not None:  # the thumb rotation at contact anchors it later
+                    self.cfg.set("fusion.pinch_rot_deg", self.cal_rot)
             except ConfigError:
                 self.cfg.data = before  # both thresholds or neither
                 link.send_ack(mt, seq, FAILED, 0)
                 return
             self.apply_config()
+            self.fusion.anchoring = True
             link.send_log(
                 20,
-                "hall calibrated: open %d uV, pinched %d uV -> h_low_uv=%d h_high_uv=%d "
-                "(CONFIG_SAVE to keep)" % (o, p, lo, hi),
+                "hall calibrated: open %d uV, pinched %d uV -> h_low_uv=%d h_high_uv=%d, "
+                "pinch_rot_deg=%s (CONFIG_SAVE to keep)" % (o, p, lo, hi, self.cfg.data["fusion"]["pinch_rot_deg"]),
             )
             link.send_ack(mt, seq, OK, hi)
         else:
@@ -368,6 +378,7 @@ class App:
 
     def _cal_sample(self, uv):
         self.cal_sum += uv
+        self.cal_rot_sum += self.fusion.thumb_rot_e4
         self.cal_left -= 1
         if self.cal_left == 0:
             n = self.cal_n
@@ -376,6 +387,8 @@ class App:
                 self.cal_open = mean
             else:
                 self.cal_pinched = mean
+                r = self.cal_rot_sum / n / F.DEG_E4  # float: outside the streaming path
+                self.cal_rot = -90.0 if r < -90 else (90.0 if r > 90 else round(r, 2))
             self.link.send_ack(wire.MSG_CALIBRATE, self.cal_seq, OK, mean)
             self.cal_seq = -1
 

@@ -18,6 +18,7 @@ def test_monitor_json_prints_one_decoded_state_per_line(capsys):
     first = lines[-1]
     assert set(first["bend_deg"]) == {"index", "middle", "ring", "little"}
     assert all(first["imu_ok"].values())
+    assert 0.0 <= first["thumb_rot_drift_deg"] <= 180.0  # STATE's thumb_rot_drift, decoded
 
 
 class _Terminal(io.StringIO):
@@ -39,6 +40,7 @@ def test_monitor_table_shows_state_and_link_stats_and_clears_the_screen_only_on_
     assert "\x1b[H\x1b[2J" in tty.getvalue()  # refreshing screen on a terminal
     assert "\x1b" not in pipe.getvalue() and "rate" in pipe.getvalue()  # plain tables into a pipe or a log
     assert "rate" in table and "pinch" in table and "hand:ok" in table and port in table
+    assert "drift <=" in table  # the thumb-rotation drift bound from STATE
     assert stats["drops"] == 0 and stats["interrupted"] is False
 
 
@@ -108,7 +110,7 @@ def test_calibrate_twin_runs_the_real_command_and_saves_the_span_the_poses_produ
 
 
 def test_config_value_that_is_not_json_is_one_line_exit_2_before_touching_the_glove(capsys):
-    rc = main(["glove", "config", "fusion.alpha_min", "notjson", "--port", "/dev/glovity-no-such-glove"])
+    rc = main(["glove", "config", "fusion.time_constant_s", "notjson", "--port", "/dev/glovity-no-such-glove"])
     err = capsys.readouterr().err
     assert rc == 2 and len(err.strip().splitlines()) == 1
     assert "value: 'notjson' is not a JSON value" in err and "strings in quotes" in err
@@ -118,7 +120,7 @@ def test_config_value_the_glove_refuses_is_exit_2_with_its_reason(capsys):
     rc = main(["glove", "config", "fusion.bias_time_constant_s", "1e-320", "--twin"])
     err = capsys.readouterr().err
     assert rc == 2 and "refused CONFIG_SET fusion.bias_time_constant_s=1e-320: bad argument" in err
-    assert "cannot derive" in err
+    assert "must be 0 (off) or 1..1000 s" in err  # the glove's own reason
     assert main(["glove", "config", "fusion.nope", "1", "--twin"]) == 2
     assert "unknown key fusion.nope" in capsys.readouterr().err
 

@@ -60,16 +60,20 @@ def test_dotted_get_and_set_with_list_index():
     assert c.get("imus.2.addr") == 87
     c.set_text("erm.gain.1=0.5")
     assert c.get("erm.gain") == [1.0, 0.5, 1.0, 1.0, 1.0]
-    assert c.get_text("fusion.moving_average_n") == "fusion.moving_average_n=6"
+    assert c.get_text("fusion.imu_distance_m.1") == "fusion.imu_distance_m.1=0.045"
+    c.set_text("fusion.imu_distance_m.1=0.05")
+    assert c.get("fusion.imu_distance_m") == [0.045, 0.05, 0.05, 0.048, 0.039]
 
 
 def test_invalid_values_are_refused_and_config_unchanged():
     c = Config()
     before = c.get_text("fusion")
-    assert _code(c.set_text, "fusion.alpha_min=1.5") == BAD_ARGUMENT
-    assert _code(c.set_text, 'fusion.alpha_min="x"') == BAD_ARGUMENT
-    assert _code(c.set_text, "fusion.alpha_min=") == BAD_ARGUMENT
-    assert _code(c.set_text, "fusion.zero_samples=1.5") == BAD_ARGUMENT
+    assert _code(c.set_text, "fusion.time_constant_s=0.001") == BAD_ARGUMENT  # below 0.02 s
+    assert _code(c.set_text, 'fusion.time_constant_s="x"') == BAD_ARGUMENT
+    assert _code(c.set_text, "fusion.time_constant_s=") == BAD_ARGUMENT
+    assert _code(c.set_text, "fusion.imu_distance_m.0=0.5") == BAD_ARGUMENT  # lever products must fit
+    assert _code(c.set_text, "fusion.flat_anchor=1") == BAD_ARGUMENT  # true/false
+    assert _code(c.set_text, "fusion.moving_average_s=1") == BAD_ARGUMENT
     assert _code(c.set_text, "fusion.rate_high_dps=1") == BAD_ARGUMENT  # below rate_low_dps
     assert _code(c.set_text, "imus.3.addr=81") == BAD_ARGUMENT  # clashes with the thumb IMU
     assert _code(c.set_text, "pins.hall.gpio=2") == BAD_ARGUMENT  # GPIO used twice
@@ -137,14 +141,14 @@ def test_one_bad_key_costs_only_that_key_and_is_reported_by_name(tmp="cfg_mixed.
     saved = {
         "loop_hz": 5000,
         "hall": {"h_low_uv": 1700123, "h_high_uv": 2100456, "oversample": "many"},
-        "fusion": {"bias_time_constant_s": 1e-320, "alpha_min": 0.9, "bogus": 1},
+        "fusion": {"bias_time_constant_s": 1e-320, "time_constant_s": 0.9, "bogus": 1},
         "erm": {"gain": [1.0, 0.5, 1.0, 1.0, 1.0]},
     }
     _write(tmp, json.dumps(saved))
     c = Config(tmp)
     assert c.load()
     assert c.get("hall.h_low_uv") == 1700123 and c.get("hall.h_high_uv") == 2100456  # calibration kept
-    assert c.get("fusion.alpha_min") == 0.9 and c.get("erm.gain.1") == 0.5
+    assert c.get("fusion.time_constant_s") == 0.9 and c.get("erm.gain.1") == 0.5
     assert c.get("loop_hz") == DEFAULTS["loop_hz"]
     assert c.get("hall.oversample") == DEFAULTS["hall"]["oversample"]
     assert c.get("fusion.bias_time_constant_s") == DEFAULTS["fusion"]["bias_time_constant_s"]

@@ -11,7 +11,16 @@ from glovity.cli.ft import WRENCH, add_payload_sim
 from glovity.cli.wrench import SERVO_IDS
 
 
-MOTIONS = ("demo", "rest", "slow_flexion", "fast_flexion", "hand_rotation", "pinch")
+MOTIONS = (
+    "demo",
+    "rest",
+    "slow_flexion",
+    "fast_flexion",
+    "fast_flexion_continuous",
+    "hand_rotation",
+    "pinch",
+    "thumb_session",
+)
 
 
 def _twin_glove(args) -> int:
