@@ -116,30 +116,12 @@ def register(cli) -> None:
     p.add_argument("--serial", type=A.text(64), help="vive: the tracker's serial number")
     p.add_argument("--name", type=A.text(64), help="survive: libsurvive's object name")
     p.add_argument("--config", type=A.existing_file, help="arm config JSON/TOML")
-    p.add_argument(
-        "--step-m",
-        type=A.number(0.005, 0.2, "m"),
-        default=0.05,
-        help="station distance from the start, 0.005..0.2 m (default 0.05 m)",
-    )
-    p.add_argument(
-        "--samples", type=A.integer(1, 1000), default=20, help="tracker samples averaged per station (default 20)"
-    )
-    p.add_argument(
-        "--speed-m-s",
-        type=A.number(0.001, 0.25, "m/s", lo_open=False),
-        default=0.05,
-        help="TCP speed between stations, up to 0.25 m/s (default 0.05 m/s)",
-    )
-    p.add_argument(
-        "--seed", type=A.integer(0, 2**32 - 1), default=1, help="--twin: seed of the simulated alignment and noise"
-    )
-    p.add_argument(
-        "--noise-m",
-        type=A.number(0.0, 0.01, "m"),
-        default=0.0002,
-        help="--twin: tracker position noise (default 0.2 mm)",
-    )
+    step, speed, noise = A.number(0.005, 0.2, "m"), A.number(0.001, 0.25, "m/s"), A.number(0.0, 0.01, "m")
+    p.add_argument("--step-m", type=step, default=0.05, help="station distance from the start (default 0.05 m)")
+    p.add_argument("--samples", type=A.integer(1, 1000), default=20, help="tracker samples per station (default 20)")
+    p.add_argument("--speed-m-s", type=speed, default=0.05, help="TCP speed between stations (default 0.05 m/s)")
+    p.add_argument("--seed", type=A.integer(0, 2**32 - 1), default=1, help="--twin: seed of the alignment and noise")
+    p.add_argument("--noise-m", type=noise, default=0.0002, help="--twin: tracker position noise (default 0.2 mm)")
     A.add_yes(p, "do not ask before moving a real arm")
     p.add_argument("--no-save", action="store_true", help="do not save the result")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
