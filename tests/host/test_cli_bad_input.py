@@ -32,7 +32,7 @@ BAD_INPUTS = [
     (["glove", "haptics-test", "--twin", "--duty", "5"], None, 2, ["--duty", "5 is out of range", "(allowed: 0..1)"]),
     (["glove", "haptics-test", "--twin", "--duty", "-1"], None, 2, ["--duty", "-1 is out of range", "0..1"]),
     # safety switched off by a range
-    (["wrench", "calibrate", "--yes", "--half-range-deg", "500"], None, 2, ["--half-range-deg", "500", "2..90 deg"]),
+    (["wrench", "calibrate", "--yes", "--half-range-deg", "500"], None, 2, ["--half-range-deg", "500", "1..90 deg"]),
     # tracebacks that were: twin constructors and flags that fill a config
     (["twin", "glove", "--loop-hz", "0"], None, 2, ["--loop-hz", "0 is out of range", "10..200 Hz"]),
     (["twin", "forearm", "--baud", "5"], None, 2, ["--baud", "5 is not allowed", "1000000", "4000000"]),

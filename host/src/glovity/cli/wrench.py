@@ -564,9 +564,9 @@ def register(cli) -> None:
     )
     p.add_argument(
         "--half-range-deg",
-        type=A.number(2.0, 90.0, "deg"),
+        type=A.number(1.0, 90.0, "deg"),
         default=30.0,
-        help="with --yes: the safe range each side of neutral, 2..90 deg (default 30)",
+        help="with --yes: the safe range each side of neutral, 1..90 deg (default 30)",
     )
     add_rx_timeout(p)
     p.add_argument("--json", action="store_true", help="print the result as JSON")
