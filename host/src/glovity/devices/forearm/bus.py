@@ -121,6 +121,10 @@ class ForearmConfig:
     # Floor of the SDK's reply timeout (ms). None keeps the SDK's own (about 34 ms: 2 x its
     # 16 ms LATENCY_TIMER + 2 ms + wire time); raise it on a loaded host or a slow adapter.
     rx_timeout_floor_ms: float | None = bounded(None, 1.0, 5000.0, "ms")
+    # Host-death guardian (guardian.py): a separate process, started before torque goes on, that turns torque
+    # off when this program dies without close() (SIGKILL included); the watchdog alone leaves them holding.
+    guardian: bool = True
+    guardian_timeout_s: float = bounded(2.0, 0.1, 30.0, "s")  # how long it keeps trying after the death
 
     def validate(self) -> None:
         check_fields(self)
@@ -459,6 +463,8 @@ class Forearm:
         self._stop = threading.Event()
         self._next_reconnect = 0.0
         self._last_reconnect_error = ""
+        self._guardian = None  # guardian.Guardian while torque may be on
+        self._guardian_checked = 0.0
         self._stats_lock = threading.Lock()
         self._stats = {
             "sync_writes": 0,
@@ -517,6 +523,7 @@ class Forearm:
             self._setup(enable_torque)
         except BaseException:
             self._release_quietly()
+            self._dismiss_guardian()
             self._close_port()
             raise
         self.connected = True
@@ -657,6 +664,8 @@ class Forearm:
         self._failures_in_row = 0
         if not enable_torque:
             return
+        # The guardian first, so that no moment with torque on is left without it.
+        self._start_guardian()
         # Torque on holds the present position; the first command ramps from there.
         for sid in ids:
             self._write(sid, xl330.ADDR_TORQUE_ENABLE, 1, 1)
@@ -667,6 +676,62 @@ class Forearm:
         self._last_cmd_t = self._clock()
         self._ramp_t0 = None
         self._send(self._cmd_deg)
+
+    # -- host-death guardian ---------------------------------------------------
+    @property
+    def guardian_pid(self) -> int | None:
+        """PID of the guardian process while it runs (None: off, or not started)."""
+        g = self._guardian
+        return g.pid if g is not None and g.alive else None
+
+    def _start_guardian(self) -> None:
+        cfg = self.config
+        if not cfg.guardian or (self._guardian is not None and self._guardian.alive):
+            return
+        from glovity.devices.forearm.guardian import Guardian
+
+        g = Guardian(self.port, cfg.baud, cfg.servo_ids, cfg.guardian_timeout_s, cfg.rx_timeout_floor_ms)
+        try:
+            pid = g.start()
+        except OSError as exc:
+            raise DeviceError(
+                f"{self._where()}: could not start the host-death guardian ({exc}); torque stays off. Without it "
+                "the servos would keep pressing if this program died. Fix the cause, or set guardian: false in "
+                "the forearm config to run on the Bus Watchdog alone"
+            ) from exc
+        self._guardian = g
+        self._guardian_checked = time.monotonic()
+        log.debug("%s: host-death guardian started (PID %d)", self._where(), pid)
+
+    def _check_guardian(self) -> None:
+        """Keeper: a guardian that died (someone killed it) is restarted while torque is on, and said once."""
+        g = self._guardian
+        now = time.monotonic()
+        if g is None or now - self._guardian_checked < 0.5:
+            return
+        self._guardian_checked = now
+        if g.alive or not self.torque_on:
+            return
+        log.warning(
+            "%s: the host-death guardian (PID %s) exited (code %s) while torque is on; starting a new one",
+            self._where(),
+            g.pid,
+            g.returncode,
+        )
+        self._guardian = None
+        try:
+            with self._lock:
+                self._start_guardian()
+        except DeviceError as exc:
+            self.health.fault(str(exc))
+
+    def _dismiss_guardian(self) -> None:
+        """Clean close: tell the guardian to exit without touching the bus (while we still hold the port)."""
+        g, self._guardian = self._guardian, None
+        if g is not None:
+            code = g.dismiss()
+            if code not in (0, None):
+                log.warning("%s: the host-death guardian exited with code %s", self._where(), code)
 
     def _arm_watchdog(self) -> None:
         """Bus Watchdog on every servo, checked by reading it back (a servo that does not arm is an error)."""
@@ -1125,6 +1190,7 @@ class Forearm:
         period = min(cfg.keepalive_s / 2.0, 0.02)
         while not self._stop.wait(period):
             try:
+                self._check_guardian()
                 if self.connected:
                     if self.torque_on and time.monotonic() - self._last_tx_mono >= cfg.keepalive_s:
                         # no command went out lately (stale FT stream, paused path): keep the watchdog fed
@@ -1297,6 +1363,8 @@ class Forearm:
             self._keeper.join(timeout=2.0)
         self._keeper = None
         if self._ph is None:
+            # close() is the program's own word that it is done with the forearm: the guardian is for deaths
+            self._dismiss_guardian()
             if self.health.state is LinkState.LOST and self.safe_error is None:
                 self.safe_error = ForearmSafeError(
                     f"forearm on {self.port}: lost and not back, so neutral and torque off could not be "
@@ -1312,6 +1380,7 @@ class Forearm:
             log.error("%s: leaving safe failed: %s", self._where(), exc)
         finally:
             with self._lock:
+                self._dismiss_guardian()  # before the port goes: the guardian can never take the bus after us
                 self._close_port()
                 self.connected = False
             if self.health.state not in (LinkState.LOST, LinkState.FAULT):
