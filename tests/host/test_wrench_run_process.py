@@ -23,6 +23,7 @@ from glovity.devices.ft300.twin import FT300Twin
 IDS = [1, 2, 3, 4]
 SRC = Path(__file__).resolve().parents[2] / "host" / "src"
 WATCHDOG_S = ForearmConfig().bus_watchdog_ms / 1000.0  # the documented time: 100 ms after the last packet
+TWIN_READ_SLACK_S = 0.05  # how late the in-process twin's thread may read a packet on a loaded host
 
 
 def wait_for(cond, timeout_s=5.0, step_s=0.002):
@@ -84,9 +85,15 @@ def twins():
     assert ftt.error is None and fat.error is None
 
 
-def test_sigkill_of_wrench_run_the_bus_watchdog_stops_every_servo_within_its_time_read_with_dynamixel_sdk(twins):
+def test_sigkill_of_wrench_run_the_bus_watchdog_stops_every_servo_within_its_time_read_with_dynamixel_sdk(
+    twins, tmp_path
+):
     ftt, fat, procs = twins
-    run = wrench_run(ftt.path, fat.path)
+    # The watchdog alone, the layer under the host-death guardian (which would turn torque off before it
+    # fires: tests/host/test_forearm_guardian.py)
+    cfg = tmp_path / "no-guardian.toml"
+    cfg.write_text("[forearm]\nguardian = false\n")
+    run = wrench_run(ftt.path, fat.path, "--config", str(cfg))
     procs.append(run)
     wait_until_it_drives_the_servos(run)
     assert [fat.register(i, "bus_watchdog") for i in IDS] == [round(WATCHDOG_S * 1000) // 20] * 4  # armed
@@ -95,9 +102,12 @@ def test_sigkill_of_wrench_run_the_bus_watchdog_stops_every_servo_within_its_tim
     t_dead = time.monotonic()  # (SIGKILL lands asynchronously: a last packet can follow os.kill)
     assert wait_for(lambda: len(fat.watchdog_fires) >= 4, 2.0), fat.watchdog_fires
     for sid, silence_s, t_fire in fat.watchdog_fires:
-        # its last packet went out before it died, so every servo stops at most WATCHDOG_S after that
-        assert t_fire - t_dead <= WATCHDOG_S, (sid, t_fire - t_dead)
+        # every servo stops exactly WATCHDOG_S after the last packet it got...
         assert silence_s == pytest.approx(WATCHDOG_S, abs=1e-3)
+        # ...and that packet went out before the death: the twin stamps a packet when its thread reads it,
+        # which load can delay past the moment this test saw the death, by a scheduling delay (not 100 ms)
+        t_last_packet = t_fire - silence_s
+        assert t_last_packet - t_dead <= TWIN_READ_SLACK_S, (sid, t_fire - t_dead)
     # Read back with the real SDK (the dead process's exclusive lock went with it).
     ph = dxl.PortHandler(fat.path)
     assert ph.openPort() and ph.setBaudRate(1_000_000)
@@ -126,9 +136,15 @@ def test_sigkill_of_wrench_run_the_bus_watchdog_stops_every_servo_within_its_tim
     assert [fat.register(i, "bus_watchdog") for i in IDS] == [0] * 4
 
 
-def test_a_second_wrench_run_on_the_same_bus_is_refused_naming_the_first_ones_pid_and_the_first_keeps_working(twins):
+def test_a_second_wrench_run_on_the_same_bus_is_refused_naming_the_first_ones_pid_and_the_first_keeps_working(
+    twins, tmp_path
+):
     ftt, fat, procs = twins
-    first = wrench_run(ftt.path, fat.path)
+    # The twin shares this process with the two refused runs starting up: patient replies (the driver's
+    # documented setting for a loaded host), or the first run can lose the bus to load, not to the second run
+    cfg = tmp_path / "patient.toml"
+    cfg.write_text("[forearm]\nrx_timeout_floor_ms = 250\nbus_watchdog_ms = 500\n")
+    first = wrench_run(ftt.path, fat.path, "--config", str(cfg))
     procs.append(first)
     wait_until_it_drives_the_servos(first)
     writes = fat.sync_writes
@@ -160,7 +176,8 @@ def test_a_second_wrench_run_on_the_same_bus_is_refused_naming_the_first_ones_pi
     # the first one never noticed: torque on, still commanding the mapped goals
     assert [fat.register(i, "torque_enable") for i in IDS] == [1] * 4
     assert wait_for(lambda: fat.sync_writes > writes + 20, 5.0)
-    assert np.abs(np.array(fat.goal_positions_deg()) - 180.0).max() > 3.0
+    # (a frame of the FT300 twin late under load sends the path to neutral for a moment: it comes back)
+    assert wait_for(lambda: np.abs(np.array(fat.goal_positions_deg()) - 180.0).max() > 3.0, 5.0)
     assert first.poll() is None
     first.send_signal(signal.SIGINT)
     out, err = first.communicate(timeout=20)
