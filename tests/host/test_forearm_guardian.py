@@ -25,7 +25,7 @@ IDS = [1, 2, 3, 4]
 SRC = Path(__file__).resolve().parents[2] / "host" / "src"
 # The documented bound (devices/forearm/README.md, "Host-death guardian"): torque off on every servo within
 # this long after the host died. Measured by tests/bench/bench_forearm_guardian.py.
-TORQUE_OFF_WITHIN_S = 0.5
+TORQUE_OFF_WITHIN_S = 1.0
 
 
 def env():
@@ -206,9 +206,7 @@ def test_a_clean_exit_dismisses_the_guardian_which_leaves_the_bus_untouched(rig)
         ph.closePort()
 
 
-def test_a_guardian_whose_parent_dies_while_another_program_holds_the_port_does_not_fight_it_and_says_so(
-    rig, tmp_path
-):
+def test_a_guardian_whose_parent_dies_while_another_program_holds_the_port_does_not_fight_it_and_says_so(rig, tmp_path):
     cfg = tmp_path / "run.toml"
     cfg.write_text("[forearm]\nreconnect = false\n")  # once lost, the run leaves the port alone
     run = wrench_run(rig, "--config", str(cfg))

@@ -261,6 +261,7 @@ class _Run:
     def open_bus(self, deadline: float):
         """(sdk, port handler) opened exclusively once the dead parent's lock is gone, or the exit code when
         someone else holds the port or it cannot be opened (said in the log)."""
+        from glovity.devices.ports import lock_holders
         from glovity.errors import DeviceBusy
 
         sdk, ph = self.port_handler()
@@ -271,7 +272,9 @@ class _Run:
                     break
                 why = "the port did not open"
             except DeviceBusy as exc:
-                others = [(pid, cmd) for pid, cmd in exc.holders if pid != self.args.parent_pid]
+                # Only the lock's owner counts (/proc/locks), never "has it open": a twin keeps its own end of
+                # a pty open, and the lock can be between owners for a moment (then we try again).
+                others = [(pid, cmd) for pid, cmd in lock_holders(self.args.port) if pid != self.args.parent_pid]
                 if others:
                     who = "; ".join(f"PID {pid} ({cmd})" for pid, cmd in others)
                     self.event(
@@ -408,4 +411,9 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    code = main()
+    try:
+        sys.stderr.flush()
+    except OSError:
+        pass
+    os._exit(code)  # the log is written and the port closed: skip the interpreter's teardown
