@@ -54,13 +54,19 @@ def serve_twin(*argv) -> tuple[subprocess.Popen, dict]:
 
 
 @pytest.fixture
-def rig():
+def rig(tmp_path):
     procs = []
     fa_twin, fa_info = serve_twin("forearm", "--return-delay-time", "0")
     procs.append(fa_twin)
     ft_twin, ft_info = serve_twin("ft300", "--wrench", "6,0,0,0,0,0")
     procs.append(ft_twin)
-    yield {"forearm": fa_info["port"], "ft300": ft_info["port"], "forearm_twin": fa_twin, "procs": procs}
+    yield {
+        "forearm": fa_info["port"],
+        "ft300": ft_info["port"],
+        "forearm_twin": fa_twin,
+        "procs": procs,
+        "tmp": tmp_path,
+    }
     for p in reversed(procs):
         if p.poll() is None:
             try:
@@ -75,10 +81,17 @@ def rig():
                 p.wait(timeout=10)
 
 
-def wrench_run(rig, *extra) -> subprocess.Popen:
+# The forearm settings for a twin in another process on a loaded host (devices/forearm/README.md): patient
+# replies, and a watchdog that one late reply does not trip.
+PATIENT = "[forearm]\nrx_timeout_floor_ms = 250\nbus_watchdog_ms = 500\n"
+
+
+def wrench_run(rig, *extra, forearm_config: str = "") -> subprocess.Popen:
+    cfg = Path(rig["tmp"]) / f"run-{len(rig['procs'])}.toml"
+    cfg.write_text(PATIENT + forearm_config)
     proc = subprocess.Popen(
         [sys.executable, "-m", "glovity", "wrench", "run", "--ft-port", rig["ft300"], "--forearm-port"]
-        + [rig["forearm"], "--json", "--print-hz", "20", *extra],
+        + [rig["forearm"], "--json", "--print-hz", "20", "--config", str(cfg), *extra],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
@@ -206,10 +219,8 @@ def test_a_clean_exit_dismisses_the_guardian_which_leaves_the_bus_untouched(rig)
         ph.closePort()
 
 
-def test_a_guardian_whose_parent_dies_while_another_program_holds_the_port_does_not_fight_it_and_says_so(rig, tmp_path):
-    cfg = tmp_path / "run.toml"
-    cfg.write_text("[forearm]\nreconnect = false\n")  # once lost, the run leaves the port alone
-    run = wrench_run(rig, "--config", str(cfg))
+def test_a_guardian_whose_parent_dies_while_another_program_holds_the_port_does_not_fight_it_and_says_so(rig):
+    run = wrench_run(rig, forearm_config="reconnect = false\n")  # once lost, the run leaves the port alone
     wait_until_it_drives_the_servos(run)
     gpid = guardian_of(run.pid)
     # The daisy chain goes silent (the twin process stops): the run loses the forearm and closes its port...
@@ -223,8 +234,8 @@ def test_a_guardian_whose_parent_dies_while_another_program_holds_the_port_does_
         assert holder.setBaudRate(1_000_000)
         pk = dxl.PacketHandler(2.0)
         for sid in IDS:  # (the resumed twin first works through what the run sent while it was stopped)
-            assert wait_for(lambda: _write_ok(pk, holder, sid, xl330.ADDR_BUS_WATCHDOG, 0), 10.0)
-            assert wait_for(lambda: _write_ok(pk, holder, sid, xl330.ADDR_TORQUE_ENABLE, 1), 10.0)
+            assert wait_for(lambda s=sid: _write_ok(pk, holder, s, xl330.ADDR_BUS_WATCHDOG, 0), 10.0)
+            assert wait_for(lambda s=sid: _write_ok(pk, holder, s, xl330.ADDR_TORQUE_ENABLE, 1), 10.0)
         assert read_torque(holder) == [1] * 4
         os.kill(run.pid, signal.SIGKILL)
         run.wait(timeout=10)
