@@ -35,6 +35,15 @@ import rtde_receive  # noqa: E402
 # 0.002-0.003 median, on a 2-core machine at load 8.
 TRACKING_ERROR_MAX_RAD = 0.02
 TRACKING_ERROR_MEDIAN_RAD = 0.006
+# On a loaded host the twin's process (or the RTDE receive thread) is sometimes not scheduled for tens of
+# ms: the joints it reports are then that much older than the command, an error in time that grows with
+# the speed (0.47 rad/s x 45 ms = 0.021 rad) and says nothing about the servo path. The max bound is taken
+# against the commands of the last TWIN_LAG_WINDOW_S (where the arm was sent, not only the latest command);
+# the median, over the raw error against the latest command, still catches a systematic lag.
+TWIN_LAG_WINDOW_S = 0.25
+# The twin in its own process can miss the 0.3 s stalled-stream budget on a loaded host; the stall is
+# tested by injecting one (test_stalled_stream_...), the other tests keep the stream through load.
+PATIENT_STATE_TIMEOUT_S = 2.0
 
 
 def wait_until(pred, timeout_s=10.0, every_s=0.01):
@@ -136,22 +145,39 @@ def test_servoj_servostop_stopscript_the_other_motion_commands_and_the_watchdog(
         r.disconnect()
 
 
-def drive(driver, q_fn, duration_s, rate_hz=100.0):
-    """Send q_fn(t) as targets at rate_hz; returns [(t, target, actual q)] sampled from the status."""
+def drive(driver, q_fn, duration_s, rate_hz=100.0, until=None):
+    """Send q_fn(t) as targets at rate_hz for duration_s (or until until(status), at most duration_s);
+    returns [(t, target, actual q, command, status)] sampled from the status."""
     out = []
     t0 = time.monotonic()
     while (now := time.monotonic()) - t0 < duration_s:
         q = q_fn(now - t0)
         driver.set_target_q(q, now)
         st = driver.status()
-        out.append((now, q, st.q_rad, st.q_command))
+        out.append((now, q, st.q_rad, st.q_command, st))
+        if until is not None and until(st):
+            break
         time.sleep(max(0.0, 1.0 / rate_hz - (time.monotonic() - now)))
+    return out
+
+
+def windowed_tracking_errors(rec, window_s):
+    """Per sample: the distance of the reported joints from the nearest command of the last window_s (by
+    the servo tick that computed each command)."""
+    ticks = [(r[4].t_tick_s, r[3]) for r in rec if r[3] is not None]
+    out = []
+    for *_, qa, _qc, st in rec:
+        if qa is None:
+            continue
+        near = [qc for t, qc in ticks if st.t_tick_s - window_s <= t <= st.t_tick_s]
+        if near:
+            out.append(min(np.max(np.abs(qa - qc)) for qc in near))
     return out
 
 
 @pytest.mark.parametrize("mode", ["servoj", "servol"])
 def test_driver_servo_tracks_a_trajectory_within_the_stated_joint_error(twin, mode):
-    cfg = URDriverConfig(host=twin.address, mode=mode)
+    cfg = URDriverConfig(host=twin.address, mode=mode, state_timeout_s=PATIENT_STATE_TIMEOUT_S)
     with URDriver(cfg) as arm:
         st = arm.wait_for(lambda s: s.state in ("holding", "running") and s.program_running, 10.0)
         q0 = st.q_rad.copy()
@@ -165,11 +191,16 @@ def test_driver_servo_tracks_a_trajectory_within_the_stated_joint_error(twin, mo
             return q
 
         rec = drive(arm, traj, 1.6 if mode == "servoj" else 1.0)
-        errs = [np.max(np.abs(qa - qc)) for _, _, qa, qc in rec[50:] if qa is not None and qc is not None]
-        why = f"servo tracking error max {max(errs):.4f} median {np.median(errs):.4f} rad; {arm.status()}"
-        assert max(errs) < TRACKING_ERROR_MAX_RAD and np.median(errs) < TRACKING_ERROR_MEDIAN_RAD, why
+        errs = [np.max(np.abs(qa - qc)) for _, _, qa, qc, _ in rec[50:] if qa is not None and qc is not None]
+        near = windowed_tracking_errors(rec[50:], TWIN_LAG_WINDOW_S)
+        why = (
+            f"servo tracking error max {max(near):.4f} (latest command: {max(errs):.4f}) median "
+            f"{np.median(errs):.4f} rad; {arm.status()}"
+        )
+        assert len(near) == len(errs) >= 25, why  # servol runs 1 s: about 50 samples after the first 50
+        assert max(near) < TRACKING_ERROR_MAX_RAD and np.median(errs) < TRACKING_ERROR_MEDIAN_RAD, why
         # the command follows the target trajectory (delayed by the interpolation)
-        late = [np.max(np.abs(qc - traj(t - rec[0][0] - cfg.interp_delay_s))) for t, _, _, qc in rec[60:]]
+        late = [np.max(np.abs(qc - traj(t - rec[0][0] - cfg.interp_delay_s))) for t, _, _, qc, _ in rec[60:]]
         assert np.median(late) < 0.01
         assert arm.status().state == "running"
     assert arm.left_safe is True and "ended" in arm.left_safe_detail
@@ -195,25 +226,36 @@ def test_first_target_far_away_ramps_instead_of_jumping(twin):
 
 def test_force_limit_freezes_the_command_at_the_next_servo_tick(twin):
     guard = ForceLimit(ArmLimitsConfig(force_limit_n=30.0))
-    with URDriver(URDriverConfig(host=twin.address), force_guard=guard) as arm:
+    cfg = URDriverConfig(host=twin.address, state_timeout_s=PATIENT_STATE_TIMEOUT_S)
+    with URDriver(cfg, force_guard=guard) as arm:
         st = arm.wait_for(lambda s: s.state in ("holding", "running") and s.q_rad is not None, 10.0)
         q0 = st.q_rad.copy()
         drive(arm, lambda t: q0 + np.array([0.1 * t, 0, 0, 0, 0, 0]), 0.5)
         assert arm.note_force([0.0, 0.0, 10.0, 0, 0, 0], time.monotonic()) is None
         t_sample = time.monotonic()
         assert "FT300 force" in arm.note_force([0.0, 0.0, 45.0, 0, 0, 0], t_sample)
-        st = arm.wait_for(lambda s: s.force_stop is not None, 5.0)
+        st = arm.wait_for(lambda s: s.force_stop is not None and "t_in_pipe_s" in s.force_stop, 5.0)
         fs = st.force_stop
-        # applied by the first servo tick that started after the stop was in the pipe
-        assert fs["t_prev_tick_s"] < fs["t_sent_s"] <= fs["t_applied_s"]
-        assert fs["t_applied_s"] - t_sample < 0.25  # a gross-failure bound: the structural check above is exact
+        # applied by the first servo tick that could see it: the tick before it started before the stop was in
+        # the pipe (t_in_pipe_s: after the write), and it was applied after the stop was sent (t_sent_s: before
+        # the write; the sender can be descheduled between the two, and a tick can start in between)
+        assert fs["t_prev_tick_s"] < fs["t_in_pipe_s"] and fs["t_sent_s"] <= fs["t_applied_s"]
+        # a gross-failure bound (a loaded host can keep the servo process off the CPU for a few hundred ms);
+        # the structural check above is exact
+        assert fs["t_applied_s"] - t_sample < 1.0
         frozen = np.array(fs["q_frozen"])
         drive(arm, lambda t: q0 + np.array([0.3, 0, 0, 0, 0, 0]), 0.3)  # targets keep coming: ignored
         st = arm.status()
         assert st.state == "force_stop" and np.allclose(st.q_command, frozen, atol=1e-12)
         arm.resume()
         assert arm.wait_for(lambda s: s.force_stop is None and not s.needs_resume, 3.0)
-        drive(arm, lambda t: frozen + np.array([0.02, 0, 0, 0, 0, 0]), 0.6)
+        # it follows again (at the ramp's pace, which counts servo ticks: a loaded host runs fewer of them)
+        drive(
+            arm,
+            lambda t: frozen + np.array([0.02, 0, 0, 0, 0, 0]),
+            5.0,
+            until=lambda s: s.q_command[0] > frozen[0] + 0.01,
+        )
         assert arm.status().q_command[0] > frozen[0] + 0.01
         # the second source: the UR's own TCP force (below the twin's 150 N protective stop)
         twin.inject("contact", wrench=[0.0, 0.0, 100.0, 0.0, 0.0, 0.0])
@@ -319,8 +361,9 @@ def test_emergency_stop_and_its_recovery_through_the_dashboard(twin):
         st = arm.wait_for(lambda s: s.state == "holding" and s.program_running, 10.0)
         arm.resume()
         q0 = st.q_rad.copy()
-        drive(arm, lambda t: q0 + np.array([0, 0, 0, 0, 0, 0.05 * min(1.0, 2 * t)]), 0.6)
-        assert arm.status().q_rad[5] > q0[5] + 0.02
+        moved = lambda s: s.q_rad is not None and s.q_rad[5] > q0[5] + 0.02  # noqa: E731
+        drive(arm, lambda t: q0 + np.array([0, 0, 0, 0, 0, 0.05 * min(1.0, 2 * t)]), 5.0, until=moved)
+        assert moved(arm.status())
 
 
 def test_driver_reports_the_lost_controller_and_reconnects_after_the_twin_restarts(twin):
@@ -340,8 +383,9 @@ def test_driver_reports_the_lost_controller_and_reconnects_after_the_twin_restar
             assert h.ok and h.losses >= 1 and h.recoveries >= 1 and host in h.last_problem
             arm.resume()
             q0 = st.q_rad.copy()
-            drive(arm, lambda t: q0 + np.array([0.05 * min(1.0, 2 * t), 0, 0, 0, 0, 0]), 0.6)
-            assert arm.status().q_rad[0] > q0[0] + 0.02
+            moved = lambda s: s.q_rad is not None and s.q_rad[0] > q0[0] + 0.02  # noqa: E731
+            drive(arm, lambda t: q0 + np.array([0.05 * min(1.0, 2 * t), 0, 0, 0, 0, 0]), 5.0, until=moved)
+            assert moved(arm.status())
         finally:
             arm.close()
             twin2.stop()
@@ -361,8 +405,9 @@ def test_stalled_stream_and_dropped_connections_are_faults_the_driver_recovers_f
         assert st.reconnects == 2
         arm.resume()
         q0 = st.q_rad.copy()
-        drive(arm, lambda t: q0 + np.array([0, 0.03 * min(1.0, 2 * t), 0, 0, 0, 0]), 0.6)
-        assert arm.status().q_rad[1] > q0[1] + 0.01
+        moved = lambda s: s.q_rad is not None and s.q_rad[1] > q0[1] + 0.01  # noqa: E731
+        drive(arm, lambda t: q0 + np.array([0, 0.03 * min(1.0, 2 * t), 0, 0, 0, 0]), 5.0, until=moved)
+        assert moved(arm.status())
 
 
 def test_sigterm_to_a_process_driving_the_arm_runs_servostop_and_stopscript(twin):

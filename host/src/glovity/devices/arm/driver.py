@@ -280,8 +280,9 @@ class URDriver:
             return None
         reason = self.guard.check(np.asarray(wrench_ft, dtype=float), None, t_s)
         if reason is not None and self._force_latched is None:
-            self._force_latched = {"reason": reason, "t_sample_s": t_s}
-            self._send(("force_stop", reason, float(t_s), time.monotonic()), stamp_sent=True)
+            latched = {"reason": reason, "t_sample_s": float(t_s)}
+            self._force_latched = latched
+            latched["t_in_pipe_s"] = self._send(("force_stop", reason, float(t_s), time.monotonic()), stamp_sent=True)
             log.warning("UR5e at %s: force limit: %s", self.config.host, reason)
         return reason
 
@@ -355,18 +356,22 @@ class URDriver:
             h.closed()
 
     # -- the supervisor ---------------------------------------------------------------
-    def _send(self, msg, stamp_sent: bool = False) -> None:
+    def _send(self, msg, stamp_sent: bool = False) -> float | None:
+        """Send to the servo process; returns the time the message was in the pipe (after the write), None
+        when it could not be sent. With stamp_sent the message carries the time just before the write:
+        the two bracket the write (this thread can be descheduled between stamping and writing, and the
+        servo loop can start a tick in between, which must not count as having missed the message)."""
         child = self._child
         if child is None:
-            return
+            return None
         with self._send_lock:
             try:
                 if stamp_sent:
-                    # the time the message is in the pipe: the servo loop's next tick sees it
                     msg = (*msg[:3], time.monotonic())
                 child.conn.send(msg)
             except (OSError, ValueError, BrokenPipeError):
-                pass
+                return None
+            return time.monotonic()
 
     def _probe(self) -> str | None:
         ports = (30004, 29999, 30003) if self.control else (30004,)
@@ -418,7 +423,7 @@ class URDriver:
             runtime_state=d.get("runtime_state", 0),
             needs_resume=bool(d.get("needs_resume", False)) or state in ("lost", "connecting"),
             hold_reason=d.get("hold_reason"),
-            force_stop=d.get("force_stop"),
+            force_stop=self._with_pipe_time(d.get("force_stop")),
             fault=fault,
             controller_time_s=d.get("controller_time_s", -1.0),
             reconnects=max(self._reconnects, 0),
@@ -426,6 +431,16 @@ class URDriver:
             late_ticks=d.get("late_ticks", 0),
             t_tick_s=d.get("t_tick_s", 0.0),
         )
+
+    def _with_pipe_time(self, fs: dict | None) -> dict | None:
+        """The servo process's force-stop record, plus `t_in_pipe_s` (when our stop message was in the pipe,
+        known only here) once it is, for a stop this driver sent."""
+        latched = self._force_latched
+        if fs is None or latched is None or latched.get("t_in_pipe_s") is None:
+            return fs
+        if fs.get("t_sample_s") != latched["t_sample_s"]:
+            return fs
+        return {**fs, "t_in_pipe_s": latched["t_in_pipe_s"]}
 
     def _drain(self, child: _Child) -> None:
         try:
