@@ -24,6 +24,7 @@ class PoseSample:
     quat_wxyz: np.ndarray  # (4,), unit norm
     valid: bool = True  # the source reports tracking OK
     seq: int = 0  # count of samples since connect
+    clutch: bool | None = None  # the operator's clutch input where the source has one (remote.py); None: none
 
 
 class PoseSource(Protocol):

@@ -93,7 +93,9 @@ class PoseSourceBase:
             log.exception("%s: polling failed", self.name)
 
     # -- publishing and reading -------------------------------------------------------------
-    def publish(self, position_m, quat_wxyz, valid: bool = True, t_s: float | None = None) -> PoseSample:
+    def publish(
+        self, position_m, quat_wxyz, valid: bool = True, t_s: float | None = None, clutch: bool | None = None
+    ) -> PoseSample:
         q = np.asarray(quat_wxyz, dtype=float).reshape(4)
         n = float(np.linalg.norm(q))
         if not valid or not np.isfinite(n) or n < 1e-9:
@@ -105,7 +107,7 @@ class PoseSourceBase:
         if not np.isfinite(p).all():
             valid = False
         self._seq += 1
-        s = PoseSample(time.monotonic() if t_s is None else t_s, p, q, bool(valid), self._seq)
+        s = PoseSample(time.monotonic() if t_s is None else t_s, p, q, bool(valid), self._seq, clutch)
         if not s.valid:
             self.invalid_samples += 1
         with self._cond:
