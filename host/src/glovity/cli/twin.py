@@ -86,24 +86,41 @@ def _twin_ur(args) -> int:
 
 
 def _twin_world(args) -> int:
+    from glovity.errors import ConfigError
     from glovity.world.host import WorldTwinConfig, serve_world
 
-    cfg = WorldTwinConfig(
-        task=args.task,
-        seed=args.seed,
-        address=args.address,
-        ft_noise_force_n=args.ft_noise_force_n,
-        ft_noise_torque_nm=args.ft_noise_torque_nm,
-    )
+    devices = tuple(d.strip() for d in args.devices.split(",") if d.strip())
+    try:
+        cfg = WorldTwinConfig(
+            task=args.task,
+            seed=args.seed,
+            address=args.address,
+            ft_noise_force_n=args.ft_noise_force_n,
+            ft_noise_torque_nm=args.ft_noise_torque_nm,
+            devices=devices,
+            glove_loop_hz=args.glove_loop_hz,
+            operator=None if args.operator == "none" else args.operator,
+            feedback=args.feedback == "on",
+            operator_start=args.operator_start,
+            arm_start=args.arm_start,
+            channels_dir=args.channels_dir,
+        )
+        cfg.validate()
+    except ConfigError as exc:
+        print(f"glovity: error: twin world: {exc}", file=sys.stderr)
+        return 2
     return serve_world(cfg, status_period_s=args.status_s, duration_s=args.duration_s)
 
 
 WORLD_EPILOG = """\
-Prints one JSON line: {"device": "world", "task", "seed", "address", "physics_hz",
-"ur": {...ports...}, "ft300": {"port": ...}, "rh56": {"port": ...}}, then a status line
-({"event": "status", "physics": {"real_time_factor", "cpu_share_of_real_time", ...}, "task": {...}})
-every --status-s seconds, and {"event": "stopped", ...} on Ctrl-C/SIGTERM.
-Connect the real drivers to the printed ports, e.g. `glovity ft monitor --port <ft300 port>`.
+Prints one JSON line: {"device": "world", "task", "seed", "address", "physics_hz", "devices",
+"ur": {...ports...}, "ft300", "rh56", "glove", "forearm": {"port": ...}, "channels": {"tracker",
+"world", "control"} (Unix sockets), "tracker": {"frame", "alignment", ...}, "operator": {...}},
+then a status line ({"event": "status", "physics": {"real_time_factor", ...}, "task": {...},
+"operator": {...}}) every --status-s seconds, {"event": "operator", ...} when a scripted run ends,
+and {"event": "stopped", ...} on Ctrl-C/SIGTERM. JSON lines on stdin (a pipe) are control requests:
+{"inject": "unplug", "device": "glove"}, {"inject": "stall", "device": "ft300", "duration_s": 1},
+{"query": "status"}, {"operator": "start"}. Formats: host/src/glovity/world/README.md, "Channels".
 """
 
 
@@ -238,4 +255,25 @@ def register(cli) -> None:
     p.add_argument("--duration-s", type=float, default=None, help="stop after this many seconds (default: Ctrl-C)")
     p.add_argument("--ft-noise-force-n", type=float, default=0.1, help="FT300 noise per force axis (N)")
     p.add_argument("--ft-noise-torque-nm", type=float, default=0.003, help="FT300 noise per torque axis (N*m)")
+    p.add_argument(
+        "--devices",
+        default="ur,ft300,rh56,glove,forearm",
+        help="twins this process hosts besides the world, comma-separated (default all: ur,ft300,rh56,glove,forearm)",
+    )
+    p.add_argument("--glove-loop-hz", type=int, default=100, help="the hosted glove twin's loop rate, 10..200")
+    p.add_argument(
+        "--operator",
+        default="none",
+        choices=("none", "page-flip", "handover", "pinch"),
+        help="run the scripted operator on this task (it must match --task; default none)",
+    )
+    p.add_argument("--feedback", choices=("on", "off"), default="on", help="the operator feels the forearm and ERMs")
+    p.add_argument(
+        "--operator-start",
+        choices=("auto", "manual"),
+        default="auto",
+        help="auto: start when the host is up (arm program running, forearm torque on); manual: on a control request",
+    )
+    p.add_argument("--arm-start", choices=("ready", "home"), default="ready", help="the arm's pose at start")
+    p.add_argument("--channels-dir", default=None, help="directory for the channel sockets (default: a new temp dir)")
     p.set_defaults(func=_twin_world)

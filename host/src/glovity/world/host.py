@@ -13,18 +13,33 @@ from __future__ import annotations
 import ipaddress
 import json
 import logging
+import os
 import signal
 import sys
 import threading
 import time
 from dataclasses import dataclass
 
+import numpy as np
+
 from glovity.errors import ConfigError
+from glovity.world.channels import RequestServer, TrackerPublisher, make_channel_dir
 from glovity.world.devices import MujocoArmBackend, world_ft300_twin, world_rh56_twin
 from glovity.world.model import TASKS, WorldConfig
 from glovity.world.world import World
 
 log = logging.getLogger(__name__)
+
+
+HOSTABLE = ("ur", "ft300", "rh56", "glove", "forearm")
+FAULTS = {
+    "glove": ("unplug", "replug", "stall", "resume", "garbage"),
+    "forearm": ("unplug", "replug", "stall", "resume", "garbage"),
+    "ft300": ("unplug", "replug", "stall", "resume", "garbage"),
+    "rh56": ("unplug", "replug", "stall", "resume", "garbage"),
+    "ur": ("drop", "stall", "protective_stop", "emergency_stop", "release_emergency_stop"),
+    "tracker": ("stall", "resume", "invalid", "valid"),
+}
 
 
 @dataclass
@@ -37,6 +52,19 @@ class WorldTwinConfig:
     ft_noise_torque_nm: float = 0.003
     rh56_hand_id: int = 1
     speed: float = 1.0  # simulated seconds per wall second
+    devices: tuple[str, ...] = HOSTABLE  # the twins this process hosts besides the world
+    glove_loop_hz: int = 100  # the glove twin's firmware loop (STATE rate)
+    glove_seed: int = 1
+    operator: str | None = None  # None: no scripted operator; else its task (page-flip, handover, pinch)
+    feedback: bool = True  # the operator uses the forearm servos and ERMs (False: eyes and timers)
+    operator_start: str = "auto"  # auto: when the host is up (arm program running, forearm torque on); manual
+    operator_seed: int | None = None  # None: the world's seed
+    arm_start: str = "ready"  # ready: the task's ready pose (as the operator expects); home: HOME_Q_RAD
+    channels_dir: str | None = None  # where the channel sockets go (None: a fresh private temp dir)
+    tracker_hz: float = 100.0  # tracker channel publish rate
+    # The physics thread catches up a backlog up to this long (a busy 2-core machine pauses it for tens of
+    # ms) instead of dropping it; beyond it the backlog is dropped (a late reset) and real time is lost.
+    max_lag_s: float = 0.25
 
     def validate(self) -> None:
         if self.task not in TASKS:
@@ -54,6 +82,30 @@ class WorldTwinConfig:
             raise ConfigError(f"speed: must be 0.05..10, got {self.speed}")
         if self.ft_noise_force_n < 0 or self.ft_noise_torque_nm < 0:
             raise ConfigError("ft_noise_force_n / ft_noise_torque_nm: must be >= 0")
+        unknown = [d for d in self.devices if d not in HOSTABLE]
+        if unknown:
+            raise ConfigError(f"devices: {unknown[0]!r} is not one of {', '.join(HOSTABLE)}")
+        if not 10 <= self.glove_loop_hz <= 200:
+            raise ConfigError(f"glove_loop_hz: must be 10..200 Hz, got {self.glove_loop_hz}")
+        from glovity.world.operator import OPERATOR_TASKS
+
+        if self.operator is not None:
+            if self.operator not in OPERATOR_TASKS:
+                raise ConfigError(
+                    f"operator: must be one of {', '.join(OPERATOR_TASKS)} or none, got {self.operator!r}"
+                )
+            if self.operator != self.task:
+                raise ConfigError(
+                    f"operator: {self.operator!r} needs the {self.operator} scene, got task {self.task!r}"
+                )
+        if self.operator_start not in ("auto", "manual"):
+            raise ConfigError(f"operator_start: must be auto or manual, got {self.operator_start!r}")
+        if self.arm_start not in ("ready", "home"):
+            raise ConfigError(f"arm_start: must be ready or home, got {self.arm_start!r}")
+        if not 0.01 <= self.max_lag_s <= 2.0:
+            raise ConfigError(f"max_lag_s: must be 0.01..2 s, got {self.max_lag_s}")
+        if not 10.0 <= self.tracker_hz <= 500.0:
+            raise ConfigError(f"tracker_hz: must be 10..500 Hz, got {self.tracker_hz}")
 
 
 def _ur_twin_factory():
@@ -72,30 +124,72 @@ class WorldTwinHost:
         self.world: World | None = None
         self.ft300 = None
         self.rh56 = None
+        self.glove = None
+        self.forearm = None
         self.ur = None
         self.arm_backend: MujocoArmBackend | None = None
         self.ur_note = ""
+        self.tracker: TrackerPublisher | None = None
+        self.world_server: RequestServer | None = None
+        self.control_server: RequestServer | None = None
+        self.channels_dir: str | None = None
+        self._own_dir = False
+        self.operator = None  # glovity.world.operator.Operator while a run is on
+        self.operator_results: list[dict] = []
+        self._person: _Person | None = None
+        self._timers: list[threading.Timer] = []
+
+    def hosts(self, device: str) -> bool:
+        return device in self.config.devices
 
     def start(self) -> None:
         c = self.config
         self.world = World(WorldConfig(task=c.task, seed=c.seed))
-        self.arm_backend = MujocoArmBackend(self.world)
-        self.ft300 = world_ft300_twin(
-            self.world,
-            serial=c.ft_serial,
-            noise_force_n=c.ft_noise_force_n,
-            noise_torque_nm=c.ft_noise_torque_nm,
-            seed=c.seed,
-        )
-        self.rh56 = world_rh56_twin(self.world, hand_id=c.rh56_hand_id)
-        self.world.start(speed=c.speed)
         try:
-            self.ft300.start()
-            self.rh56.start()
-            self._start_ur()
+            self._start_twins()
         except BaseException:
             self.stop()
             raise
+
+    def _start_twins(self) -> None:
+        c = self.config
+        w = self.world
+        if c.arm_start == "ready" and c.task in ("page-flip", "handover", "pinch"):
+            from glovity.world.operator import ready_joints
+
+            w.set_arm_joints(ready_joints(w, c.task))  # in lockstep, before the physics thread runs
+        self.arm_backend = MujocoArmBackend(w)
+        if self.hosts("ft300"):
+            self.ft300 = world_ft300_twin(
+                w,
+                serial=c.ft_serial,
+                noise_force_n=c.ft_noise_force_n,
+                noise_torque_nm=c.ft_noise_torque_nm,
+                seed=c.seed,
+            )
+            self.ft300.use_stable_path()
+        if self.hosts("rh56"):
+            self.rh56 = world_rh56_twin(w, hand_id=c.rh56_hand_id)
+            self.rh56.use_stable_path()
+        if self.hosts("glove"):
+            from glovity.devices.glove.twin import GloveTwin
+
+            self.glove = GloveTwin(motion="rest", loop_hz=c.glove_loop_hz, seed=c.glove_seed)
+            self.glove.use_stable_path()
+        if self.hosts("forearm"):
+            from glovity.devices.forearm.twin import ForearmTwin
+
+            self.forearm = ForearmTwin(return_delay_time=0)
+            self.forearm.use_stable_path()
+        w.start(speed=c.speed, max_lag_s=c.max_lag_s)
+        for t in (self.ft300, self.rh56, self.glove, self.forearm):
+            if t is not None:
+                t.start()
+        if self.hosts("ur"):
+            self._start_ur()
+        else:
+            self.ur_note = "not hosted (--devices)"
+        self._start_channels()
 
     def _start_ur(self) -> None:
         mod = _ur_twin_factory()
@@ -112,40 +206,267 @@ class WorldTwinHost:
             return
         self.ur = factory(self.arm_backend, address=self.config.address)
 
+    def _start_channels(self) -> None:
+        c = self.config
+        if c.channels_dir is None:
+            self.channels_dir = make_channel_dir()
+            self._own_dir = True
+        else:
+            os.makedirs(c.channels_dir, mode=0o700, exist_ok=True)
+            self.channels_dir = c.channels_dir
+        d = self.channels_dir
+        self.tracker = TrackerPublisher(os.path.join(d, "tracker.sock"))
+        self.tracker.start()
+        self.world_server = RequestServer(os.path.join(d, "world.sock"), self._world_request, "world")
+        self.world_server.start()
+        self.control_server = RequestServer(os.path.join(d, "control.sock"), self.handle_control, "control")
+        self.control_server.start()
+        self._person = _Person(self)
+        self._person.start()
+
+    # -- the start-up line and status ------------------------------------------------------------
     def info(self) -> dict:
+        from glovity.world import operator as op
+
         c = self.config
         ur = None
         if self.ur is not None:
             ur = self.ur.info()
-        return {
+        out = {
             "device": "world",
             "task": c.task,
             "seed": c.seed,
             "address": self.ur.address if self.ur is not None else c.address,
             "physics_hz": round(1.0 / self.world.timestep_s),
+            "devices": list(c.devices),
             "ur": ur if ur is not None else {"available": False, "note": self.ur_note},
-            "ft300": self.ft300.info(),
-            "rh56": self.rh56.info(),
         }
+        for name in ("ft300", "rh56", "glove", "forearm"):
+            t = getattr(self, name)
+            out[name] = t.info() if t is not None else {"available": False, "note": "not hosted (--devices)"}
+        out["channels"] = {
+            "dir": self.channels_dir,
+            "tracker": self.tracker.path,
+            "world": self.world_server.path,
+            "control": self.control_server.path,
+            "camera": None,  # reserved: see world/README.md, "Channels"
+        }
+        out["tracker"] = {
+            "frame": "zup",
+            "rate_hz": c.tracker_hz,
+            # base <- tracker: what `glovity arm calibrate-frame` would find (the host's FrameAlignment)
+            "alignment": {
+                "rotation": op.rz(op.TRACKER_YAW_DEG).round(12).tolist(),
+                "translation_m": list(op.TRACKER_TRANSLATION_M),
+            },
+            "clutch": "field 'clutch' of each sample: true = the arm follows (engage on rising, disengage on falling)",
+        }
+        out["operator"] = {
+            "task": c.operator,
+            "feedback": c.feedback,
+            "start": c.operator_start,
+            "force_stop_n": op.FORCE_STOP_N,
+            "torque_stop_nm": op.TORQUE_STOP_NM,
+        }
+        return out
 
     def status(self) -> dict:
         w = self.world
         errors = {
-            name: repr(t.error) for name, t in (("ft300", self.ft300), ("rh56", self.rh56)) if getattr(t, "error", None)
+            name: repr(t.error)
+            for name in ("ft300", "rh56", "glove", "forearm", "ur")
+            if (t := getattr(self, name)) is not None and getattr(t, "error", None)
         }
+        if self._person is not None and self._person.error is not None:
+            errors["operator"] = repr(self._person.error)
         return {
             "event": "status",
             "physics": w.stats.as_dict(),
             "physics_running": w.running,
             "task": w.task_status(),
+            "operator": self.operator_status(),
             "errors": errors,
+        }
+
+    def operator_status(self) -> dict:
+        o = self.operator
+        return {
+            "task": self.config.operator,
+            "running": o is not None and o.result is None,
+            "phase": None if o is None else o.phase,
+            "clutch": None if o is None else o.clutch,
+            "results": list(self.operator_results),
         }
 
     def healthy(self) -> bool:
         return self.world is not None and self.world.running and not self.status()["errors"]
 
+    # -- the world-state channel -------------------------------------------------------------------
+    def world_state(self) -> dict:
+        """What world.sock answers: the task detector, every body's pose, the robot's state, timestamps."""
+        snap = self.world.snapshot(with_contacts=False)
+        return {
+            "time_s": snap.time_s,
+            "wall_s": snap.wall_s,
+            "task": snap.task,
+            "bodies": {n: {"p": b.pos_m, "q": b.quat_wxyz} for n, b in snap.bodies.items()},
+            "arm_q_rad": snap.arm_q_rad,
+            "flange_pose": snap.flange_pose,
+            "hand_angles": snap.hand_angles,
+            "pad_forces_n": snap.pad_forces_n,
+            "ft300_wrench": snap.ft300_wrench,
+            "physics": self.world.stats.as_dict(),
+            "operator": self.operator_status(),
+        }
+
+    def _world_request(self, msg: dict):
+        if msg.get("get") == "state":
+            return {"ok": True, **self.world_state()}
+        if msg.get("subscribe") == "state":
+            rate = float(msg.get("rate_hz", 30.0))
+            if not 0.1 <= rate <= 200.0:
+                raise ValueError(f"rate_hz: must be 0.1..200, got {rate}")
+            return ("stream", lambda: {"ok": True, **self.world_state()}, rate)
+        raise ValueError('world channel: send {"get": "state"} or {"subscribe": "state", "rate_hz": 30}')
+
+    # -- the control channel: faults, queries, the operator -------------------------------------------
+    def handle_control(self, msg: dict) -> dict:
+        if "inject" in msg:
+            return self.inject(str(msg["inject"]), str(msg.get("device", "")), msg)
+        if "query" in msg:
+            what = msg["query"]
+            if what == "status":
+                return {"ok": True, **self.status()}
+            if what == "operator":
+                return {"ok": True, **self.operator_status()}
+            if what == "devices":
+                return {"ok": True, "devices": {d: self._device_view(d) for d in (*HOSTABLE, "tracker")}}
+            raise ValueError(f"query: {what!r} is not one of status, operator, devices")
+        if "operator" in msg:
+            cmd = msg["operator"]
+            if cmd == "start":
+                return self.start_operator(task=msg.get("task"), feedback=msg.get("feedback"), seed=msg.get("seed"))
+            if cmd == "stop":
+                return self.stop_operator()
+            raise ValueError(f"operator: {cmd!r} is not start or stop")
+        raise ValueError('control channel: expected "inject", "query" or "operator"')
+
+    def _device_view(self, d: str) -> dict:
+        if d == "tracker":
+            t = self.tracker
+            return {"hosted": True, "stalled": t.stalled, "invalid": t.invalid, "clients": t.n_clients}
+        twin = getattr(self, d, None)
+        if twin is None:
+            return {"hosted": False}
+        view = {"hosted": True, "faults": list(FAULTS[d])}
+        if hasattr(twin, "plugged"):
+            view["plugged"] = twin.plugged
+            view["port"] = twin.path
+        return view
+
+    def inject(self, fault: str, device: str, msg: dict | None = None) -> dict:
+        """One fault on one hosted device (see FAULTS); `duration_s` on stall/invalid ends it by itself."""
+        msg = msg or {}
+        if device not in FAULTS:
+            raise ValueError(f"device: {device!r} is not one of {', '.join(FAULTS)}")
+        if fault not in FAULTS[device]:
+            raise ValueError(f"inject: {fault!r} is not a fault of {device} ({', '.join(FAULTS[device])})")
+        duration = msg.get("duration_s")
+        duration = None if duration is None else float(duration)
+        if device == "tracker":
+            t = self.tracker
+            if fault in ("stall", "resume"):
+                t.stalled = fault == "stall"
+            else:
+                t.invalid = fault == "invalid"
+            if duration is not None and fault in ("stall", "invalid"):
+                self._later(duration, self.inject, "resume" if fault == "stall" else "valid", "tracker")
+            return {"ok": True, "device": device, "fault": fault}
+        twin = getattr(self, device)
+        if twin is None:
+            raise ValueError(
+                f"device: {device} is not hosted by this twin process (devices: {', '.join(self.config.devices)})"
+            )
+        if device == "ur":
+            from glovity.devices.arm.twin import _command
+
+            return _command(twin, json.dumps({k: v for k, v in msg.items() if k != "device"} | {"inject": fault}))
+        if fault == "unplug":
+            twin.unplug()
+            if duration is not None:
+                self._later(duration, twin.replug)
+        elif fault == "replug":
+            twin.replug()
+        elif fault == "garbage":
+            n = int(msg.get("n_bytes", 256))
+            if not 1 <= n <= 1_000_000:
+                raise ValueError(f"n_bytes: must be 1..1000000, got {n}")
+            return {"ok": True, "device": device, "fault": fault, "sent": twin.inject_garbage(n, seed=msg.get("seed"))}
+        elif fault == "stall":
+            _stall(device, twin, True)
+            if duration is not None:
+                self._later(duration, _stall, device, twin, False)
+        elif fault == "resume":
+            _stall(device, twin, False)
+        return {"ok": True, "device": device, "fault": fault, "port": twin.path}
+
+    def _later(self, delay_s: float, fn, *args) -> None:
+        t = threading.Timer(max(0.0, delay_s), fn, args)
+        t.daemon = True
+        self._timers.append(t)
+        t.start()
+
+    # -- the scripted operator --------------------------------------------------------------------------
+    def host_is_up(self) -> bool:
+        """What the person waits for before starting: the arm's program running, the forearm holding."""
+        if self.ur is not None and not self.ur.controller.program_running:
+            return False
+        if self.forearm is not None:
+            try:
+                if not all(self.forearm.register(i, "torque_enable") == 1 for i in (1, 2, 3, 4)):
+                    return False
+            except (KeyError, ValueError):
+                return False
+        return True
+
+    def start_operator(self, task=None, feedback=None, seed=None) -> dict:
+        from glovity.world.operator import Operator, OperatorConfig
+
+        if self.operator is not None and self.operator.result is None:
+            raise ValueError('operator: a run is already on (send {"operator": "stop"} first)')
+        c = self.config
+        task = task or c.operator or c.task
+        if task != c.task:
+            raise ValueError(f"task: this world is the {c.task} scene, not {task}")
+        cfg = OperatorConfig(
+            task=task,
+            feedback=c.feedback if feedback is None else bool(feedback),
+            seed=(c.seed if c.operator_seed is None else c.operator_seed) if seed is None else int(seed),
+        )
+        self.operator = Operator(cfg, TwinSenses(self), TwinBody(self))
+        self._person.wrist_p = self.operator.wrist_p.copy()
+        return {"ok": True, "task": task, "feedback": cfg.feedback, "seed": cfg.seed}
+
+    def stop_operator(self) -> dict:
+        o = self.operator
+        if o is not None and o.result is None:
+            o._finish(self.world.time_s)
+        return {"ok": True, **self.operator_status()}
+
+    def _operator_done(self, result: dict) -> None:
+        self.operator_results.append(result)
+        log.info("operator: %s", json.dumps({k: result[k] for k in ("task", "feedback", "success", "failure")}))
+
+    # -- stop ---------------------------------------------------------------------------------------------
     def stop(self) -> None:
-        for t in (self.ur, self.rh56, self.ft300):
+        for t in self._timers:
+            t.cancel()
+        if self._person is not None:
+            self._person.stop()
+        for srv in (self.control_server, self.world_server, self.tracker):
+            if srv is not None:
+                srv.stop()
+        for t in (self.ur, self.rh56, self.ft300, self.glove, self.forearm):
             if t is not None:
                 try:
                     t.stop()
@@ -153,6 +474,11 @@ class WorldTwinHost:
                     log.exception("world twin: stopping %s failed", t)
         if self.world is not None:
             self.world.stop()
+        if self._own_dir and self.channels_dir is not None:
+            try:
+                os.rmdir(self.channels_dir)
+            except OSError:
+                pass
 
     def __enter__(self) -> WorldTwinHost:
         self.start()
@@ -162,12 +488,145 @@ class WorldTwinHost:
         self.stop()
 
 
+def _stall(device: str, twin, on: bool) -> None:
+    """The twins' stall APIs differ: normalise them (on: the device stops sending; off: it resumes)."""
+    if device in ("glove", "rh56"):
+        twin.stall(on)
+    elif device == "ft300":
+        twin.stall() if on else twin.resume()
+    elif device == "forearm":
+        twin.stall() if on else twin.resume()
+
+
+class TwinSenses:
+    """The operator's senses on the hosted twins (glovity.world.operator.Senses)."""
+
+    def __init__(self, host: WorldTwinHost) -> None:
+        self.host = host
+
+    def felt_deg(self):
+        f = self.host.forearm
+        if f is None or not f.plugged:
+            return None
+        import numpy as np
+
+        return np.array(f.present_positions_deg(), dtype=float)
+
+    def erm(self):
+        g = self.host.glove
+        if g is None or g.rig is None:
+            return None
+        import numpy as np
+
+        return np.array(g.erm_duty(), dtype=float)
+
+    def truth(self, what: str):
+        from glovity.world.lockstep import truth_of
+
+        return truth_of(self.host.world, what)
+
+    def task_status(self) -> dict:
+        return self.host.world.task_status()
+
+    def ft_truth(self):
+        return self.host.world.ft_wrench()
+
+
+class TwinBody:
+    """The operator's wrist (the tracker channel) and fingers (the glove twin's hand model)."""
+
+    def __init__(self, host: WorldTwinHost) -> None:
+        self.host = host
+
+    def wrist(self, position_m, quat_wxyz, clutch: bool) -> None:
+        p = self.host._person
+        p.wrist_p, p.wrist_q, p.clutch = position_m, quat_wxyz, clutch
+
+    def fingers(self, ramp_s: float = 0.4, **pose) -> None:
+        g = self.host.glove
+        if g is not None and g.rig is not None:
+            g.set_pose(ramp_s, **pose)
+
+
+class _Person(threading.Thread):
+    """The person's thread: steps the operator at its rate (on the world's simulated time) and publishes
+    the wrist on the tracker channel at tracker_hz, also before and after a run (the clutch open)."""
+
+    def __init__(self, host: WorldTwinHost) -> None:
+        super().__init__(name="world-operator", daemon=True)
+        from glovity.world import operator as op
+
+        self.host = host
+        self.wrist_p = np.array(op.WRIST_START_TRACKER_M, dtype=float)
+        self.wrist_q = np.array([1.0, 0.0, 0.0, 0.0])
+        self.clutch = False
+        self.error: BaseException | None = None
+        self._stop_ev = threading.Event()
+        self._up_since: float | None = None
+        self.loop_late = 0
+
+    def stop(self) -> None:
+        self._stop_ev.set()
+        if self.is_alive():
+            self.join(2.0)
+
+    def run(self) -> None:
+        h = self.host
+        c = h.config
+        period = 1.0 / c.tracker_hz
+        nxt = time.monotonic()
+        try:
+            while not self._stop_ev.is_set():
+                now = time.monotonic()
+                if (
+                    c.operator is not None
+                    and c.operator_start == "auto"
+                    and h.operator is None
+                    and not h.operator_results
+                ):
+                    if h.host_is_up():
+                        self._up_since = self._up_since or now
+                        if now - self._up_since >= 1.0:
+                            h.start_operator()
+                    else:
+                        self._up_since = None
+                o = h.operator
+                if o is not None and o.result is None:
+                    o.step(h.world.time_s)
+                    if o.result is not None:
+                        h._operator_done(o.result)
+                h.tracker.publish(self.wrist_p, self.wrist_q, True, self.clutch)
+                nxt += period
+                delay = nxt - time.monotonic()
+                if delay < -period:
+                    self.loop_late += 1
+                    nxt, delay = time.monotonic(), 0.0
+                self._stop_ev.wait(max(0.0, delay))
+        except BaseException as exc:  # surfaced in status()["errors"]
+            self.error = exc
+            log.exception("world twin: the operator's thread failed")
+
+
 def serve_world(
-    config: WorldTwinConfig, out=None, status_period_s: float = 5.0, duration_s: float | None = None
+    config: WorldTwinConfig, out=None, status_period_s: float = 5.0, duration_s: float | None = None, inp=None
 ) -> int:
     """`glovity twin world`: start, print the info line, a status line every status_period_s, serve until
-    SIGINT/SIGTERM (or duration_s), stop everything, print a last {"event": "stopped"} line."""
+    SIGINT/SIGTERM (or duration_s), stop everything, print a last {"event": "stopped"} line.
+
+    When stdin is a pipe, each JSON line on it is a control request (the control channel's format:
+    faults, queries, the operator), answered with one JSON line on stdout; the end of the pipe stops
+    the twin (its controlling process is gone). A finished operator run prints {"event": "operator", ...}."""
+    import select
+
+    from glovity.devices.arm.twin import _is_pipe
+    from glovity.world.channels import dumps
+
     out = out or sys.stdout
+    inp = inp if inp is not None else sys.stdin
+    # One process, about ten Python threads (physics, five twins, the operator, the channels): a 1 ms GIL
+    # switch interval (CPython's default is 5 ms) keeps a twin that has a frame due from waiting behind
+    # the busy ones (measured: the FT300 twin's 100 Hz stream went stale for > 50 ms with 5 ms).
+    sys.setswitchinterval(0.001)
     host = WorldTwinHost(config)
     done = threading.Event()
 
@@ -177,18 +636,37 @@ def serve_world(
     old_int = signal.signal(signal.SIGINT, _stop)
     old_term = signal.signal(signal.SIGTERM, _stop)
     rc = 0
+    stdin_ok = inp is not None and not getattr(inp, "closed", True) and _is_pipe(inp)
     try:
         host.start()
         out.write(json.dumps(host.info()) + "\n")
         out.flush()
         t_end = None if duration_s is None else time.monotonic() + duration_s
         next_status = time.monotonic() + status_period_s
-        while not done.wait(0.1):
+        reported = 0
+        while not done.is_set():
+            if stdin_ok:
+                try:
+                    ready, _, _ = select.select([inp], [], [], 0.1)
+                except (OSError, ValueError):
+                    stdin_ok, ready = False, []
+                if ready:
+                    line = inp.readline()
+                    if not line:
+                        break  # the controlling process closed the pipe
+                    out.write(dumps(_control_line(host, line)).decode())
+                    out.flush()
+            elif done.wait(0.1):
+                break
             now = time.monotonic()
             if not host.healthy():
                 print(f"glovity: twin world failed: {json.dumps(host.status())}", file=sys.stderr)
                 rc = 1
                 break
+            while reported < len(host.operator_results):
+                out.write(dumps({"event": "operator", **host.operator_results[reported]}).decode())
+                out.flush()
+                reported += 1
             if now >= next_status:
                 out.write(json.dumps(host.status()) + "\n")
                 out.flush()
@@ -200,6 +678,16 @@ def serve_world(
         signal.signal(signal.SIGINT, old_int)
         signal.signal(signal.SIGTERM, old_term)
     if host.world is not None:
-        out.write(json.dumps({**host.status(), "event": "stopped"}) + "\n")
+        out.write(dumps({**host.status(), "event": "stopped"}).decode())
         out.flush()
     return rc
+
+
+def _control_line(host: WorldTwinHost, line: str) -> dict:
+    try:
+        msg = json.loads(line)
+        if not isinstance(msg, dict):
+            raise ValueError("expected a JSON object")
+        return host.handle_control(msg)
+    except (ValueError, KeyError, TypeError) as exc:
+        return {"ok": False, "error": str(exc)}

@@ -57,8 +57,8 @@ class LockstepSenses(op.Senses):
     def task_status(self) -> dict:
         return self.rig.world.task_status()
 
-    def peak_contact_n(self) -> float:
-        return self.rig.peak_n
+    def ft_truth(self):
+        return self.rig.world.ft_wrench()
 
 
 def truth_of(world, what: str) -> np.ndarray:
@@ -100,7 +100,6 @@ class LockstepRig:
         self.cal = RetargetCalibration()
         self.felt = np.array(self.mapper.neutral_deg, dtype=float)
         self.erm = np.zeros(5)
-        self.peak_n = 0.0
         self.wrist = None
         self.finger_pose = dict(op.HAND_OPEN)
         self._ft0 = self.world.ft_wrench()
@@ -128,8 +127,6 @@ class LockstepRig:
         pads = self.world.pad_forces_n()
         g = [pads[n] / GRAM_FORCE_N for n in ("little", "ring", "middle", "index", "thumb")] + [0.0]
         self.erm = np.array(rh56_forces_to_erm(g, self.haptics))
-        _, peak = self.world.external_wrench(tool_only=True)
-        self.peak_n = max(self.peak_n, peak)
 
     def run(self, period_s: float = 0.01) -> dict:
         from glovity.paths.arm import ArmFeedback

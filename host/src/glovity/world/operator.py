@@ -62,6 +62,7 @@ class OperatorConfig:
     release_after_s: float = bounded(2.5, 0.1, 30.0, "s")  # feedback off: hold this long, then let go
     pull_felt_deg: float = bounded(3.0, 0.2, 40.0, "deg")  # feedback on: this change in the hold = the pull
     force_stop_n: float = bounded(FORCE_STOP_N, 1.0, 500.0, "N")  # the host's force limit (to name the failure)
+    torque_stop_nm: float = bounded(TORQUE_STOP_NM, 0.1, 100.0, "N*m")
     timeout_s: float = bounded(40.0, 1.0, 600.0, "s")
 
     def validate(self) -> None:
@@ -88,9 +89,10 @@ class Senses:
     def task_status(self) -> dict:
         return {}
 
-    def peak_contact_n(self) -> float:
-        """Largest contact force on the robot's hand so far (truth: for naming the failure only)."""
-        return 0.0
+    def ft_truth(self) -> np.ndarray | None:
+        """The world's FT300 reading (truth, no bias or noise): only for naming a failure afterwards
+        (the peak wrench since the clutch closed is what the host's force stop acts on)."""
+        return None
 
 
 class Body:
@@ -159,6 +161,9 @@ class Operator:
         self._felt0: np.ndarray | None = None
         self._felt_hold: np.ndarray | None = None
         self.contact_felt = False
+        self._ft0: np.ndarray | None = None
+        self.peak_force_n = 0.0
+        self.peak_torque_nm = 0.0
         self.max_felt_deg = 0.0
         self.max_erm = 0.0
         self._tip = "index_tip"
@@ -228,6 +233,13 @@ class Operator:
             self._t_phase = t
         dt = 0.0 if self._t_last is None else max(0.0, t - self._t_last)
         self._t_last = t
+        ft = self.senses.ft_truth()
+        if ft is not None and self.clutch:
+            if self._ft0 is None:
+                self._ft0 = np.asarray(ft, dtype=float).copy()
+            d = np.asarray(ft, dtype=float) - self._ft0
+            self.peak_force_n = max(self.peak_force_n, float(np.linalg.norm(d[:3])))
+            self.peak_torque_nm = max(self.peak_torque_nm, float(np.linalg.norm(d[3:])))
         if self.cfg.feedback:
             self.max_felt_deg = max(self.max_felt_deg, self.felt())
             self.max_erm = max(self.max_erm, self._erm_any())
@@ -265,11 +277,11 @@ class Operator:
 
     def _finish(self, t: float, timeout: bool = False) -> None:
         st = self.senses.task_status()
-        peak = self.senses.peak_contact_n()
+        peak = self.peak_force_n
         failure = None
         if not st.get("success"):
             failure = "timeout" if timeout else self._failure(st, peak)
-            if peak >= self.cfg.force_stop_n:
+            if self.peak_force_n >= self.cfg.force_stop_n or self.peak_torque_nm >= self.cfg.torque_stop_nm:
                 failure = "excessive force stop"
         self.result = {
             "task": self.cfg.task,
@@ -279,7 +291,8 @@ class Operator:
             "failure": failure,
             "phase": self.phase,
             "duration_s": round(t - (self._t0 or t), 3),
-            "peak_contact_n": round(peak, 2),
+            "peak_force_n": round(self.peak_force_n, 2),
+            "peak_torque_nm": round(self.peak_torque_nm, 3),
             "max_felt_deg": round(self.max_felt_deg, 2),
             "max_erm": round(self.max_erm, 3),
             "contact_felt": self.contact_felt,
@@ -293,7 +306,7 @@ class Operator:
     def _failure(self, st: dict, peak: float) -> str:
         task = self.cfg.task
         if task == "page-flip":
-            if peak < 0.5:
+            if peak < 2.0:
                 return "no contact"
             return "slipped"  # the finger slid over the page without buckling and turning it
         if task == "handover":
@@ -301,11 +314,11 @@ class Operator:
             if ph == "dropped":
                 return "released too early" if self._released_by else "dropped"
             if ph in ("waiting",):
-                return "slipped" if peak >= 0.5 else "no contact"
+                return "slipped" if peak >= 2.0 else "no contact"
             return "timeout"
         ph = st.get("phase")
         if ph == "lying":
-            return "slipped" if peak >= 0.5 else "no contact"
+            return "slipped" if peak >= 2.0 else "no contact"
         return "dropped"
 
     # -- page flip: reach the album, press with the index, slide back 6-8 cm, lift, flip ---------

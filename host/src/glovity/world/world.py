@@ -31,6 +31,7 @@ from glovity.world import scenes
 
 log = logging.getLogger(__name__)
 
+LOCK_CHUNK_STEPS = 4  # real-time thread: at most this many steps per lock hold (~1 ms of work)
 HOME_Q_RAD = (0.0, -math.pi / 2, math.pi / 2, -math.pi / 2, -math.pi / 2, 0.0)  # tool down, over the table
 
 
@@ -238,10 +239,15 @@ class World:
                 if behind >= batch_steps:
                     n = behind
                     c0 = time.thread_time()
-                    with self.lock:
-                        for _ in range(n):
-                            self._step_once()
-                        sim = float(self.data.time)
+                    # a backlog is stepped in chunks, the lock released between them: a reader (a twin
+                    # with a frame due) waits at most one chunk, never the whole catch-up
+                    done_n = 0
+                    while done_n < n:
+                        with self.lock:
+                            for _ in range(min(LOCK_CHUNK_STEPS, n - done_n)):
+                                self._step_once()
+                            sim = float(self.data.time)
+                        done_n += LOCK_CHUNK_STEPS
                     c1 = time.thread_time()
                     steps_done += n
                     st.step_cpu_s += c1 - c0

@@ -1,0 +1,279 @@
+"""A small host side for the world twin, wired from the existing pieces, for the operator's end-to-end
+tests and tests/bench/bench_operator.py (until the teleop runtime, runtime/ on main, replaces it).
+
+Twin process: `glovity twin world --operator TASK` (world, UR, FT300, RH56, glove, forearm, the
+scripted operator, the channels). Host (this process), exactly the rig's drivers and paths:
+  GloveLink -> paths.hand_path.HandPath (retarget -> RH56 driver; RH56 forces -> glove ERMs)
+  FT300 -> paths.wrench_path.WrenchPath (bias tare -> filter -> Eq. 1-2 -> Forearm)
+  RemoteTracker (the tracker channel) -> paths.arm.ArmPath (clutch, alignment, limits) -> URDriver,
+  with the compensated FT300 wrench on the arm path's and the driver's force stop.
+The bias tare is the FT300's mean reading at rest before the run (the hand's weight included): valid
+while the hand keeps its orientation, as the scripted operator does (it only translates its wrist).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import select
+import subprocess
+import sys
+import threading
+import time
+from contextlib import ExitStack
+
+import numpy as np
+
+
+class WorldTwinProcess:
+    """`glovity twin world ARGS` in its own process; its stdout lines are drained on a thread."""
+
+    def __init__(self, args: list[str], timeout_s: float = 60.0) -> None:
+        cmd = [sys.executable, "-m", "glovity", "twin", "world", "--address", "auto", "--status-s", "1", *args]
+        self.proc = subprocess.Popen(
+            cmd,
+            stdin=subprocess.PIPE,  # the twin exits when this process goes away (the pipe closes)
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            env=dict(os.environ, PYTHONUNBUFFERED="1"),
+        )
+        self.events: list[dict] = []
+        self.statuses: list[dict] = []
+        deadline = time.monotonic() + timeout_s
+        line = ""
+        while time.monotonic() < deadline and not line:
+            r, _, _ = select.select([self.proc.stdout], [], [], 0.2)
+            if r:
+                line = self.proc.stdout.readline()
+            elif self.proc.poll() is not None:
+                break
+        if not line:
+            self.proc.kill()
+            raise RuntimeError(f"twin world did not start: {self.proc.stderr.read()[-2000:]}")
+        self.info = json.loads(line)
+        self._stderr: list[str] = []
+        threading.Thread(target=self._drain, daemon=True).start()
+        threading.Thread(target=self._drain_err, daemon=True).start()
+
+    def _drain(self) -> None:
+        for line in self.proc.stdout:
+            try:
+                msg = json.loads(line)
+            except ValueError:
+                continue
+            if msg.get("event") == "status":
+                self.statuses.append(msg)
+            else:
+                self.events.append(msg)
+
+    def _drain_err(self) -> None:
+        for line in self.proc.stderr:
+            self._stderr.append(line)
+
+    def operator_result(self) -> dict | None:
+        for e in self.events:
+            if e.get("event") == "operator":
+                return e
+        return None
+
+    def wait_operator(self, timeout_s: float) -> dict | None:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            r = self.operator_result()
+            if r is not None:
+                return r
+            if self.proc.poll() is not None:
+                return None
+            time.sleep(0.1)
+        return None
+
+    def stop(self) -> dict | None:
+        """SIGTERM, wait, and return the twin's last {"event": "stopped"} line."""
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(20)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(10)
+        time.sleep(0.2)
+        for e in reversed(self.events):
+            if e.get("event") == "stopped":
+                return e
+        return None
+
+    @property
+    def stderr(self) -> str:
+        return "".join(self._stderr)
+
+
+class HostHarness:
+    """The host side on a WorldTwinProcess's ports and channels (see the module docstring)."""
+
+    def __init__(self, info: dict, hand: bool = True, wrench: bool = True, arm: bool = True) -> None:
+        self.info = info
+        self.want = {"hand": hand, "wrench": wrench, "arm": arm}
+        self._stack = ExitStack()
+        self.glove = self.hand_path = self.ft = self.forearm = self.wrench_path = None
+        self.arm = self.arm_path = self.tracker = None
+        self.tare = None
+        self.arm_events: list[tuple[float, str]] = []
+        self.arm_steps = 0
+        self.arm_errors: list[str] = []
+        self._want_engage = False
+        self._clutch = False
+        self._lock = threading.Lock()
+
+    # -- start -------------------------------------------------------------------------------
+    def start(self) -> HostHarness:
+        try:
+            if self.want["wrench"] or self.want["arm"]:
+                self._start_ft()
+            if self.want["hand"]:
+                self._start_hand()
+            if self.want["wrench"]:
+                self._start_wrench()
+            if self.want["arm"]:
+                self._start_arm()
+        except BaseException:
+            self.stop()
+            raise
+        return self
+
+    def _start_ft(self) -> None:
+        from glovity.devices.ft300 import FT300, FT300Config
+        from glovity.paths.tare import TareResult
+
+        self.ft = self._stack.enter_context(FT300(FT300Config(port=self.info["ft300"]["port"])))
+        got = []
+        deadline = time.monotonic() + 10.0
+        while len(got) < 50 and time.monotonic() < deadline:
+            s = self.ft.wait_sample(1.0)
+            if s is not None:
+                got.append(s.wrench)
+        if len(got) < 50:
+            raise RuntimeError("FT300 twin: fewer than 50 frames in 10 s for the bias tare")
+        self.tare = TareResult(np.mean(got, axis=0), 0.0, np.zeros(3), 0.0, 0.0, len(got), sensor_serial="twin")
+        self.ft.add_listener(self._on_ft)
+
+    def _start_hand(self) -> None:
+        from glovity.devices.glove.link import GloveLink, GloveLinkConfig
+        from glovity.devices.rh56.bus import HandBus
+        from glovity.devices.rh56.driver import RH56, RH56Config
+        from glovity.paths.hand_path import HandPath, HandPathConfig
+        from glovity.paths.retarget import RetargetCalibration, Retargeter, load_profile
+
+        s = self._stack
+        self.glove = GloveLink(GloveLinkConfig(port=self.info["glove"]["port"]))
+        s.callback(self.glove.close)
+        self.glove.connect()
+        hand = RH56(RH56Config(port=self.info["rh56"]["port"]))
+        s.callback(hand.close)
+        hand.connect()
+        pcfg = HandPathConfig()
+        cal = RetargetCalibration(glove_id=self.glove.glove_id)
+        self.hand_path = HandPath(
+            self.glove, HandBus(hand, pcfg.bus), Retargeter(load_profile(pcfg.profile), cal, pcfg.cutoff_hz), pcfg
+        )
+        s.enter_context(self.hand_path)
+
+    def _start_wrench(self) -> None:
+        from glovity.devices.forearm.bus import Forearm, ForearmConfig, min_watchdog_ms
+        from glovity.paths.wrench_filter import DynamicWindowFilter
+        from glovity.paths.wrench_map import WrenchMapper, combined_limits, load_map_config
+        from glovity.paths.wrench_path import WrenchPath
+
+        s = self._stack
+        self.forearm = s.enter_context(
+            Forearm(
+                ForearmConfig(
+                    port=self.info["forearm"]["port"],
+                    device_id="twin",
+                    rx_timeout_floor_ms=250.0,
+                    bus_watchdog_ms=min_watchdog_ms(250.0),
+                )
+            )
+        )
+        map_cfg = load_map_config()
+        neutral, lo, hi = combined_limits(map_cfg, self.forearm)
+        self.mapper = WrenchMapper(map_cfg.with_servo_limits(neutral, lo, hi))
+        self.wrench_path = WrenchPath(
+            self.ft, self.forearm, self.mapper, DynamicWindowFilter(map_cfg.filter), self.tare
+        )
+        s.enter_context(self.wrench_path)
+
+    def _start_arm(self) -> None:
+        from glovity.devices.arm.driver import URDriver, URDriverConfig
+        from glovity.devices.tracker.remote import RemoteTracker, RemoteTrackerConfig
+        from glovity.paths.arm import ArmPath, ArmPathConfig, FrameAlignment
+        from glovity.paths.arm_limits import ForceLimit
+        from glovity.world.lockstep import twin_arm_limits
+
+        s = self._stack
+        al = self.info["tracker"]["alignment"]
+        alignment = FrameAlignment(np.array(al["rotation"]), np.array(al["translation_m"]), 0.0, "world twin")
+        limits = twin_arm_limits()
+        self.arm = URDriver(URDriverConfig(host=self.info["address"]), force_guard=ForceLimit(limits))
+        s.callback(self.arm.close)
+        self.arm.connect()
+        st = self.arm.wait_for(lambda st: st.q_rad is not None and st.ok, 20.0)
+        if st is None:
+            raise RuntimeError(f"UR twin not ready: {self.arm.status()}")
+        self.arm_path = ArmPath(ArmPathConfig(limits=limits), alignment)
+        self.tracker = RemoteTracker(RemoteTrackerConfig(path=self.info["channels"]["tracker"]))
+        s.callback(self.tracker.close)
+        self.tracker.add_listener(self._on_pose)
+        self.tracker.connect()
+
+    # -- the event-driven arm and force paths -------------------------------------------------
+    def _on_ft(self, sample) -> None:
+        from glovity.paths.tare import compensate
+
+        if self.arm_path is None:
+            return
+        w = compensate(sample.wrench, (0.0, 0.0, -9.80665), self.tare)
+        with self._lock:
+            self.arm_path.note_force(w, sample.t_s)
+        self.arm.note_force(w, sample.t_s)
+
+    def _on_pose(self, sample) -> None:
+        from glovity.paths.arm import ArmFeedback
+
+        try:
+            now = time.monotonic()
+            fb = ArmFeedback.from_status(self.arm.status())
+            with self._lock:
+                path = self.arm_path
+                if sample.clutch and not self._clutch:
+                    self.arm.resume()
+                    self._want_engage = True
+                    self.arm_events.append((now, "clutch in"))
+                elif not sample.clutch and self._clutch:
+                    self._want_engage = False
+                    path.disengage("clutch released")
+                    self.arm_events.append((now, "clutch out"))
+                self._clutch = bool(sample.clutch)
+                if self._want_engage and path.state != "force_stop":
+                    ok, why = path.engage(now, fb, sample)
+                    if ok:
+                        self._want_engage = False
+                        self.arm_events.append((now, "engaged"))
+                cmd = path.step(now, sample, fb)
+            if cmd.moving:
+                self.arm.set_target_q(cmd.q_rad, now)
+                self.arm_steps += 1
+        except Exception as exc:  # keep the reader alive; the test reads arm_errors
+            self.arm_errors.append(repr(exc))
+
+    # -- stop ----------------------------------------------------------------------------------
+    def stop(self) -> None:
+        if self.tracker is not None:
+            self.tracker.remove_listener(self._on_pose)
+        self._stack.close()
+
+    def __enter__(self) -> HostHarness:
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
