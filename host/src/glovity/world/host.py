@@ -349,7 +349,20 @@ class WorldTwinHost:
             if cmd == "stop":
                 return self.stop_operator()
             raise ValueError(f"operator: {cmd!r} is not start or stop")
-        raise ValueError('control channel: expected "inject", "query" or "operator"')
+        if "person" in msg:
+            # the person's hand outside a scripted run (tests, a demo): pinch closure 0 (open) .. 1 (touching)
+            if msg["person"] != "pinch":
+                raise ValueError(f"person: {msg['person']!r} is not pinch")
+            if self.glove is None:
+                raise ValueError("person: the glove twin is not hosted (--devices)")
+            if self.operator is not None and self.operator.result is None:
+                raise ValueError("person: a scripted run is on; its operator moves the hand")
+            closure = float(msg.get("closure", 1.0))
+            if not 0.0 <= closure <= 1.0:
+                raise ValueError(f"closure: must be 0..1, got {closure}")
+            self.glove.hold_pinch(closure, ramp_s=float(msg.get("ramp_s", 0.4)))
+            return {"ok": True, "person": "pinch", "closure": closure}
+        raise ValueError('control channel: expected "inject", "query", "operator" or "person"')
 
     def _device_view(self, d: str) -> dict:
         if d == "tracker":
