@@ -517,7 +517,7 @@ class Operator:
 
 
 SWEEP_CLEARANCE_M = 0.0015  # the pad this far above the page while it sweeps the hump over the spine
-GRASP_ABOVE_TOY_M = 0.03  # palm centre above the toy's centre when the fingers close around its top
+GRASP_ABOVE_TOY_M = 0.14  # palm centre above the toy's centre when the fingers close around its top (fingers 0.12 m)
 
 
 # -- where a run starts: the robot in the task's ready pose --------------------------------------------

@@ -1,0 +1,147 @@
+"""Benchmark: the scripted operator's tasks end to end through the real host stack, seeded trials.
+
+Each trial starts `glovity twin world --operator TASK --seed S --feedback on|off` (world, UR, FT300,
+RH56, glove and forearm twins, the operator, the channels in one process) and the host side in this
+process (tests/host/teleop_harness.py: GloveLink -> hand path -> RH56, FT300 -> wrench path -> forearm,
+RemoteTracker -> arm path -> URDriver), waits for the operator's result and stops both.
+
+Page flip: seeds 0..N-1 (the album's raised half, 0..5 cm, is drawn from the seed), with the feedback
+on and off in the same run. Handover and pinch: --other-trials seeds each, feedback on and off.
+Per trial it records success, the failure type, the peak FT300 wrench, the twin process's real-time
+factor (with everything hosted and this host running) and the glove's STATE rate at the host.
+
+Targets (exit 1 on a miss):
+- page flip with feedback: >= 75% of the N trials succeed. Why 75%: the lockstep stand-in
+  (world/lockstep.py) flips 7 of 8 seeds; through the real stack the transport delays and filters add
+  lag to the operator's press regulation, and the host's force stop (40 N / 8 N*m, what the page flip
+  needs) is close to the buckling forces (25-35 N); the operator misjudges heights by 3 mm (sd), so a
+  trial or two in eight may end in a force stop or a slip. Below 75% the feedback is not doing its job.
+- page flip: feedback on succeeds at least as often as feedback off (the comparison, same seeds);
+- twin process real-time factor >= 0.98 in every trial; glove STATE rate >= 97% of its 100 Hz.
+Handover and pinch outcomes are printed (counts and failure types), not gated: see world/README.md
+(the world's RH56 model flexes its fingers toward the back of the hand, so no grasp can close on an
+object; the scripts run and report their failure).
+
+Usage: .venv/bin/python tests/bench/bench_operator.py [--trials 8] [--other-trials 2] [--json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import json
+import sys
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(REPO / "host" / "src"))
+sys.path.insert(0, str(REPO / "tests" / "host"))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from targets import Report  # noqa: E402
+from teleop_harness import HostHarness, WorldTwinProcess  # noqa: E402
+
+PAGE_FLIP_SUCCESS_MIN = 0.75
+RTF_MIN = 0.98
+GLOVE_RATE_MIN_HZ = 97.0
+
+
+def trial(task: str, seed: int, feedback: bool, timeout_s: float = 75.0) -> dict:
+    from glovity.world import scenes
+
+    t0 = time.monotonic()
+    tw = WorldTwinProcess(
+        ["--task", task, "--operator", task, "--seed", str(seed), "--feedback", "on" if feedback else "off"]
+    )
+    glove_hz = None
+    try:
+        with HostHarness(tw.info) as h:
+            r = tw.wait_operator(timeout_s)
+            glove_hz = h.glove.stats["rate_hz"]
+            arm_state = h.arm_path.state
+    finally:
+        stopped = tw.stop()
+    out = {
+        "task": task,
+        "seed": seed,
+        "feedback": feedback,
+        "success": bool(r and r["success"]),
+        "failure": (r or {}).get("failure", "no result") if not (r and r["success"]) else None,
+        "peak_force_n": (r or {}).get("peak_force_n"),
+        "peak_torque_nm": (r or {}).get("peak_torque_nm"),
+        "duration_s": (r or {}).get("duration_s"),
+        "rtf": None if stopped is None else stopped["physics"]["real_time_factor"],
+        "late_resets": None if stopped is None else stopped["physics"]["late_resets"],
+        "glove_hz": glove_hz,
+        "arm_path_end": arm_state,
+        "wall_s": round(time.monotonic() - t0, 1),
+    }
+    if task == "page-flip":
+        out["raise_cm"] = round(100 * scenes.page_raise_m(seed), 2)
+    return out
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--trials", type=int, default=8, help="page-flip seeds per feedback setting")
+    ap.add_argument("--other-trials", type=int, default=2, help="handover and pinch seeds per feedback setting")
+    ap.add_argument("--json", action="store_true", help="print every trial as a JSON line")
+    a = ap.parse_args()
+    rows = []
+    plan = [("page-flip", s, fb) for s in range(a.trials) for fb in (True, False)]
+    plan += [(t, s, fb) for t in ("handover", "pinch") for s in range(a.other_trials) for fb in (True, False)]
+    for task, seed, fb in plan:
+        r = trial(task, seed, fb)
+        rows.append(r)
+        print(json.dumps(r) if a.json else _line(r), flush=True)
+
+    rep = Report("scripted operator through the host stack")
+    for task in ("page-flip", "handover", "pinch"):
+        for fb in (True, False):
+            sel = [r for r in rows if r["task"] == task and r["feedback"] == fb]
+            if not sel:
+                continue
+            ok = sum(r["success"] for r in sel)
+            fails = collections.Counter(r["failure"] for r in sel if not r["success"])
+            name = f"{task} feedback {'on' if fb else 'off'}: successes of {len(sel)}"
+            if task == "page-flip" and fb:
+                rep.check(name, ok / len(sel), ">=", PAGE_FLIP_SUCCESS_MIN, f"(= {ok}/{len(sel)})")
+            else:
+                rep.figure(name, ok / len(sel), f"(= {ok}/{len(sel)})")
+            rep.figure(f"{task} feedback {'on' if fb else 'off'}: failures", len(sel) - ok, json.dumps(dict(fails)))
+    pf_on = [r["success"] for r in rows if r["task"] == "page-flip" and r["feedback"]]
+    pf_off = [r["success"] for r in rows if r["task"] == "page-flip" and not r["feedback"]]
+    if pf_on:
+        rep.check("page-flip successes, feedback on minus off", sum(pf_on) - sum(pf_off), ">=", 0, "trials")
+        raises = [r["raise_cm"] for r in rows if r["task"] == "page-flip"]
+        rep.figure("page-flip album raise covered, min", min(raises), "cm")
+        rep.figure("page-flip album raise covered, max", max(raises), "cm")
+    rtfs = [r["rtf"] for r in rows if r["rtf"] is not None]
+    rep.check(
+        "twin process real-time factor, worst trial", min(rtfs) if len(rtfs) == len(rows) else None, ">=", RTF_MIN
+    )
+    rep.figure("twin process real-time factor, median", sorted(rtfs)[len(rtfs) // 2] if rtfs else None)
+    gh = [r["glove_hz"] for r in rows if r["glove_hz"] is not None]
+    rep.check(
+        "hosted glove STATE rate at the host, worst trial",
+        min(gh) if len(gh) == len(rows) else None,
+        ">=",
+        GLOVE_RATE_MIN_HZ,
+        "Hz",
+    )
+    return rep.finish()
+
+
+def _line(r: dict) -> str:
+    extra = f" raise {r['raise_cm']:.1f} cm" if "raise_cm" in r else ""
+    res = "success" if r["success"] else f"FAILED ({r['failure']})"
+    return (
+        f"{r['task']:9s} seed {r['seed']:2d} feedback {'on ' if r['feedback'] else 'off'}{extra}: {res}; "
+        f"peak {r['peak_force_n']} N / {r['peak_torque_nm']} N*m; rtf {r['rtf']} ({r['late_resets']} resets); "
+        f"glove {r['glove_hz']} Hz; {r['wall_s']} s"
+    )
+
+
+if __name__ == "__main__":
+    sys.exit(main())
