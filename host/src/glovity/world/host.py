@@ -544,6 +544,9 @@ class TwinSenses:
     def ft_truth(self):
         return self.host.world.ft_wrench()
 
+    def names(self):
+        return self.host.world.body_names
+
 
 class TwinBody:
     """The operator's wrist (the tracker channel) and fingers (the glove twin's hand model)."""

@@ -60,6 +60,9 @@ class LockstepSenses(op.Senses):
     def ft_truth(self):
         return self.rig.world.ft_wrench()
 
+    def names(self):
+        return self.rig.world.body_names
+
 
 def truth_of(world, what: str) -> np.ndarray:
     """A site's position, else a body's (robot base frame)."""

@@ -89,6 +89,10 @@ class Senses:
     def task_status(self) -> dict:
         return {}
 
+    def names(self) -> tuple[str, ...]:
+        """The bodies it can see (by name)."""
+        return ()
+
     def ft_truth(self) -> np.ndarray | None:
         """The world's FT300 reading (truth, no bias or noise): only for naming a failure afterwards
         (the peak wrench since the clutch closed is what the host's force stop acts on)."""
@@ -168,6 +172,7 @@ class Operator:
         self.max_erm = 0.0
         self._tip = "index_tip"
         self._released_by = ""
+        self.attempts = 1
         self._plan = {"page-flip": self._page_flip, "handover": self._handover, "pinch": self._pinch}[config.task]
 
     # -- perception ---------------------------------------------------------------------------
@@ -297,6 +302,8 @@ class Operator:
             "max_erm": round(self.max_erm, 3),
             "contact_felt": self.contact_felt,
             "released_by": self._released_by,
+            "attempts": self.attempts,
+            "slid_m": getattr(self, "slid_m", None),
             "detector": st,
             "log": self.log,
         }
@@ -355,13 +362,17 @@ class Operator:
             if c.feedback:
                 # down slowly until the page is felt (the index ERM or the forearm); what the moving
                 # hand feels in free air in the first 0.5 s is the baseline
+                # never more than 8 mm below where the page is seen, felt or not
                 self._speed = 0.015
-                self._goal = at(press_u, tip_contact_z - 0.03)
+                self._goal = at(press_u, tip_contact_z - 0.008)
                 if t - self._t_phase < 0.5:
                     self._rebaseline()
                 elif self.erm_index() > c.contact_erm or self.felt() > c.contact_felt_deg:
                     self.contact_felt = True
                     self._press_z = float(self._sp[2])
+                    self._go("press", t)
+                elif self._at_goal(0.0015) and t - self._t_phase > 4.0:
+                    self._press_z = float(self._sp[2])  # nothing felt: press where the eyes say
                     self._go("press", t)
             else:
                 self._speed = 0.03
@@ -376,18 +387,21 @@ class Operator:
                 self._slide_from = press_u
                 self._go("slide", t)
         elif ph == "slide":
-            # back toward the spine, 7 cm in about 1.5 s, the hand at the pressing height; by feel,
-            # easing off when the arm is pressed much harder than intended (the page buckling up)
+            # back toward the spine at ~4.7 cm/s, the hand at the pressing height, 6 to 8 cm: on until the
+            # page is seen standing up in a hump (5 cm), or 8 cm; by feel, easing off when the arm is
+            # pressed much harder than intended (the page buckling up)
             self._speed = 0.047
             z = self._press_z if c.feedback else tip_contact_z - c.press_m
             if c.feedback and self.felt() > 2.0 * c.press_felt_deg:
                 self._press_z += 0.01 * dt
                 z = self._press_z
-            self._goal = at(press_u + 0.07, z)
+            self._goal = at(press_u + SLIDE_MAX_M, z)
             self._goal[2] = z
             if self._sp is not None:
                 self._sp[2] = z
-            if float(np.dot(self._sp - at(press_u, z), u)) >= 0.07 - 1e-4:
+            slid = float(np.dot(self._sp - at(press_u, z), u))
+            if (slid >= SLIDE_MIN_M and self._seen_hump(ztop) >= HUMP_SEEN_M) or slid >= SLIDE_MAX_M - 1e-4:
+                self.slid_m = round(slid, 4)
                 self._go("lift", t)
         elif ph == "lift":
             # barely off the page (the hump stands ahead of the finger, toward the spine), then sweep at once
@@ -408,9 +422,32 @@ class Operator:
         elif ph == "rise":
             self._speed = 0.15
             self._goal = at(0.22, tip_contact_z + 0.15)
-            st = self.senses.task_status()
-            if st.get("success") or t - self._t_phase > 3.0:
+            if self._at_goal(0.01) or t - self._t_phase > 3.0:
+                # look: has the page gone over? If not, try once more (as a person would)
+                edge = self.see("page_edge")
+                turned = float(np.dot(edge - spine, u)) > 0.05
+                if turned or self.attempts >= PAGE_FLIP_ATTEMPTS:
+                    self._go("watch", t)
+                else:
+                    self.attempts += 1
+                    self._go("return", t)
+        elif ph == "return":
+            self._speed = c.reach_speed_m_s
+            self._goal = at(press_u, tip_contact_z + 0.12)
+            if self._at_goal(0.01) or t - self._t_phase > 6.0:
+                self._go("reach", t)
+        elif ph == "watch":
+            st = self.senses.task_status()  # the world's detector says whether it counts
+            if st.get("success") or t - self._t_phase > 1.5:
                 self._finish(t)
+
+    def _seen_hump(self, ztop: float) -> float:
+        """How high the page stands above the album, as seen (its segments' highest hinge)."""
+        if not hasattr(self, "_segments"):
+            self._segments = [n for n in self.senses.names() if n.startswith("page_") and n[5:].isdigit()]
+        if not self._segments:
+            return 0.0
+        return max(float(self.see(n)[2]) for n in self._segments) - ztop
 
     def _regulate_press(self, dt: float) -> None:
         """By feel: deeper while the press feels lighter than intended, up when heavier (a few mm/s)."""
@@ -516,6 +553,10 @@ class Operator:
                 self._finish(t)
 
 
+SLIDE_MIN_M = 0.06  # the paper's slide: 6 to 8 cm back toward the spine
+SLIDE_MAX_M = 0.08
+HUMP_SEEN_M = 0.05  # the page seen standing this high: enough to sweep over
+PAGE_FLIP_ATTEMPTS = 2  # a person who sees the page still lying there tries once more
 SWEEP_CLEARANCE_M = 0.0015  # the pad this far above the page while it sweeps the hump over the spine
 GRASP_ABOVE_TOY_M = 0.14  # palm centre above the toy's centre when the fingers close around its top (fingers 0.12 m)
 
