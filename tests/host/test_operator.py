@@ -50,9 +50,8 @@ def test_feedback_off_never_reads_the_forearm_or_the_erms_and_names_its_failure(
     spy = CountingSenses(rig.operator.senses)
     rig.operator.senses = spy
     r = rig.run()
-    # the free-air baseline is taken at the clutch (a person feels nothing in particular then); after
-    # that, feedback off means eyes and timers only
-    assert spy.erm_reads == 0 and spy.felt_reads <= 2
+    # feedback off: eyes and timers only
+    assert spy.erm_reads == 0 and spy.felt_reads == 0
     assert r["contact_felt"] is False and r["max_felt_deg"] == 0.0
     assert r["success"] or r["failure"] in op.FAILURES
 

@@ -268,14 +268,15 @@ class Operator:
                 self.clutch = True
                 self._sp = self.see(self._tip, biased=False)
                 self._goal = self._sp.copy()
-                f = self.senses.felt_deg()
-                self._felt0 = None if f is None else np.asarray(f, dtype=float).copy()
+                self._rebaseline()
                 self._go(then, t)
             return True
         return False
 
     def _rebaseline(self) -> None:
         """A person gets used to a steady pressure: what is felt is the change from now on."""
+        if not self.cfg.feedback:
+            return  # the forearm device is off: nothing to get used to
         f = self.senses.felt_deg()
         if f is not None:
             self._felt0 = np.asarray(f, dtype=float).copy()
