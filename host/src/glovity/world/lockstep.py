@@ -11,6 +11,7 @@ fusion, the servo and UR twins' dynamics and every transport delay.
 
 from __future__ import annotations
 
+import collections
 import math
 
 import numpy as np
@@ -85,7 +86,7 @@ class LockstepBody(op.Body):
 
 
 class LockstepRig:
-    def __init__(self, task: str, seed: int, feedback: bool = True, **operator_kw) -> None:
+    def __init__(self, task: str, seed: int, feedback: bool = True, delay_s: float = 0.0, **operator_kw) -> None:
         from glovity.paths.arm import ArmPath, ArmPathConfig
         from glovity.paths.haptics import HapticsConfig
         from glovity.paths.retarget import RetargetCalibration, load_profile
@@ -106,6 +107,10 @@ class LockstepRig:
         self.wrist = None
         self.finger_pose = dict(op.HAND_OPEN)
         self._ft0 = self.world.ft_wrench()
+        # transport and filter delays of the real stack, lumped: arm targets and what is felt arrive late
+        self.delay_s = delay_s
+        self._arm_q = collections.deque()
+        self._felt_q = collections.deque()
         self.operator = op.Operator(
             op.OperatorConfig(task=task, feedback=feedback, seed=seed, **operator_kw),
             LockstepSenses(self),
@@ -124,12 +129,15 @@ class LockstepRig:
         from glovity.paths.haptics import rh56_forces_to_erm
 
         w = self.world.ft_wrench() - self._ft0
-        target = self.mapper.map(w)
-        a = 1.0 - math.exp(-dt / 0.03)  # the servos' time constant
-        self.felt = self.felt + a * (target - self.felt)
         pads = self.world.pad_forces_n()
         g = [pads[n] / GRAM_FORCE_N for n in ("little", "ring", "middle", "index", "thumb")] + [0.0]
-        self.erm = np.array(rh56_forces_to_erm(g, self.haptics))
+        t = self.world.time_s
+        self._felt_q.append((t, self.mapper.map(w), np.array(rh56_forces_to_erm(g, self.haptics))))
+        while self._felt_q and self._felt_q[0][0] <= t - self.delay_s + 1e-9:
+            _, target, erm = self._felt_q.popleft()
+            a = 1.0 - math.exp(-dt / 0.03)  # the servos' time constant
+            self.felt = self.felt + a * (target - self.felt)
+            self.erm = erm
 
     def run(self, period_s: float = 0.01) -> dict:
         from glovity.paths.arm import ArmFeedback
@@ -151,11 +159,14 @@ class LockstepRig:
                 self.path.disengage()
                 engaged_once = False
             cmd = self.path.step(t, sample, fb)
-            if cmd.moving:
-                w.set_arm_target(cmd.q_rad, (cmd.q_rad - q_prev) / period_s)
-                q_prev = cmd.q_rad
-            else:
-                w.set_arm_target(q_prev, np.zeros(6))
+            self._arm_q.append((t, cmd))
+            while self._arm_q and self._arm_q[0][0] <= t - self.delay_s + 1e-9:
+                _, c = self._arm_q.popleft()
+                if c.moving:
+                    w.set_arm_target(c.q_rad, (c.q_rad - q_prev) / period_s)
+                    q_prev = c.q_rad
+                else:
+                    w.set_arm_target(q_prev, np.zeros(6))
             self.path.note_force(w.ft_wrench() - self._ft0, t)
             self._hand()
             w.advance(period_s)

@@ -382,19 +382,35 @@ class Operator:
                     self._go("press", t)
         elif ph == "press":
             if c.feedback:
-                self._regulate_press(dt)
+                # deeper, slowly, until the press feels as intended, then hold it a moment
+                target = c.press_felt_deg * (1.0 + 0.3 * (self.attempts - 1))  # harder on a second try
+                if self.felt() < target and not getattr(self, "_pressed", False):
+                    self._press_z -= PRESS_RATE_M_S * dt
+                else:
+                    self._pressed = True
                 self._goal = at(press_u, self._press_z)
-            if t - self._t_phase > 0.5:
-                self._slide_from = press_u
+                done = getattr(self, "_pressed", False) and t - self._t_phase > 0.3 or t - self._t_phase > 2.5
+            else:
+                done = t - self._t_phase > 0.5
+            if done:
+                self._pressed = False
                 self._go("slide", t)
         elif ph == "slide":
             # back toward the spine at ~4.7 cm/s, the hand at the pressing height, 6 to 8 cm: on until the
             # page is seen standing up in a hump (5 cm), or 8 cm; by feel, easing off when the arm is
             # pressed much harder than intended (the page buckling up)
             self._speed = 0.047
-            z = self._press_z if c.feedback else tip_contact_z - c.press_m
+            if not c.feedback and not hasattr(self, "_press_z_eye"):
+                self._press_z = tip_contact_z - c.press_m - 0.002 * (self.attempts - 1)
+                self._press_z_eye = True
+            z = self._press_z
             if c.feedback and self.felt() > 2.0 * c.press_felt_deg:
-                self._press_z += 0.01 * dt
+                self._press_z += PRESS_RATE_M_S * dt
+                z = self._press_z
+            slid = float(np.dot(self._sp - at(press_u, z), u))
+            if slid > 0.025 and self._seen_hump(ztop) < 0.005 and z > tip_contact_z - 0.008:
+                # the page is not bunching up: the finger slips over it; press harder (eyes, not feel)
+                self._press_z = min(self._press_z, z) - PRESS_RATE_M_S * dt
                 z = self._press_z
             self._goal = at(press_u + SLIDE_MAX_M, z)
             self._goal[2] = z
@@ -431,6 +447,7 @@ class Operator:
                     self._go("watch", t)
                 else:
                     self.attempts += 1
+                    self.__dict__.pop("_press_z_eye", None)
                     self._go("return", t)
         elif ph == "return":
             self._speed = c.reach_speed_m_s
@@ -449,12 +466,6 @@ class Operator:
         if not self._segments:
             return 0.0
         return max(float(self.see(n)[2]) for n in self._segments) - ztop
-
-    def _regulate_press(self, dt: float) -> None:
-        """By feel: deeper while the press feels lighter than intended, up when heavier (a few mm/s)."""
-        err = self.cfg.press_felt_deg - self.felt()
-        rate = max(-0.02, min(0.01, 0.003 * err))  # m/s; up faster than down
-        self._press_z -= rate * dt
 
     # -- handover: grasp, carry, hold until the receiver pulls, release ----------------------------
     def _handover(self, t: float, dt: float) -> None:
@@ -554,6 +565,7 @@ class Operator:
                 self._finish(t)
 
 
+PRESS_RATE_M_S = 0.005  # how fast the press deepens by feel (slow: what is felt comes ~0.1 s late)
 SLIDE_MIN_M = 0.06  # the paper's slide: 6 to 8 cm back toward the spine
 SLIDE_MAX_M = 0.08
 HUMP_SEEN_M = 0.05  # the page seen standing this high: enough to sweep over
