@@ -30,6 +30,7 @@ from __future__ import annotations
 import argparse
 import collections
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -76,6 +77,8 @@ def trial(task: str, seed: int, feedback: bool, timeout_s: float = 75.0) -> dict
         "glove_hz": glove_hz,
         "arm_path_end": arm_state,
         "wall_s": round(time.monotonic() - t0, 1),
+        "attempts": (r or {}).get("attempts"),
+        "load_avg_1min": round(os.getloadavg()[0], 2),
     }
     if task == "page-flip":
         out["raise_cm"] = round(100 * scenes.page_raise_m(seed), 2)
@@ -139,7 +142,7 @@ def _line(r: dict) -> str:
     return (
         f"{r['task']:9s} seed {r['seed']:2d} feedback {'on ' if r['feedback'] else 'off'}{extra}: {res}; "
         f"peak {r['peak_force_n']} N / {r['peak_torque_nm']} N*m; rtf {r['rtf']} ({r['late_resets']} resets); "
-        f"glove {r['glove_hz']} Hz; {r['wall_s']} s"
+        f"glove {r['glove_hz']} Hz; {r['attempts']} attempt(s); load {r['load_avg_1min']}; {r['wall_s']} s"
     )
 
 
