@@ -43,7 +43,11 @@ RANGES = {
     "erm.gain.*": (0.0, 4.0),
     "erm.watchdog_ms": (20, 10000),
     "erm.max_total_duty": (0.0, 5.0),
-    "fusion.alpha_min": (0.5, 1.0),
+    "fusion.time_constant_s": (0.02, 100.0),
+    "fusion.startup_s": (0.0, 10.0),
+    "fusion.startup_time_constant_s": (0.02, 100.0),
+    "fusion.imu_distance_m.*": (0.0, 0.1),
+    "fusion.imu_height_m.*": (0.0, 0.1),
     "fusion.acc_mag_tol_low_g": (0.0, 2.0),
     "fusion.acc_mag_tol_high_g": (0.001, 4.0),
     "fusion.rate_low_dps": (0.0, 2000.0),
@@ -58,16 +62,25 @@ RANGES = {
     "fusion.proj_high_g": (0.01, 1.0),
     "fusion.gyro_deadband_dps": (0.0, 20.0),
     "fusion.bias_time_constant_s": (0.0, 1000.0),
+    "fusion.acc_bias_time_constant_s": (0.0, 1000.0),
+    "fusion.acc_bias_rate_dps": (0.0, 2000.0),
+    "fusion.acc_bias_accel_dps2": (0.0, 40000.0),
     "fusion.acc_weight_floor": (0.0, 1.0),
     "fusion.rot_proj_low_g": (0.0, 1.0),
     "fusion.rot_proj_high_g": (0.01, 1.0),
-    "fusion.rest_loops": (0, 1000),
+    "fusion.pinch_rot_deg": (-90.0, 90.0),
+    "fusion.pinch_anchor_s": (0.0, 100.0),
+    "fusion.pinch_bias_gain": (0.0, 1.0),
+    "fusion.flat_bend_deg": (0.0, 45.0),
+    "fusion.rot_drift_dps": (0.0, 20.0),
+    "fusion.pinch_rot_tol_deg": (0.0, 90.0),
+    "fusion.rest_s": (0.0, 10.0),
     "fusion.rest_gyro_span_dps": (0.0, 50.0),
     "fusion.rest_acc_span_g": (0.0, 1.0),
     "fusion.rest_bias_max_dps": (0.0, 100.0),
-    "fusion.moving_average_n": (1, 32),
+    "fusion.moving_average_s": (0.0, 0.3),
     "fusion.thumb_rot_limit_deg": (1.0, 170.0),
-    "fusion.zero_samples": (1, 256),
+    "fusion.zero_s": (0.01, 2.5),
     "fusion.imu_retry_loops": (1, 10000),
     "hall.h_low_uv": (0, 3600000),
     "hall.h_high_uv": (0, 3600000),
@@ -94,7 +107,7 @@ _PAIRS = (
     ("hall.max_uv", "hall.min_uv"),
 )
 # The user's Hall calibration: kept whenever the rest of a saved config is dropped.
-HALL_CAL_KEYS = ("hall.h_low_uv", "hall.h_high_uv")
+HALL_CAL_KEYS = ("hall.h_low_uv", "hall.h_high_uv", "fusion.pinch_rot_deg")  # CALIBRATE step 3 sets all three
 
 
 class ConfigError(ValueError):
@@ -225,6 +238,9 @@ def validate(cfg):
     for hi, lo in _PAIRS:
         if _get(cfg, hi) <= _get(cfg, lo):
             raise ConfigError(bad, "%s must exceed %s" % (hi, lo))
+    ti = cfg["fusion"]["bias_time_constant_s"]
+    if 0 < ti < 1.0:
+        raise ConfigError(bad, "fusion.bias_time_constant_s: %r, must be 0 (off) or 1..1000 s" % ti)
     h = cfg["hall"]
     if h["h_low_uv"] == h["h_high_uv"]:
         raise ConfigError(bad, "hall.h_low_uv and hall.h_high_uv must differ")

@@ -17,7 +17,6 @@ from glovefw.fusion import Fusion
 _SMALL = 1 << 30
 _MAX_DEPTH = 4
 _INF = float("inf")
-_E_MAX = 1800000  # the largest wrapped angle error a complementary filter corrects (1e-4 deg)
 
 
 class Derived:
@@ -84,10 +83,9 @@ def _num(v):
 def _products(fusion):
     """Products the loop forms from two derived values, which must stay small ints too."""
     for f in getattr(fusion, "filt", ()):
-        beta = getattr(f, "beta_max", 0)
         k = getattr(f, "bias_k", 0)
-        # CompFilter's bias integral multiplies a correction (<= beta * _E_MAX) by bias_k
-        if (beta * _E_MAX >> 15) * k >= _SMALL:
+        # CompFilter's bias integral multiplies a correction (clamped to +-65535) by bias_k
+        if 65535 * k >= _SMALL:
             return "the online bias gain (%d) times the largest correction exceeds the loop's small ints" % k
     return None
 
@@ -95,7 +93,7 @@ def _products(fusion):
 def build(cfg, fusion=True):
     """The objects the loop would run with (raises what building them raises); fusion=False skips the Fusion."""
     d = Derived(cfg)
-    fu = Fusion(cfg["fusion"]) if fusion else None
+    fu = Fusion(cfg["fusion"], cfg["loop_hz"]) if fusion else None
     pinch = F.Pinch(d.h_low, d.h_high, d.pinch_beta)
     erm = Erm([None] * len(wire.ERM_NAMES), cfg["erm"]["gain"], cfg["erm"]["max_total_duty"])
     return d, fu, pinch, erm
@@ -107,7 +105,8 @@ _fusion_ok = [None]  # the last "fusion" section that passed: CONFIG_SET of anot
 def check(cfg):
     """Raise ConfigError(BAD_ARGUMENT) unless the loop can run on cfg."""
     f = cfg["fusion"]
-    new_fusion = f != _fusion_ok[0]
+    key = (f, cfg["loop_hz"])  # the fusion's windows in seconds become loop counts at the rate
+    new_fusion = key != _fusion_ok[0]
     try:
         objs = build(cfg, new_fusion)
     except ConfigError:
@@ -126,4 +125,4 @@ def check(cfg):
         r = _products(objs[1])
         if r:
             raise ConfigError(wire.RESULT_BAD_ARGUMENT, r)
-        _fusion_ok[0] = dict(f)
+        _fusion_ok[0] = (dict(f), cfg["loop_hz"])

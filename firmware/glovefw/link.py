@@ -171,6 +171,7 @@ class Link:
         e_middle,
         e_ring,
         e_little,
+        thumb_rot_drift,
     ):
         n = wire.pack_state(
             self._frame,
@@ -193,6 +194,7 @@ class Link:
             e_middle,
             e_ring,
             e_little,
+            thumb_rot_drift,
         )
         self._finish(n, self._state_mv)
 

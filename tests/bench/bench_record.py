@@ -368,17 +368,16 @@ def report_path(c: dict, args, rep) -> bool:
         f"{c['camera_frames_dropped_during_path_phases']} dropped); saves {c['save_s']} s"
     )
     valid = min(c["cycles_off"], c["cycles_on"]) > 0.8 * args.phases * args.phase_s * 100
-    verdict = added < TARGET_ADDED_P99_MS
     rep.figure("twin path p99 without the recorder", c["p99_off_ms"], "ms")
     rep.figure("twin path p99 with the recorder", c["p99_on_ms"], "ms")
     if valid:
-        ok &= rep.check("twin path: added p99", added, "<", TARGET_ADDED_P99_MS, "ms")
-    else:
+        verdict = rep.check("twin path: added p99", added, "<", TARGET_ADDED_P99_MS, "ms")
+        ok &= verdict
+        judged = "met" if verdict else "MISSED"
+    else:  # printed as not judged, and not a verdict: only a Report check decides the exit code
         rep.figure("twin path: added p99 (INVALID run, not judged)", added, "ms")
-    print(
-        f"   added p99 {added:+.3f} ms (target < {TARGET_ADDED_P99_MS} ms): {'met' if verdict else 'MISSED'}"
-        + ("" if valid else "  (INVALID run: the path or its twins lost frames in a phase; see the loop below)")
-    )
+        judged = "not judged: INVALID run, the path or its twins lost frames in a phase; see the loop below"
+    print(f"   added p99 {added:+.3f} ms (target < {TARGET_ADDED_P99_MS} ms): {judged}")
     return ok
 
 
@@ -443,9 +442,10 @@ def main(argv=None) -> int:
             f"rate {s['rate_hz']:.2f} Hz  late intervals {s['late_intervals']}  peak queue {s['peak_queue_frames']}"
         )
         print(f"   save {s['save_s']} s  disk {s['disk_mb']} MB (uncompressed {s['raw_mb']} MB)")
-        rep.check("camera 640x480 at 30 fps: frames dropped or refused", s["dropped"] + s["refused"], "==", 0, "")
-        rep.check("camera: frames stored - appended", s["stored"] - s["appended"], "==", 0, "")
-        verdict = s["dropped"] == 0 and s["refused"] == 0 and s["stored"] == s["appended"]
+        verdict = rep.check(
+            "camera 640x480 at 30 fps: frames dropped or refused", s["dropped"] + s["refused"], "==", 0, ""
+        )
+        verdict &= rep.check("camera: frames stored - appended", s["stored"] - s["appended"], "==", 0, "")
         ok &= verdict
         print(f"   every frame stored (target: 0 dropped): {'met' if verdict else 'MISSED'}")
     finally:

@@ -29,7 +29,7 @@ class WorldTwinProcess:
     """`glovity twin world ARGS` in its own process; its stdout lines are drained on a thread."""
 
     def __init__(self, args: list[str], timeout_s: float = 60.0) -> None:
-        cmd = [sys.executable, "-m", "glovity", "twin", "world", "--address", "auto", "--status-s", "1", *args]
+        cmd = [sys.executable, "-m", "glovity", "twin", "world", "--address", "auto", "--print-hz", "1", *args]
         self.proc = subprocess.Popen(
             cmd,
             stdin=subprocess.PIPE,  # the twin exits when this process goes away (the pipe closes)

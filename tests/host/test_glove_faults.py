@@ -221,6 +221,7 @@ def test_haptics_test_unplugged_mid_pulse_ends_non_zero_with_one_line_naming_the
     rc = main(["glove", "haptics-test", "--port", twin.path, "--pulse-s", "0.5", "--gap-s", "0.1"])
     th.join()
     err = capsys.readouterr().err
-    lines = [line for line in err.splitlines() if line.startswith("glovity:")]
+    # one error line (the warning logged when the glove went may precede it, once)
+    lines = [line for line in err.splitlines() if line.startswith("glovity: error:")]
     assert rc == 1 and len(lines) == 1, err
     assert "lost" in lines[0] and twin.path in lines[0] and "Traceback" not in err

@@ -13,7 +13,7 @@ from glovity.devices.arm.driver import URDriver, URDriverConfig
 
 def test_driver_moves_the_world_arm_through_the_ur_twin_hosted_on_the_physics_loop():
     proc = subprocess.Popen(
-        [sys.executable, "-m", "glovity", "twin", "world", "--address", "auto", "--status-s", "60"],
+        [sys.executable, "-m", "glovity", "twin", "world", "--address", "auto", "--print-hz", "0.1"],
         stdout=subprocess.PIPE,
         text=True,
     )

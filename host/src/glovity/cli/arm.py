@@ -7,10 +7,19 @@ import math
 import sys
 import time
 
-from glovity.cli._args import float_vector
+from glovity.cli import _args as A
+from glovity.cli._view import show
 
 UNITS = "Metres and radians; orientations are UR rotation vectors [rx, ry, rz] (axis * angle)."
 HOME_Q = "0,-1.5708,1.5708,-1.5708,-1.5708,0"
+
+TWO_PI = 2 * math.pi
+# UR5e joints turn +-360 deg; poses within 2 m of the base (the reach is 0.85 m: IK names what is
+# unreachable); rotation-vector components within one turn; a tool within 1 m of the flange.
+JOINTS = A.float_vector(6, lo=-TWO_PI, hi=TWO_PI, unit="rad")
+POSE = A.float_vector(6, lo=[-2.0] * 3 + [-TWO_PI] * 3, hi=[2.0] * 3 + [TWO_PI] * 3, unit="m / rad")
+TOOL = A.float_vector(6, lo=[-1.0] * 3 + [-TWO_PI] * 3, hi=[1.0] * 3 + [TWO_PI] * 3, unit="m / rad")
+HOST = A.text(253)
 
 
 def _configs(args):
@@ -40,11 +49,13 @@ def register(cli) -> None:
         "modes, the safety status bits and the runtime state. " + UNITS,
         epilog="Without hardware: `glovity twin ur --address 127.0.0.2 &` then `glovity arm monitor --host 127.0.0.2`.",
     )
-    p.add_argument("--host", default=None, help="controller address (default: the config's, 127.0.0.1)")
-    p.add_argument("--config", help="arm config JSON/TOML ({tcp_offset, driver: {...}, path: {...}})")
+    p.add_argument("--host", type=HOST, default=None, help="controller address (default: the config's, 127.0.0.1)")
+    p.add_argument(
+        "--config", type=A.existing_file, help="arm config JSON/TOML ({tcp_offset, driver: {...}, path: {...}})"
+    )
     p.add_argument("--json", action="store_true", help="one JSON object per line")
-    p.add_argument("--duration-s", type=float, default=None, help="stop after this many seconds (default: Ctrl-C)")
-    p.add_argument("--print-hz", type=float, default=10.0, help="print rate (default 10)")
+    A.add_duration(p)
+    A.add_print_hz(p, 10.0)
     p.set_defaults(func=_monitor)
 
     p = cli.add(
@@ -54,14 +65,9 @@ def register(cli) -> None:
         description="Our UR5e forward kinematics from the DH table. " + UNITS,
         epilog=f"Example: glovity arm fk --joints {HOME_Q} --json",
     )
-    p.add_argument("--joints", required=True, type=float_vector(6, "--joints"), help="q1,...,q6 (rad)")
-    p.add_argument(
-        "--tcp-offset",
-        type=float_vector(6, "--tcp-offset"),
-        default=None,
-        help="TCP in the flange frame x,y,z,rx,ry,rz",
-    )
-    p.add_argument("--config", help="arm config whose tcp_offset --tcp uses")
+    p.add_argument("--joints", required=True, type=JOINTS, help="q1,...,q6 (rad, each within +-2 pi)")
+    p.add_argument("--tcp-offset", type=TOOL, default=None, help="TCP in the flange frame x,y,z,rx,ry,rz")
+    p.add_argument("--config", type=A.existing_file, help="arm config whose tcp_offset --tcp uses")
     p.add_argument(
         "--tcp", action="store_true", help="report the TCP (the configured tool offset) instead of the flange"
     )
@@ -78,15 +84,11 @@ def register(cli) -> None:
         "flange in the base frame; --tcp makes it the TCP (the configured tool offset). " + UNITS,
         epilog=f"Example: glovity arm ik --pose -0.49,-0.13,0.49,2.2214,2.2214,0 --near {HOME_Q}",
     )
-    p.add_argument("--pose", required=True, type=float_vector(6, "--pose"), help="x,y,z,rx,ry,rz")
-    p.add_argument(
-        "--near", type=float_vector(6, "--near"), default=None, help=f"joints to stay near (default {HOME_Q})"
-    )
+    p.add_argument("--pose", required=True, type=POSE, help="x,y,z,rx,ry,rz (m within +-2, rad)")
+    p.add_argument("--near", type=JOINTS, default=None, help=f"joints to stay near (default {HOME_Q})")
     p.add_argument("--tcp", action="store_true", help="--pose is the TCP (the configured tool offset), not the flange")
-    p.add_argument(
-        "--tcp-offset", type=float_vector(6, "--tcp-offset"), default=None, help="the tool offset (overrides --config)"
-    )
-    p.add_argument("--config", help="arm config with the tcp_offset")
+    p.add_argument("--tcp-offset", type=TOOL, default=None, help="the tool offset (overrides --config)")
+    p.add_argument("--config", type=A.existing_file, help="arm config with the tcp_offset")
     p.add_argument("--json", action="store_true", help="print JSON")
     p.set_defaults(func=_ik)
 
@@ -104,22 +106,23 @@ def register(cli) -> None:
         "           (--source vive --serial LHR-..., or survive --name T20) strapped rigidly to the tool",
     )
     p.add_argument("--twin", action="store_true", help="use a UR twin and a simulated tracker (no hardware)")
-    p.add_argument("--host", default=None, help="controller address of a real arm")
+    p.add_argument("--host", type=HOST, default=None, help="controller address of a real arm")
     p.add_argument(
         "--source",
         default="sim",
         choices=["sim", "vive", "survive"],
         help="pose source (sim: a simulated tracker on the tool; vive, survive: as `glovity tracker monitor`)",
     )
-    p.add_argument("--serial", help="vive: the tracker's serial number")
-    p.add_argument("--name", help="survive: libsurvive's object name")
-    p.add_argument("--config", help="arm config JSON/TOML")
-    p.add_argument("--step-m", type=float, default=0.05, help="station distance from the start (default 0.05 m)")
-    p.add_argument("--samples", type=int, default=20, help="tracker samples averaged per station (default 20)")
-    p.add_argument("--speed-m-s", type=float, default=0.05, help="TCP speed between stations (default 0.05 m/s)")
-    p.add_argument("--seed", type=int, default=1, help="--twin: seed of the simulated alignment and noise")
-    p.add_argument("--noise-m", type=float, default=0.0002, help="--twin: tracker position noise (default 0.2 mm)")
-    p.add_argument("--yes", action="store_true", help="do not ask before moving a real arm")
+    p.add_argument("--serial", type=A.text(64), help="vive: the tracker's serial number")
+    p.add_argument("--name", type=A.text(64), help="survive: libsurvive's object name")
+    p.add_argument("--config", type=A.existing_file, help="arm config JSON/TOML")
+    step, speed, noise = A.number(0.005, 0.2, "m"), A.number(0.001, 0.25, "m/s"), A.number(0.0, 0.01, "m")
+    p.add_argument("--step-m", type=step, default=0.05, help="station distance from the start (default 0.05 m)")
+    p.add_argument("--samples", type=A.integer(1, 1000), default=20, help="tracker samples per station (default 20)")
+    p.add_argument("--speed-m-s", type=speed, default=0.05, help="TCP speed between stations (default 0.05 m/s)")
+    p.add_argument("--seed", type=A.integer(0, 2**32 - 1), default=1, help="--twin: seed of the alignment and noise")
+    p.add_argument("--noise-m", type=noise, default=0.0002, help="--twin: tracker position noise (default 0.2 mm)")
+    A.add_yes(p, "do not ask before moving a real arm")
     p.add_argument("--no-save", action="store_true", help="do not save the result")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.set_defaults(func=_calibrate)
@@ -132,7 +135,7 @@ def register(cli) -> None:
         "refuses it for 5 s after the stop. The driver then uploads its script again; the arm path\n"
         "moves only after the operator re-engages.",
     )
-    p.add_argument("--host", required=True, help="controller address")
+    p.add_argument("--host", type=HOST, required=True, help="controller address")
     p.set_defaults(func=_unlock)
 
 
@@ -141,11 +144,10 @@ def register(cli) -> None:
 
 def _monitor(args) -> int:
     from glovity.devices.arm.driver import URDriver
-    from glovity.runtime.signals import sigterm_as_interrupt
 
     drv, _ = _configs(args)
-    period = 1.0 / max(args.print_hz, 0.1)
-    with sigterm_as_interrupt(), URDriver(drv, control=False) as arm:
+    period = 1.0 / args.print_hz
+    with URDriver(drv, control=False) as arm:  # SIGTERM unwinds like Ctrl-C (cli.main)
         t_end = None if args.duration_s is None else time.monotonic() + args.duration_s
         first = True
         while first or t_end is None or time.monotonic() < t_end:
@@ -156,7 +158,7 @@ def _monitor(args) -> int:
                 print(json.dumps(st.to_dict()), flush=True)
                 continue
             lines = [
-                "\x1b[H\x1b[2J" + f"UR5e at {st.host}: {st.state}   Ctrl-C to stop",
+                f"UR5e at {st.host}: {st.state}   Ctrl-C to stop",
                 f"joints rad     {_fmt(st.q_rad) if st.q_rad is not None else '-'}",
                 f"joint speed    {_fmt(st.qd_rad_s) if st.qd_rad_s is not None else '-'}",
                 f"TCP pose       {_fmt(st.tcp_pose) if st.tcp_pose is not None else '-'}   (m, rotation vector)",
@@ -168,7 +170,7 @@ def _monitor(args) -> int:
                 lines.append("PROTECTIVE STOP" if st.protective_stopped else "EMERGENCY STOP")
             if st.fault:
                 lines.append(f"fault: {st.fault}")
-            print("\n".join(lines), flush=True)
+            show("\n".join(lines))
     return 0 if arm.health.snapshot().state.value != "lost" else 1
 
 
@@ -260,7 +262,6 @@ def _calibrate(args) -> int:
     from glovity.devices.arm.driver import URDriver
     from glovity.devices.arm.tracker_sim import FlangeTracker
     from glovity.runtime.arm_calibration import calibrate_frame, save_alignment
-    from glovity.runtime.signals import sigterm_as_interrupt
 
     if not args.twin and not args.host:
         print("glovity: error: give --twin (no hardware) or --host ADDRESS (a real arm)", file=sys.stderr)
@@ -287,7 +288,7 @@ def _calibrate(args) -> int:
         input(f"the UR5e at {drv.host} will move +-{args.step_m} m along x, y, z from where it is; Enter to go ")
     real_src = None if args.source == "sim" else _real_source(args)  # a bad source fails before the arm moves
     try:
-        with sigterm_as_interrupt(), URDriver(drv) as arm:
+        with URDriver(drv) as arm:  # SIGTERM unwinds like Ctrl-C (cli.main): the driver stops the arm
             if real_src is None:
                 src = FlangeTracker(
                     lambda: arm.status().tcp_pose, np.linalg.inv(truth), mount, noise_m=args.noise_m, seed=args.seed

@@ -3,7 +3,11 @@
 from __future__ import annotations
 
 import json
+import sys
 import time
+
+from glovity.cli import _args as A
+from glovity.cli._view import is_terminal, paced
 
 TRACKER_EPILOG = """\
 Sources:
@@ -27,15 +31,17 @@ def register(cli) -> None:
         epilog=TRACKER_EPILOG,
     )
     p.add_argument("--source", choices=["vive", "survive", "replay", "scripted"], default="vive")
-    p.add_argument("--serial", help="vive: the tracker's serial number (e.g. LHR-1A2B3C4D)")
-    p.add_argument("--name", help="survive: libsurvive's object name (e.g. T20)")
-    p.add_argument("--file", help="replay: the pose stream file")
-    p.add_argument("--speed", type=float, default=1.0, help="replay: playback speed (default 1)")
+    p.add_argument("--serial", type=A.text(64), help="vive: the tracker's serial number (e.g. LHR-1A2B3C4D)")
+    p.add_argument("--name", type=A.text(64), help="survive: libsurvive's object name (e.g. T20)")
+    p.add_argument("--file", type=A.existing_file, help="replay: the pose stream file")
+    p.add_argument(
+        "--speed", type=A.number(0.01, 100.0), default=1.0, help="replay: playback speed, 0.01..100 (default 1)"
+    )
     p.add_argument("--zup", action="store_true", help="show poses converted from OpenVR (+Y up) to z-up")
-    p.add_argument("--record", help="also write the samples to this pose stream file")
+    p.add_argument("--record", type=A.text(), help="also write the samples to this pose stream file")
     p.add_argument("--json", action="store_true", help="one JSON object per line instead of a live line")
-    p.add_argument("--duration-s", type=float, default=None, help="stop after this many seconds (default: Ctrl-C)")
-    p.add_argument("--print-hz", type=float, default=10.0, help="display/JSON rate (default 10)")
+    A.add_duration(p)
+    A.add_print_hz(p, 10.0)
     p.set_defaults(func=_monitor)
 
 
@@ -103,7 +109,8 @@ def _monitor(args) -> int:
 
         writer = PoseStreamWriter(args.record, frame=frame, source=src.name).open()
     t_end = None if args.duration_s is None else time.monotonic() + args.duration_s
-    period = 1.0 / max(args.print_hz, 0.1)
+    period = 1.0 / args.print_hz
+    live = is_terminal(sys.stdout)  # a refreshing line on a terminal; one line per sample into a pipe
     count = 0
     t_start = time.monotonic()
 
@@ -116,13 +123,7 @@ def _monitor(args) -> int:
     src.add_listener(on_sample)
     try:
         with src:
-            next_print = time.monotonic() + period
-            while t_end is None or time.monotonic() < t_end:
-                src.wait_sample(period)
-                now = time.monotonic()
-                if now < next_print:
-                    continue
-                next_print = now + period
+            for now in paced(src.wait_sample, period, t_end):
                 s = src.latest()
                 if s is not None and args.zup:
                     s = sample_to_zup(s)
@@ -146,10 +147,10 @@ def _monitor(args) -> int:
                     p = s.position_m if s is not None else np.full(3, np.nan)
                     q = s.quat_wxyz if s is not None else np.full(4, np.nan)
                     print(
-                        f"\r{src.name} [{frame}]  p {p[0]:+.4f} {p[1]:+.4f} {p[2]:+.4f} m  "
+                        ("\r" if live else "") + f"{src.name} [{frame}]  p {p[0]:+.4f} {p[1]:+.4f} {p[2]:+.4f} m  "
                         f"q {q[0]:+.3f} {q[1]:+.3f} {q[2]:+.3f} {q[3]:+.3f}  {rate:6.1f} Hz  "
                         + ("STALE" if stale else "ok   "),
-                        end="",
+                        end="" if live else "\n",
                         flush=True,
                     )
                 if getattr(src, "finished", False):
@@ -159,6 +160,6 @@ def _monitor(args) -> int:
     finally:
         if writer is not None:
             writer.close()
-    if not args.json:
+    if not args.json and live:
         print()
     return 0

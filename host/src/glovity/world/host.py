@@ -627,7 +627,8 @@ def serve_world(
     config: WorldTwinConfig, out=None, status_period_s: float = 5.0, duration_s: float | None = None, inp=None
 ) -> int:
     """`glovity twin world`: start, print the info line, a status line every status_period_s, serve until
-    SIGINT/SIGTERM (or duration_s), stop everything, print a last {"event": "stopped"} line.
+    SIGINT/SIGTERM (or duration_s), stop everything, print a last {"event": "stopped"} line. Returns 130 when
+    a signal stopped it (like every glovity command), 1 when the world failed, else 0.
 
     When stdin is a pipe, each JSON line on it is a control request (the control channel's format:
     faults, queries, the operator), answered with one JSON line on stdout; the end of the pipe stops
@@ -693,6 +694,8 @@ def serve_world(
         host.stop()
         signal.signal(signal.SIGINT, old_int)
         signal.signal(signal.SIGTERM, old_term)
+    if done.is_set() and rc == 0:
+        rc = 130
     if host.world is not None:
         out.write(dumps({**host.status(), "event": "stopped"}).decode())
         out.flush()
