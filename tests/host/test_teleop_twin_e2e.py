@@ -41,6 +41,7 @@ def test_scripted_page_flip_through_the_host_stack_presses_feels_and_flips():
                             "servo_cmd": None if ws["command_deg"] is None else np.array(ws["command_deg"]),
                             "erm_index": None if g is None else g.erm_duty[1],
                             "phase": st["operator"]["phase"],
+                            "wrench_safe": ws["safe"],  # servos at neutral (a stale FT stream on a loaded machine)
                         }
                     )
                     stop.wait(0.04)
@@ -67,16 +68,26 @@ def test_scripted_page_flip_through_the_host_stack_presses_feels_and_flips():
 
     mapper = WrenchMapper(load_map_config())
     free = [s for s in samples if s["phase"] == "reach" and s["servo_cmd"] is not None]
-    pressed = [s for s in samples if s["phase"] == "press" and s["index_pad_n"] > 3.0 and s["servo_cmd"] is not None]
+    pressed = [
+        s
+        for s in samples
+        if s["phase"] in ("press", "slide")
+        and s["index_pad_n"] > 5.0
+        and s["servo_cmd"] is not None
+        and not s["wrench_safe"]
+    ]
     assert free and len(pressed) >= 3, (len(free), len(pressed))
     ft0 = np.mean([s["ft_truth"] for s in free], axis=0)
     cmd0 = np.mean([s["servo_cmd"] for s in free], axis=0)
-    cos = []
+    cos, moved_deg = [], []
     for s in pressed:
         predicted = mapper.map(s["ft_truth"] - ft0) - mapper.neutral_deg
         moved = s["servo_cmd"] - cmd0
-        assert np.linalg.norm(moved) > 2.0  # the arm is pressed on, noticeably
-        cos.append(float(predicted @ moved / (np.linalg.norm(predicted) * np.linalg.norm(moved))))
+        moved_deg.append(float(np.linalg.norm(moved)))
+        cos.append(float(predicted @ moved / (np.linalg.norm(predicted) * np.linalg.norm(moved) + 1e-9)))
+    # the samples lag each other (the world's truth now, the command after the FT300 stream, the filter
+    # and the sync write): compare medians over the press and slide, not single samples
+    assert np.median(moved_deg) > 2.0, moved_deg  # the arm is pressed on, noticeably
     assert np.median(cos) > 0.8, cos
     # Contact drives the ERMs: the glove applied an index duty while the pad pressed the page.
     assert max(s["erm_index"] or 0.0 for s in pressed) > 0.1

@@ -95,7 +95,7 @@ def test_remote_tracker_drops_and_counts_a_corrupt_line_and_reconnects(tmp_path)
         assert np.allclose(src.latest().position_m, [1, 2, 3])
         conn.close()  # the twin went away: the source reconnects when it is back
         conn, _ = srv.accept()
-        assert src.connects == 2
+        assert wait_for(lambda: src.connects == 2, 2.0)  # the client counts after its connect() returns
         conn.close()
     finally:
         src.close()
