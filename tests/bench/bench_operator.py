@@ -48,7 +48,7 @@ RTF_MIN = 0.98
 GLOVE_RATE_MIN_HZ = 97.0
 
 
-def trial(task: str, seed: int, feedback: bool, timeout_s: float = 75.0) -> dict:
+def trial(task: str, seed: int, feedback: bool, timeout_s: float = 90.0) -> dict:
     from glovity.world import scenes
 
     t0 = time.monotonic()

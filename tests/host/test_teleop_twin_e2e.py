@@ -48,7 +48,7 @@ def test_scripted_page_flip_through_the_host_stack_presses_feels_and_flips():
 
             th = threading.Thread(target=watch, daemon=True)
             th.start()
-            result = tw.wait_operator(60.0)
+            result = tw.wait_operator(90.0)
             stop.set()
             th.join(2.0)
             world.close()

@@ -63,7 +63,7 @@ class OperatorConfig:
     pull_felt_deg: float = bounded(3.0, 0.2, 40.0, "deg")  # feedback on: this change in the hold = the pull
     force_stop_n: float = bounded(FORCE_STOP_N, 1.0, 500.0, "N")  # the host's force limit (to name the failure)
     torque_stop_nm: float = bounded(TORQUE_STOP_NM, 0.1, 100.0, "N*m")
-    timeout_s: float = bounded(40.0, 1.0, 600.0, "s")
+    timeout_s: float = bounded(60.0, 1.0, 600.0, "s")  # two page-flip tries take ~30 s
 
     def validate(self) -> None:
         if self.task not in OPERATOR_TASKS:
