@@ -13,99 +13,13 @@ while the hand keeps its orientation, as the scripted operator does (it only tra
 
 from __future__ import annotations
 
-import json
-import os
-import select
-import subprocess
-import sys
 import threading
 import time
 from contextlib import ExitStack
 
+from glovity.world.process import WorldTwinProcess  # noqa: F401 - re-exported for the tests and the bench
+
 import numpy as np
-
-
-class WorldTwinProcess:
-    """`glovity twin world ARGS` in its own process; its stdout lines are drained on a thread."""
-
-    def __init__(self, args: list[str], timeout_s: float = 60.0) -> None:
-        cmd = [sys.executable, "-m", "glovity", "twin", "world", "--address", "auto", "--print-hz", "1", *args]
-        self.proc = subprocess.Popen(
-            cmd,
-            stdin=subprocess.PIPE,  # the twin exits when this process goes away (the pipe closes)
-            stdout=subprocess.PIPE,
-            stderr=subprocess.PIPE,
-            text=True,
-            env=dict(os.environ, PYTHONUNBUFFERED="1"),
-        )
-        self.events: list[dict] = []
-        self.statuses: list[dict] = []
-        deadline = time.monotonic() + timeout_s
-        line = ""
-        while time.monotonic() < deadline and not line:
-            r, _, _ = select.select([self.proc.stdout], [], [], 0.2)
-            if r:
-                line = self.proc.stdout.readline()
-            elif self.proc.poll() is not None:
-                break
-        if not line:
-            self.proc.kill()
-            raise RuntimeError(f"twin world did not start: {self.proc.stderr.read()[-2000:]}")
-        self.info = json.loads(line)
-        self._stderr: list[str] = []
-        threading.Thread(target=self._drain, daemon=True).start()
-        threading.Thread(target=self._drain_err, daemon=True).start()
-
-    def _drain(self) -> None:
-        for line in self.proc.stdout:
-            try:
-                msg = json.loads(line)
-            except ValueError:
-                continue
-            if msg.get("event") == "status":
-                self.statuses.append(msg)
-            else:
-                self.events.append(msg)
-
-    def _drain_err(self) -> None:
-        for line in self.proc.stderr:
-            self._stderr.append(line)
-
-    def operator_result(self) -> dict | None:
-        for e in self.events:
-            if e.get("event") == "operator":
-                return e
-        return None
-
-    def wait_operator(self, timeout_s: float) -> dict | None:
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            r = self.operator_result()
-            if r is not None:
-                return r
-            if self.proc.poll() is not None:
-                return None
-            time.sleep(0.1)
-        return None
-
-    def stop(self) -> dict | None:
-        """SIGTERM, wait, and return the twin's last {"event": "stopped"} line."""
-        if self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(20)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(10)
-        time.sleep(0.2)
-        for e in reversed(self.events):
-            if e.get("event") == "stopped":
-                return e
-        return None
-
-    @property
-    def stderr(self) -> str:
-        return "".join(self._stderr)
 
 
 class HostHarness:

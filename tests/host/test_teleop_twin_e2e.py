@@ -122,5 +122,12 @@ def test_the_pinch_closes_the_hand_through_the_glove_firmware_and_the_hand_path(
                 time.sleep(0.05)
             assert ti[0] < 600 and ti[1] < 600, ti  # index and thumb closed toward the pinch pose
             assert h.glove.latest().pinch > 0.8
+            # the same control requests work as JSON lines on the twin's stdin (answered on its stdout)
+            tw.control({"query": "devices"})
+            deadline = time.monotonic() + 5.0
+            while time.monotonic() < deadline and not any("devices" in e for e in tw.events):
+                time.sleep(0.05)
+            reply = next(e for e in tw.events if "devices" in e)
+            assert reply["devices"]["glove"]["hosted"] and not reply["devices"]["forearm"]["hosted"]
     finally:
         tw.stop()
