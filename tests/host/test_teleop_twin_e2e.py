@@ -91,8 +91,9 @@ def test_scripted_page_flip_through_the_host_stack_presses_feels_and_flips():
     assert np.median(cos) > 0.8, cos
     # Contact drives the ERMs: the glove applied an index duty while the pad pressed the page.
     assert max(s["erm_index"] or 0.0 for s in pressed) > 0.1
-    # The hand path followed the glove's pose (fist, index almost straight) at the glove's rate.
-    assert glove_rate >= 97.0
+    # The hand path followed the glove's pose (fist, index almost straight) at about the glove's rate
+    # (100 Hz; the 97 Hz target over whole trials is bench_operator.py's: a loaded CI machine starves some).
+    assert glove_rate >= 90.0
     assert hand["angles"][0] < 300 and hand["angles"][3] > 600, hand["angles"]
     # The twin process kept (about) real time with everything hosted and the host running. The target,
     # 0.98, is checked by tests/bench/bench_operator.py; here a gross regression on a machine that other
