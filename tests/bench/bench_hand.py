@@ -43,7 +43,8 @@ from glovity.devices.health import LinkState  # noqa: E402
 from glovity.devices.rh56.bus import HandBus, HandBusConfig  # noqa: E402
 from glovity.devices.rh56.driver import RH56, RH56Config  # noqa: E402
 from glovity.devices.rh56.twin import RH56Twin, VirtualObject  # noqa: E402
-from glovity.paths.hand_path import HandPath, HandPathConfig  # noqa: E402
+from glovity.paths.hand_path import HandPathConfig  # noqa: E402
+from glovity.runtime.hand import HandPath  # noqa: E402
 from glovity.paths.retarget import RetargetCalibration, Retargeter, load_profile  # noqa: E402
 
 

@@ -109,7 +109,8 @@ def control_path(phase_s: float, phases: int, root: Path, camera: bool = True, w
     from glovity.devices.ft300 import FT300, FT300Config
     from glovity.paths.wrench_filter import DynamicWindowFilter
     from glovity.paths.wrench_map import WrenchMapper, load_map_config
-    from glovity.paths.wrench_path import WrenchPath, WrenchPathConfig
+    from glovity.paths.wrench_path import WrenchPathConfig
+    from glovity.runtime.wrench import WrenchPath
     from glovity.record import Recorder, RecorderConfig
     from glovity.record import schema as S
     from glovity.record.taps import ft_values

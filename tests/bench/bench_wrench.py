@@ -89,7 +89,8 @@ def run_one(baud: int, duration_s: float, fast_sync_read: bool, pin: bool = True
     from glovity.devices.ft300 import FT300, FT300Config
     from glovity.paths.wrench_filter import DynamicWindowFilter
     from glovity.paths.wrench_map import WrenchMapper, load_map_config
-    from glovity.paths.wrench_path import WrenchPath, WrenchPathConfig
+    from glovity.paths.wrench_path import WrenchPathConfig
+    from glovity.runtime.wrench import WrenchPath
 
     split = cpu_split() if pin else None
     if split:

@@ -12,7 +12,8 @@ from glovity.devices.glove.twin import GloveTwin
 from glovity.devices.rh56.bus import HandBus, HandBusConfig
 from glovity.devices.rh56.driver import RH56, RH56Config
 from glovity.devices.rh56.twin import RH56Twin, VirtualObject
-from glovity.paths.hand_path import HandPath, HandPathConfig
+from glovity.paths.hand_path import HandPathConfig
+from glovity.runtime.hand import HandPath
 from glovity.paths.retarget import RetargetCalibration, Retargeter, load_calibration, load_profile
 
 PROFILE = load_profile("rh56_right")

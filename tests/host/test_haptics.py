@@ -14,7 +14,8 @@ from glovity.devices.rh56.bus import HandBus, HandBusConfig
 from glovity.devices.rh56.driver import RH56, RH56Config
 from glovity.devices.rh56.twin import RH56Twin, VirtualObject
 from glovity.errors import ConfigError
-from glovity.paths.hand_path import HandPath, HandPathConfig
+from glovity.paths.hand_path import HandPathConfig
+from glovity.runtime.hand import HandPath
 from glovity.paths.haptics import OFF, HapticsConfig, force_to_duty, rh56_forces_to_erm
 from glovity.paths.retarget import RetargetCalibration, Retargeter, load_profile
 

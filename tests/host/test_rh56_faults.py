@@ -22,7 +22,8 @@ from glovity.devices.health import LinkState
 from glovity.devices.rh56.bus import HandBus, HandBusConfig
 from glovity.devices.rh56.driver import RH56, RH56Config
 from glovity.devices.rh56.twin import RH56Twin, VirtualObject
-from glovity.paths.hand_path import HandPath, HandPathConfig
+from glovity.paths.hand_path import HandPathConfig
+from glovity.runtime.hand import HandPath
 from glovity.paths.retarget import RetargetCalibration, Retargeter, load_profile
 
 PROFILE = load_profile("rh56_right")

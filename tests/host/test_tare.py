@@ -10,13 +10,13 @@ from glovity.devices.ft300.twin import FT300Twin
 from glovity.paths.tare import (
     TareError,
     TareResult,
-    collect_readings,
     compensate,
     fit_tare,
     gravity_in_sensor,
     payload_wrench,
     scripted_orientations,
 )
+from glovity.runtime.tare_capture import collect_readings
 
 finite = dict(allow_nan=False, allow_infinity=False)
 

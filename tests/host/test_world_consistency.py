@@ -21,6 +21,7 @@ from glovity.devices.arm.kinematics import fk
 from glovity.devices.ft300.driver import FT300, FT300Config
 from glovity.devices.rh56.driver import RH56, RH56Config
 from glovity.paths import tare
+from glovity.runtime.tare_capture import collect_readings
 from glovity.world import ik, scenes, scripts
 from glovity.world.devices import GRAM_FORCE_N, world_ft300_twin, world_rh56_twin
 from glovity.world.model import FT300_ORIGIN_Z_M, PALM_HALF_M, PAD_RADIUS_M, WorldConfig
@@ -226,7 +227,7 @@ def test_free_space_wrench_is_payload_gravity_and_tare_recovers_hand_mass_and_co
         state["q"] = q
 
     poses = tare.scripted_orientations()
-    wrenches, grav = tare.collect_readings(rig.ft, poses, move_to, samples_per_pose=10, settle_s=0.03)
+    wrenches, grav = collect_readings(rig.ft, poses, move_to, samples_per_pose=10, settle_s=0.03)
     mass, com = rig.world.payload_truth()
     res = tare.fit_tare(wrenches, grav)
     assert res.mass_kg == pytest.approx(mass, rel=0.01)

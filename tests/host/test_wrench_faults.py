@@ -21,7 +21,8 @@ from glovity.devices.ft300.twin import FT300Twin
 from glovity.devices.health import LinkState
 from glovity.paths.wrench_filter import DynamicWindowFilter
 from glovity.paths.wrench_map import WrenchMapper, load_map_config
-from glovity.paths.wrench_path import WrenchPath, WrenchPathConfig
+from glovity.paths.wrench_path import WrenchPathConfig
+from glovity.runtime.wrench import WrenchPath
 
 IDS = [1, 2, 3, 4]
 CONTACT = (5.0, 0.0, 0.0, 0.0, 0.0, 0.0)  # +5 N along x: servos 2 and 4 leave neutral

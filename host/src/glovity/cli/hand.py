@@ -77,7 +77,8 @@ def _cmd_run(args) -> int:
     from glovity.devices.rh56.bus import HandBus
     from glovity.devices.rh56.driver import RH56
     from glovity.devices.rh56.twin import RH56Twin
-    from glovity.paths.hand_path import HandPath, HandPathConfig
+    from glovity.paths.hand_path import HandPathConfig
+    from glovity.runtime.hand import HandPath
     from glovity.paths.retarget import Retargeter, RetargetCalibration, load_calibration, load_profile
 
     pcfg = cfgmod.load(HandPathConfig, args.config) if args.config else HandPathConfig()

@@ -127,7 +127,8 @@ def _tare(args) -> int:
 
     from glovity import storage
     from glovity.devices.ft300.driver import FT300, FT300Config
-    from glovity.paths.tare import collect_readings, fit_tare, gravity_in_sensor
+    from glovity.paths.tare import fit_tare, gravity_in_sensor
+    from glovity.runtime.tare_capture import collect_readings
 
     poses = _read_orientations(args.orientations)
     twin = None

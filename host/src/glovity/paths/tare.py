@@ -248,36 +248,24 @@ def scripted_orientations() -> list[np.ndarray]:
     return [rotation_from_rpy_deg(rpy) for rpy in SCRIPTED_RPY_DEG]
 
 
-def collect_readings(
-    ft, poses, move_to, samples_per_pose: int = 20, settle_s: float = 0.2, sample_timeout_s: float = 0.5
-):
-    """Average `samples_per_pose` FT samples at each pose.
-
-    `ft` is an FT300 (anything with wait_sample(timeout_s) -> sample with .wrench).
-    `poses` are R_base_sensor matrices; `move_to(R)` brings the wrist there and
-    returns when it is at rest (a twin: sets its gravity; a person: waits for
-    Enter; an arm: moves and waits). Returns (N x 6 mean wrenches, N x 3 gravity
-    in the sensor frame).
-    """
-    import time
-
-    from glovity.errors import StaleStream
-
-    means, gravs = [], []
-    for r in poses:
-        move_to(r)
-        t_end = time.monotonic() + settle_s
-        while time.monotonic() < t_end:
-            ft.wait_sample(min(sample_timeout_s, max(0.0, t_end - time.monotonic())))
-        got = []
-        while len(got) < samples_per_pose:
-            s = ft.wait_sample(sample_timeout_s)
-            if s is None:
-                raise StaleStream(
-                    f"FT300: no sample for {sample_timeout_s} s during the tare; "
-                    "check the sensor stream (glovity ft monitor)"
-                )
-            got.append(s.wrench)
-        means.append(np.mean(got, axis=0))
-        gravs.append(gravity_in_sensor(r))
-    return np.array(means), np.array(gravs)
+def bias_tare(wrenches, sensor_serial: str = "", meta: dict | None = None) -> TareResult:
+    """The tare from readings at one fixed orientation: their mean is the bias (payload gravity
+    included), no payload term. Valid while the sensor keeps that orientation (e.g. an arm that only
+    translates its wrist, as the world twin's scripted operator does)."""
+    w = np.asarray(wrenches, dtype=float).reshape(-1, 6)
+    if w.shape[0] < 1:
+        raise TareError("bias tare: no reading to average; check the sensor stream (glovity ft monitor)")
+    mean = w.mean(axis=0)
+    res = w - mean
+    out = TareResult(
+        bias=mean,
+        mass_kg=0.0,
+        com_m=np.zeros(3),
+        residual_rms_force_n=float(np.sqrt(np.mean(res[:, :3] ** 2))),
+        residual_rms_torque_nm=float(np.sqrt(np.mean(res[:, 3:] ** 2))),
+        n_samples=int(w.shape[0]),
+        sensor_serial=sensor_serial,
+        meta={"kind": "bias at rest", **(meta or {})},
+    )
+    out.check()
+    return out

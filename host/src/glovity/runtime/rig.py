@@ -85,11 +85,12 @@ class Rig:
         from glovity.devices.glove.link import GloveLink, GloveLinkConfig
         from glovity.devices.rh56.bus import HandBus
         from glovity.devices.rh56.driver import RH56, RH56Config
-        from glovity.paths.hand_path import HandPath, HandPathConfig
+        from glovity.paths.hand_path import HandPathConfig
+        from glovity.runtime.hand import HandPath
         from glovity.paths.retarget import RetargetCalibration, Retargeter, load_calibration, load_profile
         from glovity.paths.wrench_filter import DynamicWindowFilter
         from glovity.paths.wrench_map import WrenchMapper, combined_limits, load_map_config
-        from glovity.paths.wrench_path import WrenchPath
+        from glovity.runtime.wrench import WrenchPath
 
         s = self._stack
         try:

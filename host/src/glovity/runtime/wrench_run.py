@@ -113,7 +113,8 @@ def run_wrench(
     from glovity.paths.tare import TareResult, gravity_in_sensor, rotation_from_rpy_deg
     from glovity.paths.wrench_filter import DynamicWindowFilter
     from glovity.paths.wrench_map import WrenchMapper, combined_limits
-    from glovity.paths.wrench_path import WrenchPath, load_run_config
+    from glovity.paths.wrench_path import load_run_config
+    from glovity.runtime.wrench import WrenchPath
     from glovity.runtime.signals import sigterm_as_interrupt
 
     opts.validate()

@@ -269,6 +269,7 @@ class HandBus:
         self._st_lock = threading.Lock()
         self._st = _State()
         self._listeners: list[Callable[[HandFeedback], None]] = []
+        self._write_listeners: list[Callable[[float | None, float, tuple[int, ...]], None]] = []
         self._setup: list[Callable[[RH56], None]] = []
         self._ramp_from: tuple[float, ...] | None = None
         self._ramp_t0: float | None = None
@@ -394,6 +395,25 @@ class HandBus:
     def remove_listener(self, fn: Callable[[HandFeedback], None]) -> None:
         if fn in self._listeners:
             self._listeners.remove(fn)
+
+    def add_write_listener(self, fn: Callable[[float | None, float, tuple[int, ...]], None]) -> None:
+        """fn(source_t_s, tx_t_s, written) after every ANGLE_SET write, on the thread that wrote it: the
+        arrival of the glove frame it carries (None for a keep-alive or a held repeat), when its bytes
+        were handed to the port, and the values written. Keep it short (the runtime's latency meter)."""
+        self._write_listeners.append(fn)
+
+    def remove_write_listener(self, fn) -> None:
+        if fn in self._write_listeners:
+            self._write_listeners.remove(fn)
+
+    def restart_ramp(self) -> None:
+        """Ramp the next commands from the last angles written (else measured) over `ramp_s`: a path
+        that resumes after its input was stale moves the hand from where it is, never with a jump."""
+        with self._st_lock:
+            start = self._st.commanded or self._st.angles
+            if start is not None:
+                self._ramp_from = tuple(float(a) for a in start)
+                self._ramp_t0 = None
 
     # -- reading (any thread) -----------------------------------------------------
     def feedback(self) -> HandFeedback:
@@ -701,6 +721,11 @@ class HandBus:
                     self._bus_wait_s.append(tx - cmd_t)
                     self._bus_wait_during.append(during)
         self._writes.mark(tx)
+        for fn in self._write_listeners:
+            try:
+                fn(src_t, tx, written)
+            except Exception:  # a listener must not stop the bus
+                log.exception("hand write listener failed")
 
     def _read(self, what: str) -> None:
         st = self._st
