@@ -22,6 +22,7 @@ from glovity.config import bounded, check_fields
 from glovity.devices.rh56.bus import HandBusConfig
 from glovity.errors import ConfigError
 from glovity.paths.haptics import OFF, HapticsConfig, rh56_forces_to_erm
+from glovity.paths.stale import is_stale
 
 
 @dataclass
@@ -54,15 +55,6 @@ class HandPathConfig:
 
     def __post_init__(self) -> None:
         self.validate()
-
-
-def is_stale(t_last_s: float | None, t_now_s: float, budget_s: float) -> bool:
-    """No input yet, or the newest is older than the budget (a stamp from the future is a clock error:
-    stale too)."""
-    if t_last_s is None:
-        return True
-    age = t_now_s - t_last_s
-    return age > budget_s or age < -1.0
 
 
 def haptics_duty(

@@ -40,7 +40,8 @@ from glovity.devices.health import HealthSnapshot, LinkState
 from glovity.devices.rh56.bus import HandBus
 from glovity.errors import GlovityError
 from glovity.paths.haptics import OFF
-from glovity.paths.hand_path import HandPathConfig, haptics_duty, is_stale
+from glovity.paths.hand_path import HandPathConfig, haptics_duty
+from glovity.paths.stale import is_stale
 from glovity.paths.retarget import Retargeter
 from glovity.runtime.clock import PathMeter, now
 from glovity.runtime.safety import POLICIES, PathSafety, Watchdog
