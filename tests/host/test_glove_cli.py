@@ -21,20 +21,27 @@ def test_monitor_json_prints_one_decoded_state_per_line(capsys):
     assert 0.0 <= first["thumb_rot_drift_deg"] <= 180.0  # STATE's thumb_rot_drift, decoded
 
 
-def test_monitor_table_shows_state_and_link_stats():
+class _Terminal(io.StringIO):
+    def isatty(self) -> bool:
+        return True
+
+
+def test_monitor_table_shows_state_and_link_stats_and_clears_the_screen_only_on_a_terminal():
     twin = GloveTwin()
     port = twin.start()
     try:
         with GloveLink(GloveLinkConfig(port=port)) as link:
-            out = io.StringIO()
-            stats = monitor(link, 0.5, False, out=out)
+            tty, pipe = _Terminal(), io.StringIO()
+            stats = monitor(link, 0.3, False, out=tty)
+            monitor(link, 0.3, False, out=pipe)
             table = render_table(link.latest(), stats)
     finally:
         twin.stop()
-    assert "\x1b[H\x1b[2J" in out.getvalue()  # refreshing screen
+    assert "\x1b[H\x1b[2J" in tty.getvalue()  # refreshing screen on a terminal
+    assert "\x1b" not in pipe.getvalue() and "rate" in pipe.getvalue()  # plain tables into a pipe or a log
     assert "rate" in table and "pinch" in table and "hand:ok" in table and port in table
     assert "drift <=" in table  # the thumb-rotation drift bound from STATE
-    assert stats["drops"] == 0
+    assert stats["drops"] == 0 and stats["interrupted"] is False
 
 
 def test_glove_only_demo_runs_on_the_twin_and_reports_zero_drops(capsys):
@@ -56,7 +63,10 @@ def test_rig_demo_drives_both_paths_on_the_twins_and_leaves_them_safe(capsys):
     assert last["glove"]["drops"] == 0 and last["glove"]["states"] > 100
     assert last["hand"]["writes"] > 50 and last["hand"]["fault"] is None
     assert last["wrench"]["samples"] > 100 and last["wrench"]["fault"] is None
-    assert "hardware left safe" in out
+    # the summary prints what was read back from the devices after stopping, not a fixed sentence
+    assert "applied duty 0.00 0.00 0.00 0.00 0.00 (glove STATE)" in out
+    assert "Torque Enable 0 0 0 0;" in out and ", at neutral" in out
+    assert "twins        stopped (exit codes: glove 130, rh56 130, forearm 130)" in out
 
 
 def test_selftest_exits_non_zero_naming_the_missing_imu(capsys):
@@ -103,7 +113,7 @@ def test_config_value_that_is_not_json_is_one_line_exit_2_before_touching_the_gl
     rc = main(["glove", "config", "fusion.time_constant_s", "notjson", "--port", "/dev/glovity-no-such-glove"])
     err = capsys.readouterr().err
     assert rc == 2 and len(err.strip().splitlines()) == 1
-    assert "glove config fusion.time_constant_s: value 'notjson' is not JSON" in err
+    assert "value: 'notjson' is not a JSON value" in err and "strings in quotes" in err
 
 
 def test_config_value_the_glove_refuses_is_exit_2_with_its_reason(capsys):
@@ -118,7 +128,8 @@ def test_config_value_the_glove_refuses_is_exit_2_with_its_reason(capsys):
 def test_twin_glove_loop_hz_0_is_exit_2_naming_the_option_and_range(capsys):
     rc = main(["twin", "glove", "--loop-hz", "0"])
     err = capsys.readouterr().err
-    assert rc == 2 and err.strip() == "glovity: error: glove twin loop_hz: 0 is out of range (allowed: 10..200 Hz)"
+    # the CLI's argument type refuses it before the twin is built (the constructor checks it too, below)
+    assert rc == 2 and err.strip().startswith("glovity: error: --loop-hz: 0 is out of range (allowed: 10..200 Hz)")
 
 
 def test_glove_twin_constructor_refuses_bad_settings_naming_them():

@@ -264,7 +264,7 @@ def test_glovity_twin_world_serves_the_ft300_and_rh56_and_stops_on_sigterm():
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     proc = subprocess.Popen(
         [
-            *[sys.executable, "-m", "glovity", "twin", "world", "--task", "probe", "--seed", "2", "--status-s", "0.5"],
+            *[sys.executable, "-m", "glovity", "twin", "world", "--task", "probe", "--seed", "2", "--print-hz", "2"],
             *["--address", "auto"],  # the UR twin's ports are fixed: a free 127.0.0.x, parallel-safe
         ],
         stdout=subprocess.PIPE,
@@ -286,7 +286,7 @@ def test_glovity_twin_world_serves_the_ft300_and_rh56_and_stops_on_sigterm():
         assert status["event"] == "status" and status["physics"]["real_time_factor"] > 0.8
         proc.send_signal(signal.SIGTERM)
         out, err = proc.communicate(timeout=10)
-        assert proc.returncode == 0, err
+        assert proc.returncode == 130, err  # stopped by a signal, like every glovity command
         last = json.loads(out.strip().splitlines()[-1])
         assert last["event"] == "stopped" and last["physics_running"] is False
     finally:

@@ -5,6 +5,8 @@ from __future__ import annotations
 import json
 import sys
 
+from glovity.cli import _args as A
+
 INFO_EPILOG = """\
 DIR is a dataset directory written by the recorder (it holds replay.zarr, the
 diffusion_policy replay buffer: data/<key>, meta/episode_ends, native/).
@@ -21,7 +23,7 @@ def register(cli) -> None:
         "Also reports anything a crash left behind that is not part of the dataset.",
         epilog=INFO_EPILOG,
     )
-    p.add_argument("dir", metavar="DIR", help="dataset directory")
+    p.add_argument("dir", metavar="DIR", type=A.PORT, help="dataset directory")
     p.add_argument("--json", action="store_true", help="print one JSON document instead of the table")
     p.set_defaults(func=_info)
 
@@ -34,7 +36,7 @@ def register(cli) -> None:
         "crash, or with --recover turn it into an episode flagged 'recovered'.",
         epilog=INFO_EPILOG,
     )
-    p.add_argument("dir", metavar="DIR", help="dataset directory")
+    p.add_argument("dir", metavar="DIR", type=A.PORT, help="dataset directory")
     p.add_argument("--recover", action="store_true", help="keep a partial episode (flagged) instead of discarding it")
     p.set_defaults(func=_repair)
 
@@ -45,9 +47,11 @@ def register(cli) -> None:
         description="Plot one episode at the streams' native rates (matplotlib, no display needed).",
         epilog=INFO_EPILOG,
     )
-    p.add_argument("dir", metavar="DIR", help="dataset directory")
-    p.add_argument("episode", metavar="EPISODE", type=int, help="episode index (see `glovity dataset info`)")
-    p.add_argument("--out", help="PNG path (default: DIR/episode_NNNNNN.png)")
+    p.add_argument("dir", metavar="DIR", type=A.PORT, help="dataset directory")
+    p.add_argument(
+        "episode", metavar="EPISODE", type=A.integer(0, 10**9), help="episode index (see `glovity dataset info`)"
+    )
+    p.add_argument("--out", type=A.text(), help="PNG path (default: DIR/episode_NNNNNN.png)")
     p.set_defaults(func=_plot)
 
     p = cli.add(
@@ -60,11 +64,13 @@ def register(cli) -> None:
         "time of every frame as the features observation.t_s and observation.wall_time_s.",
         epilog="Needs: pip install 'glovity[lerobot]' (lerobot 0.4.4 and torch); `make test-lerobot` checks it.",
     )
-    p.add_argument("dir", metavar="DIR", help="dataset directory")
+    p.add_argument("dir", metavar="DIR", type=A.PORT, help="dataset directory")
     p.add_argument("--format", choices=("lerobot",), required=True, help="output format")
-    p.add_argument("--out", required=True, help="new directory for the exported dataset")
-    p.add_argument("--fps", type=int, help="frames per second (default: the table rate, rounded)")
-    p.add_argument("--repo-id", help="LeRobot repo id (default glovity/<DIR name>)")
+    p.add_argument("--out", type=A.text(), required=True, help="new directory for the exported dataset")
+    p.add_argument(
+        "--fps", type=A.integer(1, 1000, "fps"), help="frames per second, 1..1000 (default: the table rate, rounded)"
+    )
+    p.add_argument("--repo-id", type=A.text(200), help="LeRobot repo id (default glovity/<DIR name>)")
     p.add_argument("--videos", action="store_true", help="encode camera frames as video (default: PNG images)")
     p.set_defaults(func=_export)
 

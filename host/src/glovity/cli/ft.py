@@ -6,7 +6,9 @@ from __future__ import annotations
 import json
 import time
 
-from glovity.cli._args import SENSOR_DOWN_RPY, float_vector
+from glovity.cli import _args as A
+from glovity.cli._args import SENSOR_DOWN_RPY
+from glovity.cli._view import paced, show
 
 
 FT_EPILOG = """\
@@ -38,11 +40,12 @@ def _monitor(args) -> int:
 
     from glovity.devices.ft300.driver import FT300, FT300Config
     from glovity.paths.tare import compensate, gravity_in_sensor, rotation_from_rpy_deg
+    from glovity.runtime.readback import unrecovered
 
     g = gravity_in_sensor(rotation_from_rpy_deg(args.orientation_rpy_deg))
     t_end = None if args.duration_s is None else time.monotonic() + args.duration_s
-    period = 1.0 / max(args.print_hz, 0.1)
-    with FT300(FT300Config(port=args.port)) as ft:
+    period = 1.0 / args.print_hz
+    with FT300(A.config_from_flags(FT300Config, "ft300", port=args.port)) as ft:
         tare, tare_path = _load_tare(ft.serial_number, args.tare_file)
         if not args.json:
             print(
@@ -50,40 +53,64 @@ def _monitor(args) -> int:
                 f"tare: {tare_path or 'none (run glovity wrench tare)'}",
                 flush=True,
             )
-        next_print = time.monotonic()
-        while t_end is None or time.monotonic() < t_end:
-            ft.wait_sample(period)
-            now = time.monotonic()
-            if now < next_print:
-                continue
-            next_print = now + period
-            s = ft.latest()
-            st = ft.stats
-            raw = s.wrench if s is not None else np.full(6, np.nan)
-            comp = compensate(raw, g, tare) if tare is not None else None
-            if args.json:
-                rec = {
-                    "t_s": now,
-                    "seq": s.seq if s else 0,
-                    "raw": [float(v) for v in raw],
-                    "compensated": None if comp is None else [float(v) for v in comp],
-                    "saturated": bool(s.saturated) if s else False,
-                    "age_ms": None if s is None else 1000.0 * (now - s.t_s),
-                    **st,
-                }
-                print(json.dumps(rec), flush=True)
-            else:
-                lines = [
-                    "\x1b[H\x1b[2J" + f"FT300 {ft.serial_number} on {ft.port}   Ctrl-C to stop",
-                    f"{'':14}{'fx_n':>9} {'fy_n':>9} {'fz_n':>9} {'tx_nm':>9} {'ty_nm':>9} {'tz_nm':>9}",
-                    f"{'raw':14}{_fmt(raw)}",
-                    f"{'compensated':14}{_fmt(comp) if comp is not None else '(no tare saved for this serial)'}",
-                    f"rate {st['rate_hz']:6.1f} Hz  frames {st['frames']}  crc errors {st['crc_errors']}  "
-                    f"resyncs {st['resyncs']}  dropped bytes {st['dropped_bytes']}  restarts {st['restarts']}",
-                    ("STALE" if st["stale"] else "ok") + ("  SATURATED" if s is not None and s.saturated else ""),
-                ]
-                print("\n".join(lines), flush=True)
-    return 0
+        interrupted = False
+        try:
+            for now in paced(ft.wait_sample, period, t_end):
+                s = ft.latest()
+                st = ft.stats
+                raw = s.wrench if s is not None else np.full(6, np.nan)
+                comp = compensate(raw, g, tare) if tare is not None else None
+                if args.json:
+                    rec = {
+                        "t_s": now,
+                        "seq": s.seq if s else 0,
+                        "raw": [float(v) for v in raw],
+                        "compensated": None if comp is None else [float(v) for v in comp],
+                        "saturated": bool(s.saturated) if s else False,
+                        "age_ms": None if s is None else 1000.0 * (now - s.t_s),
+                        **st,
+                    }
+                    print(json.dumps(rec), flush=True)
+                else:
+                    lines = [
+                        f"FT300 {ft.serial_number} on {ft.port}   Ctrl-C to stop",
+                        f"{'':14}{'fx_n':>9} {'fy_n':>9} {'fz_n':>9} {'tx_nm':>9} {'ty_nm':>9} {'tz_nm':>9}",
+                        f"{'raw':14}{_fmt(raw)}",
+                        f"{'compensated':14}{_fmt(comp) if comp is not None else '(no tare saved for this serial)'}",
+                        f"rate {st['rate_hz']:6.1f} Hz  frames {st['frames']}  crc errors {st['crc_errors']}  "
+                        f"resyncs {st['resyncs']}  dropped bytes {st['dropped_bytes']}  restarts {st['restarts']}",
+                        ("STALE" if st["stale"] else "ok") + ("  SATURATED" if s is not None and s.saturated else ""),
+                    ]
+                    show("\n".join(lines))
+        except KeyboardInterrupt:  # Ctrl-C or SIGTERM: the sensor is closed below, then 130
+            interrupted = True
+        problems = unrecovered(ft)
+    return A.exit_code(problems, interrupted)
+
+
+# Forces within the FT300's +-300 N and torques within its +-30 N*m: the most the sensor can report.
+WRENCH = A.float_vector(6, lo=[-300.0] * 3 + [-30.0] * 3, hi=[300.0] * 3 + [30.0] * 3, unit="N / N*m")
+
+
+def add_payload_sim(p, flags: tuple[str, str, str, str], defaults: tuple, what: str = "") -> None:
+    """The FT300 twin's simulated payload mass, centre of mass, bias and force noise (flags in that order;
+    used by `twin ft300` and `wrench tare --twin`)."""
+    mass, com, bias, noise = defaults
+    kg, m, n = A.number(0.0, 10.0, "kg"), A.float_vector(3, lo=-1.0, hi=1.0, unit="m"), A.number(0.0, 50.0, "N")
+    p.add_argument(flags[0], type=kg, default=mass, help=f"{what}simulated payload mass, 0..10 kg (default {mass:g})")
+    p.add_argument(flags[1], type=m, default=com, help=f"{what}payload centre of mass x,y,z in the sensor frame (m)")
+    p.add_argument(flags[2], type=WRENCH, default=bias, help=f"{what}simulated sensor bias fx,fy,fz,tx,ty,tz")
+    p.add_argument(flags[3], type=n, default=noise, help=f"{what}Gaussian noise per force axis, 0..50 N")
+
+
+def add_orientation(p) -> None:
+    p.add_argument(
+        "--orientation-rpy-deg",
+        type=A.float_vector(3, lo=-360.0, hi=360.0, unit="deg"),
+        default=list(SENSOR_DOWN_RPY),
+        help="sensor orientation in the arm base frame for payload compensation, roll,pitch,yaw "
+        "degrees, each -360..360 (default 180,0,0: tool pointing down)",
+    )
 
 
 def register(cli) -> None:
@@ -96,16 +123,14 @@ def register(cli) -> None:
         "the frame rate and the parser's fault counters (CRC errors, resyncs, dropped bytes, restarts).",
         epilog=FT_EPILOG,
     )
-    p.add_argument("--port", help="serial port of the FT300 (default: find the FTDI adapter by VID:PID)")
+    p.add_argument("--port", type=A.PORT, help="serial port of the FT300 (default: find the FTDI adapter by VID:PID)")
     p.add_argument("--json", action="store_true", help="print one JSON object per line instead of a table")
-    p.add_argument("--duration-s", type=float, default=None, help="stop after this many seconds (default: Ctrl-C)")
-    p.add_argument("--print-hz", type=float, default=10.0, help="display/JSON rate (default 10)")
+    A.add_duration(p)
+    A.add_print_hz(p, 10.0)
+    add_orientation(p)
     p.add_argument(
-        "--orientation-rpy-deg",
-        type=float_vector(3, "--orientation-rpy-deg"),
-        default=list(SENSOR_DOWN_RPY),
-        help="sensor orientation in the arm base frame for payload compensation, roll,pitch,yaw "
-        "degrees (default 180,0,0: tool pointing down)",
+        "--tare-file",
+        type=A.existing_file,
+        help="tare JSON to use (default: the one saved for this sensor's serial)",
     )
-    p.add_argument("--tare-file", help="tare JSON to use (default: the one saved for this sensor's serial)")
     p.set_defaults(func=_monitor)

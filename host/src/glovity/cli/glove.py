@@ -13,6 +13,8 @@ from contextlib import contextmanager
 from pathlib import Path
 
 
+from glovity.cli import _args as A
+from glovity.cli._view import show
 from glovity.protocol.spec import ERM_NAMES as ERMS
 from glovity.protocol.spec import IMU_NAMES as IMUS
 
@@ -20,7 +22,9 @@ FINGERS = ("index", "middle", "ring", "little")
 
 
 def add_port_args(p) -> None:
-    p.add_argument("--port", help="glove serial port or pyserial URL (default: find by USB VID:PID 303a:4001)")
+    p.add_argument(
+        "--port", type=A.PORT, help="glove serial port or pyserial URL (default: find by USB VID:PID 303a:4001)"
+    )
     p.add_argument(
         "--twin",
         action="store_true",
@@ -46,7 +50,7 @@ def open_glove(args, twin_motion: str = "demo", **cfg):
         twin = GloveTwin(motion=twin_motion)
         port = twin.start()
     try:
-        link = GloveLink(GloveLinkConfig(port=port, **cfg))
+        link = GloveLink(A.config_from_flags(GloveLinkConfig, "glove", port=port, **cfg))
         try:
             link.connect()
             yield link, twin
@@ -101,10 +105,12 @@ def render_table(state, stats) -> str:
 
 
 def monitor(link, duration_s: float | None, as_json: bool, out=None, refresh_s: float = 0.1) -> dict:
-    """Live view until duration_s (or Ctrl-C); returns the final stats."""
+    """Live view until duration_s (or Ctrl-C); returns the final stats, with "interrupted": True
+    when Ctrl-C (or SIGTERM) ended it."""
     out = out or sys.stdout
     t_end = None if duration_s is None else time.monotonic() + duration_s
     last_seq = None
+    interrupted = False
     try:
         while t_end is None or time.monotonic() < t_end:
             if as_json:
@@ -115,11 +121,10 @@ def monitor(link, duration_s: float | None, as_json: bool, out=None, refresh_s: 
                     out.flush()
             else:
                 time.sleep(refresh_s)
-                out.write("\x1b[H\x1b[2J" + render_table(link.latest(), link.stats) + "\n")
-                out.flush()
+                show(render_table(link.latest(), link.stats), out)
     except KeyboardInterrupt:
-        pass
-    return link.stats
+        interrupted = True
+    return {**link.stats, "interrupted": interrupted}
 
 
 def _health_line(link) -> str:
@@ -129,13 +134,13 @@ def _health_line(link) -> str:
 
 
 def _cmd_monitor(args) -> int:
-    with open_link(args) as link:
-        stats = monitor(link, args.duration_s, args.json)
+    with open_link(args) as link:  # a glove lost and not back at the end: DeviceError, exit 1
+        stats = monitor(link, args.duration_s, args.json, refresh_s=1.0 / args.print_hz)
         health = _health_line(link)
     if not args.json:
         print(f"\n{stats['states']} states at {stats['rate_hz']} Hz, drops {stats['drops']}, gaps {stats['gaps']}")
         print(health)
-    return 0
+    return 130 if stats["interrupted"] else 0
 
 
 def selftest_failures(rep: dict) -> list[str]:
@@ -169,25 +174,16 @@ def _cmd_selftest(args) -> int:
                 v = ", ".join(f"{n}:{'ok' if int(v) >> i & 1 else 'FAIL'}" for i, n in enumerate(ERMS))
             print(f"{k:12} {v}")
     if bad:
-        print(f"glovity: glove self-test on {port} FAILED: {'; '.join(bad)}", file=sys.stderr)
+        print(f"glovity: error: glove self-test on {port} FAILED: {'; '.join(bad)}", file=sys.stderr)
         return 1
     return 0
 
 
 def _cmd_config(args) -> int:
     from glovity.devices.glove.link import CommandError
+    from glovity.errors import ConfigError
 
-    value = None
-    if args.value is not None:
-        try:
-            value = json.loads(args.value)
-        except ValueError:
-            print(
-                f"glovity: error: glove config {args.key}: value {args.value!r} is not JSON "
-                '(e.g. 250, 0.97, true, "text", [1, 0.5, 1, 1, 1]); quote a string as \'"text"\'',
-                file=sys.stderr,
-            )
-            return 2
+    value = args.value  # JSON, finite: parsed by the argument type
     try:
         with open_link(args) as link:
             if args.value is not None:
@@ -199,8 +195,7 @@ def _cmd_config(args) -> int:
     except CommandError as exc:
         if not exc.bad_input:
             raise
-        print(f"glovity: error: {exc}", file=sys.stderr)
-        return 2
+        raise ConfigError(str(exc)) from exc  # the glove refused the key or the value: bad input, exit 2
     print(json.dumps({args.key: got}))
     return 0
 
@@ -245,8 +240,8 @@ def _cmd_calibrate(args) -> int:
         if twin is not None:
             # the twin's scripted user holds each pose; wait until the glove's estimate has settled on it
             twin.hold_calibration_pose(step)
-            time.sleep(args.wait_s if args.no_prompt else 0.6)
-        elif args.no_prompt:
+            time.sleep(args.wait_s if args.yes else 0.6)
+        elif args.yes:
             time.sleep(args.wait_s)
         else:
             input("    press Enter when you hold the pose... ")
@@ -301,6 +296,7 @@ def _calibrate_hall(args) -> int:
 
 def _cmd_haptics_test(args) -> int:
     from glovity.errors import DeviceError
+    from glovity.runtime.readback import glove_erms_after_off
 
     off = (0.0,) * 5
     with open_link(args) as link:
@@ -320,27 +316,14 @@ def _cmd_haptics_test(args) -> int:
                 link.send_haptics(off)
             except DeviceError:
                 pass  # the glove is gone: its 200 ms watchdog stops the motors; the error is raised above
-        # "off" is what the glove reports applying, not what was sent
-        deadline = time.monotonic() + 1.0
-        state = None
-        while time.monotonic() < deadline:
-            state = link.wait_state(0.2)
-            if state is not None and not any(state.erm_duty):
-                break
-        if state is None or any(state.erm_duty):
+        applied = glove_erms_after_off(link, timeout_s=1.0)  # "off" is what the glove reports applying
+        if applied is None or any(applied):
             raise DeviceError(
                 f"glove on {link.port}: the ERMs were not reported off within 1 s "
-                f"(applied duties {state.erm_duty if state else 'unknown'}); unplug the glove"
+                f"(applied duties {applied if applied is not None else 'unknown'}); unplug the glove"
             )
-    print("all ERMs off (applied duties read back from the glove: 0)")
+    print(f"all ERMs off (applied duties read back from the glove: {' '.join(f'{d:.2f}' for d in applied)})")
     return 0
-
-
-def _addr(text: str) -> int:
-    v = int(text, 0)
-    if not 0x08 <= v <= 0x77:
-        raise ValueError(f"I2C address {text} outside 0x08..0x77")
-    return v
 
 
 def readdress_command(port: str, old: int, new: int, bus: int) -> list[str]:
@@ -353,14 +336,11 @@ def readdress_command(port: str, old: int, new: int, bus: int) -> list[str]:
 
 
 def _readdress(args) -> int:
-    try:
-        old, new = _addr(args.from_addr), _addr(args.to_addr)
-    except ValueError as exc:
-        print(f"glovity: {exc}", file=sys.stderr)
-        return 2
+    from glovity.errors import ConfigError
+
+    old, new = args.from_addr, args.to_addr
     if old == new:
-        print("glovity: --from and --to are the same address", file=sys.stderr)
-        return 2
+        raise ConfigError(f"--from and --to are the same address (0x{old:02x}): give the new address with --to")
     port = args.port
     if port is None and not args.dry_run:
         from glovity.devices.usb import GLOVE, find_port
@@ -395,10 +375,9 @@ def register(cli) -> None:
         "A refreshing table for people, or one JSON object per state frame with --json.",
     )
     add_port_args(p)
-    p.add_argument("--json", action="store_true", help="one JSON object per line instead of the table")
-    p.add_argument(
-        "--duration-s", type=float, default=None, help="stop after this many seconds (default: until Ctrl-C)"
-    )
+    p.add_argument("--json", action="store_true", help="one JSON object per state frame instead of the table")
+    A.add_duration(p)
+    A.add_print_hz(p, 10.0, "table refresh rate (--json prints every state frame)")
     p.set_defaults(func=_cmd_monitor)
 
     p = cli.add(
@@ -406,10 +385,10 @@ def register(cli) -> None:
         "selftest",
         help="run the glove's self-test and print the report",
         description="Ask the firmware to run its self-test (IMU presence and sanity, Hall range,\n"
-        "ERM channels) and print the STATUS report. Exit code 1 if anything failed.",
+        "ERM channels) and print the STATUS report. Exit code 1 if any check failed (named on stderr).",
     )
     add_port_args(p)
-    p.add_argument("--json", action="store_true")
+    p.add_argument("--json", action="store_true", help="print the report (and the failed checks) as JSON")
     p.set_defaults(func=_cmd_selftest)
 
     p = cli.add(
@@ -420,8 +399,10 @@ def register(cli) -> None:
         "Example: glovity glove config erm.watchdog_ms 250 --save",
     )
     add_port_args(p)
-    p.add_argument("key", help="dotted key, e.g. pinch.h_low_uv")
-    p.add_argument("value", nargs="?", help="JSON value to set (omit to read)")
+    p.add_argument("key", type=A.config_key, help="dotted key, e.g. hall.h_low_uv")
+    p.add_argument(
+        "value", nargs="?", type=A.json_value, help="JSON value to set: 250, 1.5, true, '\"text\"' (omit to read)"
+    )
     p.add_argument("--save", action="store_true", help="persist to the glove's flash (/config.json)")
     p.set_defaults(func=_cmd_config)
 
@@ -445,17 +426,19 @@ def register(cli) -> None:
         "$GLOVITY_HOME (default ~/.local/share/glovity)/calibration/glove-retarget/<glove id>.json. "
         "Prints the calibration as JSON.",
     )
-    p.add_argument("--port", help="glove port (default: find by USB VID:PID 303a:4001)")
-    p.add_argument("--twin", action="store_true", help="use an in-process glove twin")
-    p.add_argument("--glove-id", help="save under this id instead of the glove's own")
-    p.add_argument("--hold-s", type=float, default=1.0, help="capture time per pose (default 1 s)")
+    add_port_args(p)
+    p.add_argument("--glove-id", type=A.identifier, help="save under this id instead of the glove's own")
     p.add_argument(
-        "--no-prompt",
-        action="store_true",
-        help="do not wait for Enter: wait --wait-s before each capture (scripts, tests)",
+        "--hold-s", type=A.duration_s(60.0), default=1.0, help="capture time per pose, up to 60 s (default 1 s)"
     )
-    p.add_argument("--wait-s", type=float, default=2.0, help="with --no-prompt: delay before a capture")
-    p.add_argument("--dry-run", action="store_true", help="print the calibration without saving it")
+    A.add_yes(p, "do not wait for Enter: wait --wait-s before each capture (scripts, tests)", old="--no-prompt")
+    p.add_argument(
+        "--wait-s",
+        type=A.number(0.0, 600.0, "s"),
+        default=2.0,
+        help="with --yes: delay before a capture, 0..600 s (default 2)",
+    )
+    p.add_argument("--dry-run", action="store_true", help="change nothing: print the calibration without saving it")
     p.add_argument(
         "--skip-thumb-rotation",
         action="store_true",
@@ -472,9 +455,8 @@ def register(cli) -> None:
         "derives h_low = open + cal_low_frac*(pinched-open) and h_high = open + "
         "cal_high_frac*(pinched-open). --save stores them on the glove (/config.json).",
     )
-    p.add_argument("--port", help="glove serial port (default: find by USB VID:PID 303a:4001)")
-    p.add_argument("--twin", action="store_true", help="calibrate an in-process glove twin (scripted pinch)")
-    p.add_argument("--yes", action="store_true", help="do not wait for Enter between the steps")
+    add_port_args(p)
+    A.add_yes(p, "do not wait for Enter between the steps")
     p.add_argument("--save", action="store_true", help="store the thresholds on the glove (CONFIG_SAVE)")
     p.set_defaults(func=_calibrate_hall)
 
@@ -483,13 +465,14 @@ def register(cli) -> None:
         "haptics-test",
         help="pulse each ERM in turn (thumb, index, middle, ring, little)",
         description="Pulse every ERM motor through GloveLink.send_haptics, one after the other, "
-        "then turn them all off.",
+        "then turn them all off and confirm it from the applied duty the glove reports.",
     )
-    p.add_argument("--port", help="glove port (default: find by USB VID:PID 303a:4001)")
-    p.add_argument("--twin", action="store_true", help="use an in-process glove twin")
-    p.add_argument("--duty", type=float, default=0.8, help="pulse duty 0..1 (default 0.8)")
-    p.add_argument("--pulse-s", type=float, default=0.5, help="pulse length (default 0.5 s)")
-    p.add_argument("--gap-s", type=float, default=0.3, help="pause between ERMs (default 0.3 s)")
+    add_port_args(p)
+    p.add_argument("--duty", type=A.number(0.0, 1.0), default=0.8, help="pulse duty 0..1 (default 0.8)")
+    p.add_argument("--pulse-s", type=A.duration_s(10.0), default=0.5, help="pulse length, up to 10 s (default 0.5 s)")
+    p.add_argument(
+        "--gap-s", type=A.number(0.0, 10.0, "s"), default=0.3, help="pause between ERMs, 0..10 s (default 0.3 s)"
+    )
     p.set_defaults(func=_cmd_haptics_test)
 
     p = cli.add(
@@ -501,9 +484,11 @@ def register(cli) -> None:
         "`mpremote exec` (mpremote interrupts the streaming firmware by itself). "
         "Default plan: hand 0x50, thumb 0x51, index 0x52, middle 0x53, ring 0x54, little 0x55.",
     )
-    p.add_argument("--from", dest="from_addr", default="0x50", help="current address (default 0x50)")
-    p.add_argument("--to", dest="to_addr", required=True, help="new address, e.g. 0x51")
-    p.add_argument("--bus", type=int, default=0, choices=(0, 1), help="I2C controller (default 0)")
-    p.add_argument("--port", help="glove serial port (default: find by USB VID:PID 303a:4001)")
-    p.add_argument("--dry-run", action="store_true", help="print the mpremote command instead of running it")
+    p.add_argument("--from", dest="from_addr", type=A.i2c_address, default=0x50, help="current address (default 0x50)")
+    p.add_argument("--to", dest="to_addr", type=A.i2c_address, required=True, help="new address, 0x08..0x77, e.g. 0x51")
+    p.add_argument("--bus", type=A.integer(0, 1), default=0, help="I2C controller, 0 or 1 (default 0)")
+    p.add_argument("--port", type=A.PORT, help="glove serial port (default: find by USB VID:PID 303a:4001)")
+    p.add_argument(
+        "--dry-run", action="store_true", help="change nothing: print the mpremote command instead of running it"
+    )
     p.set_defaults(func=_readdress)

@@ -9,6 +9,8 @@ import time
 from contextlib import ExitStack
 from types import SimpleNamespace
 
+from glovity.cli import _args as A
+from glovity.cli._view import show
 from glovity.cli.glove import open_link
 
 
@@ -24,17 +26,20 @@ OBJECTS = ("none", "cylinder", "card")
 def _hand_config(port, hand_id, baud):
     from glovity.devices.rh56.driver import RH56Config
 
-    return RH56Config(port=port, hand_id=hand_id, baud=baud)
+    return A.config_from_flags(RH56Config, "hand", port=port, hand_id=hand_id, baud=baud)
 
 
 def _add_hand_args(p, flag: str) -> None:
     p.add_argument(
         flag,
         dest="hand_port",
+        type=A.PORT,
         help="RS-485 adapter port of the RH56 (default: find an FTDI/CH340/CP210x adapter by USB VID:PID)",
     )
-    p.add_argument("--hand-id", type=int, default=1, help="RH56 hand id (default 1)")
-    p.add_argument("--baud", type=int, default=115200, help="RS-485 baud (default 115200)")
+    p.add_argument("--hand-id", type=A.integer(1, 254), default=1, help="RH56 hand id, 1..254 (default 1)")
+    p.add_argument(
+        "--baud", type=A.rh56_baud(), default=115200, help="RS-485 baud: 19200, 57600 or 115200 (default 115200)"
+    )
 
 
 def _virtual_object(name: str):
@@ -96,7 +101,7 @@ def _cmd_run(args) -> int:
         cal = load_calibration(glove_id)
         if cal is None:
             print(
-                f"glovity: no retarget calibration for glove {glove_id!r}; using defaults "
+                f"glovity: warning: no retarget calibration for glove {glove_id!r}; using defaults "
                 f"(run `glovity glove calibrate`)",
                 file=sys.stderr,
             )
@@ -107,9 +112,10 @@ def _cmd_run(args) -> int:
         path = HandPath(link, HandBus(hand, pcfg.bus), Retargeter(profile, cal, pcfg.cutoff_hz), pcfg)
         stack.enter_context(path)
         t_end = None if args.duration_s is None else time.monotonic() + args.duration_s
+        interrupted = False
         try:
             while t_end is None or time.monotonic() < t_end:
-                time.sleep(0.1)
+                time.sleep(1.0 / args.print_hz)
                 st = path.status()
                 if args.json:
                     out.write(json.dumps(st) + "\n")
@@ -122,10 +128,11 @@ def _cmd_run(args) -> int:
                         f"{st['haptics_hz']} Hz",
                         "glove": f"{glove_id} on {link.port} {'STALE' if link.is_stale() else 'live'}",
                     }
-                    out.write("\x1b[H\x1b[2J" + render_hand(path.bus.feedback(), extra) + "\n")
+                    show(render_hand(path.bus.feedback(), extra), out)
+                    continue
                 out.flush()
-        except KeyboardInterrupt:
-            pass
+        except KeyboardInterrupt:  # Ctrl-C or SIGTERM: leave through the stack (ERMs off), then 130
+            interrupted = True
         final = path.status()
     # The path keeps the hand's health as it was when it stopped (the close above marks it CLOSED).
     health = path.health()
@@ -136,7 +143,10 @@ def _cmd_run(args) -> int:
             f"{final['bus_force_reads']} force reads, haptics {final['haptics_hz']} Hz"
         )
     print(summary, file=sys.stderr if args.json else sys.stdout)
-    return 1 if health.unrecovered else 0
+    problems = (
+        [f"{health.device} on {health.port}: {health.message or health.last_problem}"] if health.unrecovered else []
+    )
+    return A.exit_code(problems, interrupted)
 
 
 def _cmd_monitor(args) -> int:
@@ -144,6 +154,7 @@ def _cmd_monitor(args) -> int:
     from glovity.devices.rh56.driver import RH56, RH56Error
     from glovity.errors import DeviceNotFound
     from glovity.devices.rh56.twin import RH56Twin
+    from glovity.runtime.readback import unrecovered
 
     out = sys.stdout
     with ExitStack() as stack:
@@ -154,7 +165,9 @@ def _cmd_monitor(args) -> int:
         if args.clear_error:
             hand.clear_error()
         t_end = None if args.duration_s is None else time.monotonic() + args.duration_s
+        period = 1.0 / args.print_hz
         fault = None
+        interrupted = False
         try:
             while t_end is None or time.monotonic() < t_end:
                 t0 = time.monotonic()
@@ -187,12 +200,13 @@ def _cmd_monitor(args) -> int:
                 else:
                     fb = HandFeedback(angles, forces, status, error, None, None, None, False, fault is not None, fault)
                     extra = {"temp_c": temp, "hand": f"id {args.hand_id} on {hand.port}"}
-                    out.write("\x1b[H\x1b[2J" + render_hand(fb, extra) + "\n")
+                    show(render_hand(fb, extra), out)
                 out.flush()
-                time.sleep(max(0.0, args.period_s - (time.monotonic() - t0)))
+                time.sleep(max(0.0, period - (time.monotonic() - t0)))
         except KeyboardInterrupt:
-            pass
-    return 0
+            interrupted = True
+        problems = unrecovered(hand)
+    return A.exit_code(problems, interrupted)
 
 
 def register(cli) -> None:
@@ -205,7 +219,7 @@ def register(cli) -> None:
         "drive the glove's ERMs. A stale glove or a lost hand turns the ERMs off; a "
         "hand fault holds the last safe command. Ctrl-C stops with the ERMs off.",
     )
-    p.add_argument("--glove-port", help="glove port (default: find by USB VID:PID 303a:4001)")
+    p.add_argument("--glove-port", type=A.PORT, help="glove port (default: find by USB VID:PID 303a:4001)")
     _add_hand_args(p, "--hand-port")
     p.add_argument(
         "--twin", action="store_true", help="run the glove twin and the RH56 twin in-process instead of hardware"
@@ -216,10 +230,11 @@ def register(cli) -> None:
         default="cylinder",
         help="virtual object in the RH56 twin's hand with --twin (default cylinder)",
     )
-    p.add_argument("--profile", help="hand profile name or .json (default rh56_right)")
-    p.add_argument("--config", help="JSON/TOML file with HandPathConfig fields")
-    p.add_argument("--duration-s", type=float, help="stop after this many seconds (default: until Ctrl-C)")
-    p.add_argument("--json", action="store_true", help="one JSON status object per line (10 Hz)")
+    p.add_argument("--profile", type=A.text(), help="hand profile name or .json (default rh56_right)")
+    p.add_argument("--config", type=A.existing_file, help="JSON/TOML file with HandPathConfig fields")
+    A.add_duration(p)
+    A.add_print_hz(p, 10.0)
+    p.add_argument("--json", action="store_true", help="one JSON status object per line (at --print-hz)")
     p.set_defaults(func=_cmd_run)
 
     p = cli.add(
@@ -232,7 +247,7 @@ def register(cli) -> None:
     p.add_argument("--twin", action="store_true", help="monitor an in-process RH56 twin")
     p.add_argument("--object", choices=OBJECTS, default="none", help="virtual object for --twin")
     p.add_argument("--clear-error", action="store_true", help="write CLEAR_ERROR first")
-    p.add_argument("--period-s", type=float, default=0.05, help="poll period (default 0.05)")
-    p.add_argument("--duration-s", type=float, help="stop after this many seconds")
+    A.add_print_hz(p, 20.0, "poll and display rate")
+    A.add_duration(p)
     p.add_argument("--json", action="store_true", help="one JSON object per poll")
     p.set_defaults(func=_cmd_monitor)

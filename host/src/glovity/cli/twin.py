@@ -4,10 +4,11 @@ with its port and the settings a client needs, then serves until SIGINT/SIGTERM.
 from __future__ import annotations
 
 
-import sys
-
-from glovity.cli._args import float_vector, int_list
+from glovity.cli import _args as A
+from glovity.cli.arm import JOINTS
 from glovity.cli.hand import OBJECTS, _virtual_object
+from glovity.cli.ft import WRENCH, add_payload_sim
+from glovity.cli.wrench import SERVO_IDS
 
 
 MOTIONS = (
@@ -26,21 +27,15 @@ def _twin_glove(args) -> int:
     from glovity.devices.glove.twin import GloveTwin, load_trace
     from glovity.devices.twinport import serve_forever
 
+    from glovity.errors import ConfigError
+
     motion = args.motion
     if args.trace:
         try:
             motion = load_trace(args.trace)
         except (OSError, ValueError) as exc:
-            print(f"glovity: cannot replay {args.trace}: {exc}", file=sys.stderr)
-            return 2
-    from glovity.errors import ConfigError
-
-    try:
-        twin = GloveTwin(motion=motion, loop_hz=args.loop_hz, seed=args.seed)
-    except ConfigError as exc:  # bad input: names the setting, the value and the range (exit 2)
-        print(f"glovity: error: {exc}", file=sys.stderr)
-        return 2
-    return serve_forever(twin)
+            raise ConfigError(f"--trace {args.trace}: cannot replay it: {exc}") from exc
+    return serve_forever(GloveTwin(motion=motion, loop_hz=args.loop_hz, seed=args.seed))
 
 
 def _twin_rh56(args) -> int:
@@ -103,16 +98,27 @@ def _twin_world(args) -> int:
         address=args.address,
         ft_noise_force_n=args.ft_noise_force_n,
         ft_noise_torque_nm=args.ft_noise_torque_nm,
+        devices=tuple(d.strip() for d in args.devices.split(",") if d.strip()),
+        glove_loop_hz=args.glove_loop_hz,
+        operator=None if args.operator == "none" else args.operator,
+        feedback=args.feedback == "on",
+        operator_start=args.operator_start,
+        arm_start=args.arm_start,
+        channels_dir=args.channels_dir,
     )
-    return serve_world(cfg, status_period_s=args.status_s, duration_s=args.duration_s)
+    cfg.validate()  # a ConfigError names the field; cli.main prints it and exits 2
+    return serve_world(cfg, status_period_s=1.0 / args.print_hz, duration_s=args.duration_s)
 
 
 WORLD_EPILOG = """\
-Prints one JSON line: {"device": "world", "task", "seed", "address", "physics_hz",
-"ur": {...ports...}, "ft300": {"port": ...}, "rh56": {"port": ...}}, then a status line
-({"event": "status", "physics": {"real_time_factor", "cpu_share_of_real_time", ...}, "task": {...}})
-every --status-s seconds, and {"event": "stopped", ...} on Ctrl-C/SIGTERM.
-Connect the real drivers to the printed ports, e.g. `glovity ft monitor --port <ft300 port>`.
+Prints one JSON line: {"device": "world", "task", "seed", "address", "physics_hz", "devices",
+"ur": {...ports...}, "ft300", "rh56", "glove", "forearm": {"port": ...}, "channels": {"tracker",
+"world", "control"} (Unix sockets), "tracker": {"frame", "alignment", ...}, "operator": {...}},
+then a status line ({"event": "status", "physics": {"real_time_factor", ...}, "task": {...},
+"operator": {...}}) at --print-hz (default every 5 s), {"event": "operator", ...} when a scripted run ends,
+and {"event": "stopped", ...} on Ctrl-C/SIGTERM. JSON lines on stdin (a pipe) are control requests:
+{"inject": "unplug", "device": "glove"}, {"inject": "stall", "device": "ft300", "duration_s": 1},
+{"query": "status"}, {"operator": "start"}. Formats: host/src/glovity/world/README.md, "Channels".
 """
 
 
@@ -127,13 +133,16 @@ def register(cli) -> None:
         "Ctrl-C. Open the port with GloveLink or `glovity glove monitor --port PORT`.",
     )
     p.add_argument("--motion", default="demo", choices=MOTIONS, help="scripted hand motion (default demo)")
-    p.add_argument("--loop-hz", type=int, default=100, help="firmware loop rate, 10..200 (default 100)")
+    p.add_argument(
+        "--loop-hz", type=A.integer(10, 200, "Hz"), default=100, help="firmware loop rate, 10..200 (default 100)"
+    )
     p.add_argument(
         "--trace",
+        type=A.existing_file,
         help="replay a recorded motion instead: CSV t_s,index,middle,ring,little,"
         "thumb_bend,thumb_rot,pinch_mm[,roll,pitch,yaw] (deg, mm), looped",
     )
-    p.add_argument("--seed", type=int, default=1, help="sensor noise/bias seed")
+    p.add_argument("--seed", type=A.integer(0, 2**32 - 1), default=1, help="sensor noise/bias seed")
     p.set_defaults(func=_twin_glove)
 
     p = cli.add(
@@ -142,7 +151,7 @@ def register(cli) -> None:
         help="serve an Inspire RH56 twin (RS-485 custom protocol) on a pty",
         description="Prints one JSON line with device, port, baud and hand_id, then serves until SIGINT/SIGTERM.",
     )
-    p.add_argument("--hand-id", type=int, default=1, help="hand id (default 1)")
+    p.add_argument("--hand-id", type=A.integer(1, 254), default=1, help="hand id, 1..254 (default 1)")
     p.add_argument("--object", choices=OBJECTS, default="none", help="virtual object in the hand")
     p.add_argument(
         "--no-wire-time", action="store_true", help="reply at once instead of after the 115 200 bps wire time"
@@ -157,23 +166,20 @@ def register(cli) -> None:
         "Modbus slave id (9) and serial number; serve until Ctrl-C/SIGTERM. It answers the ROS\n"
         "driver's start-up sequence and can simulate a payload (the hand) and noise.",
     )
-    p.add_argument("--serial", default="TWN-0001", help="serial number the twin reports (ABC-1234 form)")
+    p.add_argument(
+        "--serial", type=A.ft300_serial, default="TWN-0001", help="serial number the twin reports (ABC-1234 form)"
+    )
     p.add_argument(
         "--wrench",
-        type=float_vector(6, "--wrench"),
+        type=WRENCH,
         default=None,
-        help="constant contact wrench fx,fy,fz,tx,ty,tz (N, N*m)",
+        help="constant contact wrench fx,fy,fz,tx,ty,tz (N, N*m; within the sensor's +-300 N, +-30 N*m)",
     )
-    p.add_argument("--payload-mass-kg", type=float, default=0.0, help="simulated payload under the sensor")
-    p.add_argument(
-        "--payload-com-m",
-        type=float_vector(3, "--payload-com-m"),
-        default=[0.0, 0.0, 0.0],
-        help="payload centre of mass x,y,z in the sensor frame (m)",
+    add_payload_sim(
+        p, ("--payload-mass-kg", "--payload-com-m", "--bias", "--noise-force-n"), (0.0, [0.0, 0.0, 0.0], [0.0] * 6, 0.0)
     )
-    p.add_argument("--bias", type=float_vector(6, "--bias"), default=[0.0] * 6, help="simulated sensor bias")
-    p.add_argument("--noise-force-n", type=float, default=0.0, help="Gaussian noise per force axis (N)")
-    p.add_argument("--noise-torque-nm", type=float, default=0.0, help="Gaussian noise per torque axis (N*m)")
+    nm = A.number(0.0, 5.0, "N*m")
+    p.add_argument("--noise-torque-nm", type=nm, default=0.0, help="Gaussian noise per torque axis, 0..5 N*m")
     p.add_argument("--streaming", action="store_true", help="start already streaming (as after a host crash)")
     p.set_defaults(func=_twin_ft300)
 
@@ -185,11 +191,13 @@ def register(cli) -> None:
         "and model number (1200); serve until Ctrl-C/SIGTERM. dynamixel-sdk (and `glovity wrench run\n"
         "--forearm-port <port>`) talk to it as to a U2D2 with four XL330-M288 servos.",
     )
-    p.add_argument("--baud", type=int, default=1_000_000, help="baud the servos are set to (default 1000000)")
-    p.add_argument("--servo-ids", type=int_list, default=[1, 2, 3, 4], help="servo ids (default 1,2,3,4)")
+    p.add_argument(
+        "--baud", type=A.xl330_baud(), default=1_000_000, help="baud the servos are set to (default 1000000)"
+    )
+    p.add_argument("--servo-ids", type=SERVO_IDS, default=[1, 2, 3, 4], help="servo ids, 0..252 (default 1,2,3,4)")
     p.add_argument(
         "--return-delay-time",
-        type=int,
+        type=A.integer(0, 254),
         default=250,
         help="Return Delay Time register, 2 us units (default 250, the factory value)",
     )
@@ -209,22 +217,29 @@ def register(cli) -> None:
         "ur_rtde checks remote control on every address but 127.0.0.1, and the twin answers true.\n"
         "Try: glovity twin ur --address 127.0.0.2 & glovity arm monitor --host 127.0.0.2",
     )
-    p.add_argument("--address", default="127.0.0.1", help="loopback address 127.0.0.x, or auto (default 127.0.0.1)")
+    p.add_argument(
+        "--address",
+        type=A.text(64),
+        default="127.0.0.1",
+        help="loopback address 127.0.0.x, or auto (default 127.0.0.1)",
+    )
     p.add_argument(
         "--unlock-delay-s",
-        type=float,
+        type=A.number(0.0, 60.0, "s"),
         default=5.0,
         help="the dashboard refuses to unlock a protective stop this soon after it (default 5, as the e-Series)",
     )
     p.add_argument(
         "--contact-force-limit-n",
-        type=float,
+        type=A.number(1.0, 1000.0, "N"),
         default=150.0,
         help="contact force that protective-stops the arm (default 150 N, the e-Series Normal-mode default)",
     )
-    p.add_argument("--serial", default="20235500001", help="serial number the dashboard reports (digits)")
+    p.add_argument(
+        "--serial", type=A.text(32), default="20235500001", help="serial number the dashboard reports (digits)"
+    )
     p.add_argument("--no-remote-control", action="store_true", help="answer false to `is in remote control`")
-    p.add_argument("--q-start", type=float_vector(6, "--q-start"), default=None, help="joints at power-up (rad)")
+    p.add_argument("--q-start", type=JOINTS, default=None, help="joints at power-up (rad)")
     p.set_defaults(func=_twin_ur)
 
     p = cli.add(
@@ -240,11 +255,48 @@ def register(cli) -> None:
 
     p.add_argument("--task", choices=TASKS, default="page-flip", help="scene (default page-flip)")
     p.add_argument(
-        "--address", default="127.0.0.1", help="loopback address for the UR twin's ports (127.0.0.x, or auto)"
+        "--address",
+        type=A.text(64),
+        default="127.0.0.1",
+        help="loopback address for the UR twin's ports (127.0.0.x, or auto)",
     )
-    p.add_argument("--seed", type=int, default=0, help="randomises the scene (album raise, object placement)")
-    p.add_argument("--status-s", type=float, default=5.0, help="seconds between status lines (default 5)")
-    p.add_argument("--duration-s", type=float, default=None, help="stop after this many seconds (default: Ctrl-C)")
-    p.add_argument("--ft-noise-force-n", type=float, default=0.1, help="FT300 noise per force axis (N)")
-    p.add_argument("--ft-noise-torque-nm", type=float, default=0.003, help="FT300 noise per torque axis (N*m)")
+    p.add_argument(
+        "--seed", type=A.integer(0, 2**32 - 1), default=0, help="randomises the scene (album raise, object placement)"
+    )
+    A.add_print_hz(p, 0.2, "status line rate")
+    A.add_duration(p)
+    nm = A.number(0.0, 5.0, "N*m")
+    p.add_argument(
+        "--ft-noise-force-n", type=A.number(0.0, 50.0, "N"), default=0.1, help="FT300 noise per force axis, 0..50 N"
+    )
+    p.add_argument("--ft-noise-torque-nm", type=nm, default=0.003, help="FT300 noise per torque axis, 0..5 N*m")
+    p.add_argument(
+        "--devices",
+        type=A.text(200),
+        default="ur,ft300,rh56,glove,forearm",
+        help="twins this process hosts besides the world, comma-separated (default all: ur,ft300,rh56,glove,forearm)",
+    )
+    p.add_argument(
+        "--glove-loop-hz", type=A.integer(10, 200, "Hz"), default=100, help="the hosted glove twin's loop rate, 10..200"
+    )
+    p.add_argument(
+        "--operator",
+        default="none",
+        choices=("none", "page-flip", "handover", "pinch"),
+        help="run the scripted operator on this task (it must match --task; default none)",
+    )
+    p.add_argument("--feedback", choices=("on", "off"), default="on", help="the operator feels the forearm and ERMs")
+    p.add_argument(
+        "--operator-start",
+        choices=("auto", "manual"),
+        default="auto",
+        help="auto: start when the host is up (arm program running, forearm torque on); manual: on a control request",
+    )
+    p.add_argument("--arm-start", choices=("ready", "home"), default="ready", help="the arm's pose at start")
+    p.add_argument(
+        "--channels-dir",
+        type=A.text(200),
+        default=None,
+        help="directory for the channel sockets (default: a new temp dir)",
+    )
     p.set_defaults(func=_twin_world)

@@ -178,3 +178,46 @@ def check_latency_timer(port: str, max_ms: int, device: str, consequence: str = 
         f"Fix: echo 1 | sudo tee {path}  (permanent: a udev rule "
         'ACTION=="add", SUBSYSTEM=="usb-serial", DRIVER=="ftdi_sio", ATTR{latency_timer}="1")'
     )
+
+
+def role_ids() -> dict[str, list[UsbId]]:
+    """The USB ids each role's driver looks for (the same lists the drivers pass to find/resolve_port)."""
+    from glovity.devices.rh56.driver import RH56_ADAPTERS
+
+    return {"glove": [GLOVE], "forearm": [FTDI], "ft300": [FTDI_FT232R, FTDI], "rh56": list(RH56_ADAPTERS)}
+
+
+# What an adapter with these ids is likely to be on the Glovity rig (a guess from descriptors only).
+LIKELY = {
+    (GLOVE.vid, GLOVE.pid): "the glove (MicroPython on the XIAO ESP32-S3)",
+    (FTDI.vid, FTDI.pid): "likely the forearm's U2D2 (FTDI FT232H); FTDI adapters look alike",
+    (FTDI_FT232R.vid, FTDI_FT232R.pid): "a USB-RS485 adapter (FTDI FT232R): the FT300's or the RH56's",
+    (0x1A86, 0x7523): "a USB-RS485 adapter (CH340): likely the RH56's",
+    (0x10C4, 0xEA60): "a USB-RS485 adapter (CP210x): likely the RH56's",
+}
+
+
+def inventory() -> list[dict]:
+    """Every serial port with its USB descriptors, the role assigned to its serial number (`glovity ports
+    --assign`) and what it is likely to be. Only descriptors are read: nothing is opened or written."""
+    from serial.tools import list_ports
+
+    assigned = {v["serial"]: role for role, v in load_assignments().items()}
+    roles = role_ids()
+    out = []
+    for p in sorted(list_ports.comports(), key=lambda p: p.device):
+        candidates = [role for role, ids in roles.items() if _matches(p, ids)]
+        out.append(
+            {
+                "port": p.device,
+                "vid_pid": f"{p.vid:04x}:{p.pid:04x}" if p.vid is not None and p.pid is not None else None,
+                "serial": p.serial_number,
+                "description": getattr(p, "description", None) or getattr(p, "product", None),
+                "manufacturer": getattr(p, "manufacturer", None),
+                "role": assigned.get(p.serial_number) if p.serial_number else None,
+                "candidate_roles": candidates,
+                "likely": LIKELY.get((p.vid, p.pid))
+                or ("an adapter a Glovity driver may use" if candidates else "not a Glovity device (no known USB id)"),
+            }
+        )
+    return out
