@@ -3,7 +3,7 @@ tests and tests/bench/bench_operator.py (until the teleop runtime, runtime/ on m
 
 Twin process: `glovity twin world --operator TASK` (world, UR, FT300, RH56, glove, forearm, the
 scripted operator, the channels). Host (this process), exactly the rig's drivers and paths:
-  GloveLink -> paths.hand_path.HandPath (retarget -> RH56 driver; RH56 forces -> glove ERMs)
+  GloveLink -> runtime.hand.HandPath (retarget -> RH56 driver; RH56 forces -> glove ERMs)
   FT300 -> paths.wrench_path.WrenchPath (bias tare -> filter -> Eq. 1-2 -> Forearm)
   RemoteTracker (the tracker channel) -> paths.arm.ArmPath (clutch, alignment, limits) -> URDriver,
   with the compensated FT300 wrench on the arm path's and the driver's force stop.
@@ -161,7 +161,8 @@ class HostHarness:
         from glovity.devices.glove.link import GloveLink, GloveLinkConfig
         from glovity.devices.rh56.bus import HandBus
         from glovity.devices.rh56.driver import RH56, RH56Config
-        from glovity.paths.hand_path import HandPath, HandPathConfig
+        from glovity.paths.hand_path import HandPathConfig
+        from glovity.runtime.hand import HandPath
         from glovity.paths.retarget import RetargetCalibration, Retargeter, load_profile
 
         s = self._stack
@@ -182,7 +183,7 @@ class HostHarness:
         from glovity.devices.forearm.bus import Forearm, ForearmConfig, min_watchdog_ms
         from glovity.paths.wrench_filter import DynamicWindowFilter
         from glovity.paths.wrench_map import WrenchMapper, combined_limits, load_map_config
-        from glovity.paths.wrench_path import WrenchPath
+        from glovity.runtime.wrench import WrenchPath
 
         s = self._stack
         self.forearm = s.enter_context(
