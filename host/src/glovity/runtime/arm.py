@@ -219,7 +219,7 @@ class ArmTeleopPath:
             **self.meter.snapshot(),
             **self.safety.snapshot(),
             "state": self.path.state,
-            "reason": self.path.reason or self.safety.reason,
+            "path_reason": self.path.reason,
             "clutch": self._clutch,
             "engage_pending": self._want_engage,
             "force_stops": self.force_stops,

@@ -373,8 +373,17 @@ class HapticsPath:
 class HandPath:
     """Both hand paths on one glove (a GloveLink or anything with its interface) and one HandBus."""
 
-    def __init__(self, glove, bus: HandBus, retargeter: Retargeter, config: HandPathConfig | None = None):
+    def __init__(
+        self,
+        glove,
+        bus: HandBus,
+        retargeter: Retargeter,
+        config: HandPathConfig | None = None,
+        run_hand: bool = True,
+        run_haptics: bool = True,
+    ):
         self.glove = glove
+        self.run_hand, self.run_haptics = run_hand, run_haptics
         self.bus = bus
         self.retargeter = retargeter
         self.config = config or HandPathConfig()
@@ -431,8 +440,10 @@ class HandPath:
         self.final_health = None
         self.bus.start()  # ramps the first command from the measured angles
         self._running = True
-        self.haptics.start()
-        self.hand.start()
+        if self.run_haptics:
+            self.haptics.start()
+        if self.run_hand:
+            self.hand.start()
 
     def stop(self) -> None:
         """ERMs off (sent last by the haptics path), the glove path detached, then the bus stops."""
