@@ -188,7 +188,10 @@ class Runtime:
             if spec.kind == "twin":
                 path = self._twin_port(section)
             else:
-                path = resolve_port_spec(section, spec)
+                try:
+                    path = resolve_port_spec(section, spec)
+                except ConfigError as exc:
+                    raise ConfigError(f"{self.config.source}: {exc}" if self.config.source else str(exc)) from None
             self.ports[section] = path
             if "://" not in path:
                 holders = P.lock_holders(path)
