@@ -7,11 +7,9 @@ import json
 import sys
 import time
 from contextlib import ExitStack
-from types import SimpleNamespace
 
 from glovity.cli import _args as A
 from glovity.cli._view import show
-from glovity.cli.glove import open_link
 
 
 DOFS = ("little", "ring", "middle", "index", "thumb_bend", "thumb_rotation")
@@ -77,76 +75,63 @@ def render_hand(fb, extra: dict | None = None) -> str:
     return "\n".join(lines)
 
 
+class _HandView:
+    """`hand run`'s live view: the hand path's status (JSON lines with --json, else the table)."""
+
+    def __init__(self, args, out) -> None:
+        self.args, self.out, self.rt = args, out, None
+
+    def start(self, runtime) -> None:
+        self.rt = runtime
+
+    def update(self, status: dict) -> None:
+        path, link = self.rt.hand_path, self.rt.glove
+        st = path.status()
+        if self.args.json:
+            self.out.write(json.dumps(st) + "\n")
+            self.out.flush()
+            return
+        gs = link.stats
+        extra = {
+            "ERM duty": "  ".join(f"{n}:{d:4.2f}" for n, d in zip(ERMS, path.last_duty)),
+            "rates": f"glove {gs['rate_hz']} Hz   hand writes {st['bus_write_hz']} Hz   "
+            f"force reads {st['bus_force_read_hz']} Hz   haptics {st['haptics_hz']} Hz",
+            "glove": f"{link.glove_id} on {link.port} {'STALE' if link.is_stale() else 'live'}",
+        }
+        show(render_hand(path.bus.feedback(), extra), self.out)
+
+    def stop(self) -> None:
+        pass
+
+
 def _cmd_run(args) -> int:
     from glovity import config as cfgmod
-    from glovity.devices.rh56.bus import HandBus
-    from glovity.devices.rh56.driver import RH56
-    from glovity.devices.rh56.twin import RH56Twin
     from glovity.paths.hand_path import HandPathConfig
-    from glovity.runtime.hand import HandPath
-    from glovity.paths.retarget import Retargeter, RetargetCalibration, load_calibration, load_profile
+    from glovity.runtime.subsets import hand_run_config
+    from glovity.runtime.teleop import TeleopOptions, run_teleop
 
     pcfg = cfgmod.load(HandPathConfig, args.config) if args.config else HandPathConfig()
     if args.profile:
         pcfg.profile = args.profile
-    profile = load_profile(pcfg.profile)
+    cfg = hand_run_config(
+        args.glove_port, args.hand_port, args.hand_id, args.baud, args.twin, args.object, pcfg, "glovity hand run"
+    )
     out = sys.stdout
-    with ExitStack() as stack:
-        hand_port = args.hand_port
-        if args.twin:
-            twin = stack.enter_context(RH56Twin(hand_id=args.hand_id, obj=_virtual_object(args.object)))
-            hand_port = twin.path
-        link = stack.enter_context(open_link(SimpleNamespace(port=args.glove_port, twin=args.twin)))
-        glove_id = link.glove_id
-        cal = load_calibration(glove_id)
-        if cal is None:
-            print(
-                f"glovity: warning: no retarget calibration for glove {glove_id!r}; using defaults "
-                f"(run `glovity glove calibrate`)",
-                file=sys.stderr,
-            )
-            cal = RetargetCalibration(glove_id=glove_id)
-        hand = RH56(_hand_config(hand_port, args.hand_id, args.baud))
-        stack.callback(hand.close)
-        hand.connect()
-        path = HandPath(link, HandBus(hand, pcfg.bus), Retargeter(profile, cal, pcfg.cutoff_hz), pcfg)
-        stack.enter_context(path)
-        t_end = None if args.duration_s is None else time.monotonic() + args.duration_s
-        interrupted = False
-        try:
-            while t_end is None or time.monotonic() < t_end:
-                time.sleep(1.0 / args.print_hz)
-                st = path.status()
-                if args.json:
-                    out.write(json.dumps(st) + "\n")
-                else:
-                    gs = link.stats
-                    extra = {
-                        "ERM duty": "  ".join(f"{n}:{d:4.2f}" for n, d in zip(ERMS, path.last_duty)),
-                        "rates": f"glove {gs['rate_hz']} Hz   hand writes {st['bus_write_hz']} Hz   "
-                        f"force reads {st['bus_force_read_hz']} Hz   haptics "
-                        f"{st['haptics_hz']} Hz",
-                        "glove": f"{glove_id} on {link.port} {'STALE' if link.is_stale() else 'live'}",
-                    }
-                    show(render_hand(path.bus.feedback(), extra), out)
-                    continue
-                out.flush()
-        except KeyboardInterrupt:  # Ctrl-C or SIGTERM: leave through the stack (ERMs off), then 130
-            interrupted = True
-        final = path.status()
-    # The path keeps the hand's health as it was when it stopped (the close above marks it CLOSED).
-    health = path.health()
-    summary = path.summary()
+    opts = TeleopOptions(duration_s=args.duration_s, status_period_s=1.0 / args.print_hz)
+    res = run_teleop(opts, _HandView(args, out), out, config=cfg)
+    path = res.runtime.hand_path
+    final = path.status()
+    summary = path.summary()  # the hand's health as it was when its path stopped
     if not args.json:
+        print("\n".join(res.summary[1:]))
         print(
             f"\n{final['glove_frames']} glove frames, {final['bus_writes']} hand writes, "
             f"{final['bus_force_reads']} force reads, haptics {final['haptics_hz']} Hz"
         )
     print(summary, file=sys.stderr if args.json else sys.stdout)
-    problems = (
-        [f"{health.device} on {health.port}: {health.message or health.last_problem}"] if health.unrecovered else []
-    )
-    return A.exit_code(problems, interrupted)
+    for p in res.problems:
+        print(f"glovity: error: {p}", file=sys.stderr)
+    return res.exit_code
 
 
 def _cmd_monitor(args) -> int:

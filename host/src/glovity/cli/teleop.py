@@ -30,7 +30,9 @@ key: host/src/glovity/runtime/README.md. Without hardware: glovity teleop --dura
 def _teleop(args) -> int:
     from glovity.runtime.teleop import TeleopOptions, run_teleop
 
-    opts = TeleopOptions(config=args.config, duration_s=args.duration_s, json=args.json)
+    opts = TeleopOptions(
+        config=args.config, duration_s=args.duration_s, json=args.json, status_period_s=1.0 / args.print_hz
+    )
     view = None
     if not args.json and not args.no_tui and _is_terminal(sys.stdout):
         view = _ScreenView(sys.stdout)
@@ -76,6 +78,7 @@ def register(cli) -> None:
     )
     p.add_argument("--config", type=A.existing_file, default=None, help="rig config, TOML (default: configs/sim.toml)")
     A.add_duration(p)
+    A.add_print_hz(p, 4.0, "live view / JSON status rate")
     p.add_argument("--no-tui", action="store_true", help="a plain log instead of the live view")
     p.add_argument("--json", action="store_true", help="one status object per line (JSON); the summary on stderr")
     p.set_defaults(func=_teleop)

@@ -88,7 +88,6 @@ class RigSection:
     name: str = ""
     # paths to run; empty: every path whose devices are in the config
     paths: list[str] = field(default_factory=list)
-    status_period_s: float = bounded(0.25, 0.02, 10.0, "s")  # the live view's and the log's period
 
 
 @dataclass

@@ -34,7 +34,7 @@ class TeleopOptions:
     config: str | None = None  # a rig config (TOML); None: the packaged configs/sim.toml
     duration_s: float | None = None  # None: until Ctrl-C / SIGTERM
     json: bool = False
-    status_period_s: float | None = None  # None: the config's rig.status_period_s
+    status_period_s: float = 0.25  # how often Runtime.status() goes to the view (the CLI's --print-hz)
 
 
 @dataclass
@@ -46,6 +46,7 @@ class TeleopResult:
     status: dict | None = None  # the last Runtime.status()
     report: dict | None = None  # StopReport.as_dict()
     peaks: dict = field(default_factory=dict)
+    runtime: object = None  # the Runtime that ran (stopped): for commands that print more of it
 
     def as_dict(self) -> dict:
         return {
@@ -199,10 +200,13 @@ class _Peaks:
             self._max("pinch", [g["pinch"]])
 
 
-def run_teleop(opts: TeleopOptions, view: StatusView | None = None, out=None) -> TeleopResult:
-    """Run until the duration ends, Ctrl-C/SIGTERM, or a twin dies. Errors while starting (a bad config:
-    ConfigError; a device that is missing or busy: DeviceError) propagate as one line, after everything
-    that was opened was made safe again."""
+def run_teleop(
+    opts: TeleopOptions, view: StatusView | None = None, out=None, config=None, stop_when=None
+) -> TeleopResult:
+    """Run until the duration ends, Ctrl-C/SIGTERM, a twin dies or `stop_when(runtime)` is true. Errors
+    while starting (a bad config: ConfigError; a device that is missing or busy: DeviceError) propagate as
+    one line, after everything that was opened was made safe again. `config`: a RigConfig built by the
+    caller (`glovity hand run`, `glovity wrench run`) instead of `opts.config`."""
     from glovity.errors import ConfigError
     from glovity.runtime.rig_config import default_config_path, load_rig_config
     from glovity.runtime.runtime import Runtime
@@ -212,8 +216,8 @@ def run_teleop(opts: TeleopOptions, view: StatusView | None = None, out=None) ->
             f"--duration-s: {opts.duration_s!r} is out of range (allowed: > 0 and <= {MAX_DURATION_S:g} s)"
         )
     out = out or sys.stdout
-    cfg = load_rig_config(opts.config or default_config_path())
-    period = opts.status_period_s or cfg.rig.status_period_s
+    cfg = config if config is not None else load_rig_config(opts.config or default_config_path())
+    period = opts.status_period_s
     view = view or (JsonView(out) if opts.json else LogView(out))
     rt = Runtime(cfg)
     peaks = _Peaks()
@@ -234,6 +238,8 @@ def run_teleop(opts: TeleopOptions, view: StatusView | None = None, out=None) ->
             if died:
                 problems += died
                 break
+            if stop_when is not None and stop_when(rt):
+                break
     except KeyboardInterrupt:  # Ctrl-C or SIGTERM: stop below (the second signal is ignored meanwhile)
         interrupted = True
     finally:
@@ -253,7 +259,7 @@ def run_teleop(opts: TeleopOptions, view: StatusView | None = None, out=None) ->
     problems = list(dict.fromkeys(problems))
     code = 1 if problems else (130 if interrupted else 0)
     lines = summary_lines(st, report, peaks.d, rt, problems)
-    return TeleopResult(code, lines, problems, interrupted, st, report.as_dict(), peaks.d)
+    return TeleopResult(code, lines, problems, interrupted, st, report.as_dict(), peaks.d, rt)
 
 
 def _unrecovered(devices: dict) -> list[str]:
