@@ -16,8 +16,6 @@ exit code is here:
 
 from __future__ import annotations
 
-import contextlib
-import dataclasses
 import logging
 import time
 from collections.abc import Callable
@@ -98,24 +96,11 @@ def _row(t0: float, path, fa, ft) -> dict:
     }
 
 
-def run_wrench(
-    opts: WrenchRunOptions,
-    on_start: Callable[[str, list[str]], None] | None = None,
-    on_row: Callable[[dict], None] | None = None,
-) -> WrenchRunResult:
-    """Run until the duration ends or Ctrl-C/SIGTERM; `on_start(header, warnings)` once the devices are up,
-    `on_row(row)` print_hz times a second. Errors while opening the devices propagate (one line each)."""
-    from glovity import storage
-    from glovity.config import from_mapping
-    from glovity.devices.forearm.bus import Forearm, ForearmConfig
-    from glovity.devices.ft300 import FT300, FT300Config
-    from glovity.devices.ft300.twin import scripted_contact
-    from glovity.paths.tare import TareResult, gravity_in_sensor, rotation_from_rpy_deg
-    from glovity.paths.wrench_filter import DynamicWindowFilter
-    from glovity.paths.wrench_map import WrenchMapper, combined_limits
+def wrench_run_config(opts: WrenchRunOptions):
+    """The rig config of `glovity wrench run`: the FT300 -> forearm subset (checked entirely)."""
+    from glovity.config import to_mapping
     from glovity.paths.wrench_path import load_run_config
-    from glovity.runtime.wrench import WrenchPath
-    from glovity.runtime.signals import sigterm_as_interrupt
+    from glovity.runtime.rig_config import rig_config_from_mapping
 
     opts.validate()
     map_cfg, fa_section, path_cfg = load_run_config(opts.config)
@@ -130,53 +115,58 @@ def run_wrench(
         # Bus Watchdog long enough that one late reply does not trip it
         fa_section.setdefault("rx_timeout_floor_ms", 250.0)
         fa_section.setdefault("bus_watchdog_ms", min_watchdog_ms(fa_section["rx_timeout_floor_ms"]))
-    # every setting is checked before anything is opened (a twin included)
-    fa_cfg = from_mapping(ForearmConfig, {**fa_section, "port": None}, "forearm")
-    interrupted = False
-    with sigterm_as_interrupt(), contextlib.ExitStack() as stack:
-        ft_port, fa_port = opts.ft_port, opts.forearm_port
-        if opts.twin:
-            from glovity.devices.forearm.twin import ForearmTwin
-            from glovity.devices.ft300.twin import FT300Twin
+        fa_section["port"] = "twin"
+    elif opts.forearm_port is not None:
+        fa_section["port"] = opts.forearm_port
+    if opts.no_tare:
+        tare = "none"
+    elif opts.tare_file:
+        tare = opts.tare_file
+    else:
+        tare = "none" if opts.twin else "saved"  # the twin's scripted contact has no bias
+    data: dict = {
+        "rig": {"name": "FT300 -> forearm"},
+        "ft300": {
+            "port": "twin" if opts.twin else opts.ft_port,
+            "tare": tare,
+            "orientation_rpy_deg": list(opts.orientation_rpy_deg),
+        },
+        "forearm": fa_section,
+        "wrench": {**to_mapping(path_cfg), "map": to_mapping(map_cfg)},
+    }
+    if opts.twin:
+        data["twin"] = {"kind": "devices", "operator": "none", "ft_contact": "scripted"}
+    return rig_config_from_mapping(data, opts.config or "glovity wrench run")
 
-            ftt = stack.enter_context(FT300Twin(wrench_fn=scripted_contact, noise_force_n=0.05))
-            fat = ForearmTwin(baud=fa_cfg.baud, return_delay_time=0)
-            stack.enter_context(fat)
-            ft_port, fa_port = ftt.path, fat.path
-        fa_cfg = dataclasses.replace(fa_cfg, port=fa_port if fa_port is not None else fa_section.get("port"))
-        ft = FT300(FT300Config(port=ft_port))
-        stack.callback(ft.close)
-        ft.connect()
-        tare = None
-        if not opts.no_tare:
-            p = opts.tare_file or storage.calibration_path("ft300", ft.serial_number)
-            try:
-                tare = TareResult.from_dict(storage.load_json(p))
-            except FileNotFoundError:
-                if opts.tare_file:
-                    raise
-        fa = Forearm(fa_cfg)
-        stack.callback(fa.close)
-        fa.connect()
-        neutral, lo, hi = combined_limits(map_cfg, fa)
-        mapper = WrenchMapper(map_cfg.with_servo_limits(neutral, lo, hi))
-        g = gravity_in_sensor(rotation_from_rpy_deg(opts.orientation_rpy_deg))
-        path = WrenchPath(
-            ft, fa, mapper, DynamicWindowFilter(map_cfg.filter), tare=tare, gravity_fn=lambda: g, config=path_cfg
-        )
-        stack.callback(path.stop)
-        path.start()
-        header = (
-            f"glovity wrench run{'  [twins]' if opts.twin else ''}: FT300 {ft.serial_number} on {ft.port}; "
-            f"forearm on {fa.port} at {fa.config.baud} bps, mode {fa.config.operating_mode}, "
-            f"Bus Watchdog {fa.config.bus_watchdog_ms} ms; tare: {'on' if tare is not None else 'off'}"
-        )
-        if on_start is not None:
-            on_start(header, list(fa.warnings))
-        t0 = time.monotonic()
-        t_end = None if opts.duration_s is None else t0 + opts.duration_s
-        period = 1.0 / max(opts.print_hz, 0.1)
+
+def run_wrench(
+    opts: WrenchRunOptions,
+    on_start: Callable[[str, list[str]], None] | None = None,
+    on_row: Callable[[dict], None] | None = None,
+) -> WrenchRunResult:
+    """Run until the duration ends or Ctrl-C/SIGTERM; `on_start(header, warnings)` once the devices are up,
+    `on_row(row)` print_hz times a second. Errors while opening the devices propagate (one line each)."""
+    from glovity.devices.health import HealthSnapshot, LinkState
+    from glovity.runtime.runtime import Runtime
+    from glovity.runtime.signals import sigterm_as_interrupt
+
+    cfg = wrench_run_config(opts)  # every setting is checked before anything is opened (a twin included)
+    interrupted = False
+    with sigterm_as_interrupt():
+        rt = Runtime(cfg)
+        rt.start()
+        path, fa, ft = rt.wrench_path, rt.forearm, rt.ft
         try:
+            header = (
+                f"glovity wrench run{'  [twins]' if opts.twin else ''}: FT300 {ft.serial_number} on {ft.port}; "
+                f"forearm on {fa.port} at {fa.config.baud} bps, mode {fa.config.operating_mode}, "
+                f"Bus Watchdog {fa.config.bus_watchdog_ms} ms; tare: {'on' if rt.tare is not None else 'off'}"
+            )
+            if on_start is not None:
+                on_start(header, list(fa.warnings))
+            t0 = time.monotonic()
+            t_end = None if opts.duration_s is None else t0 + opts.duration_s
+            period = 1.0 / max(opts.print_hz, 0.1)
             while t_end is None or time.monotonic() < t_end:
                 time.sleep(period if t_end is None else max(0.0, min(period, t_end - time.monotonic())))
                 if on_row is not None:
@@ -185,13 +175,27 @@ def run_wrench(
                     break
         except KeyboardInterrupt:
             interrupted = True
-        # Leave safe in order, then read back (the ExitStack callbacks are idempotent afterwards).
-        path.stop()
-        devices = {"ft300": ft.health.snapshot(), "forearm": fa.health.snapshot()}
-        fa.close()
-        ft.close()
-        events = [dict(e) for e in path.safe_events]
-        return _result(path, fa, ft, devices, events, interrupted)
+        finally:
+            # Leave safe in order (path, neutral and torque off read back, FT300, twins), then report.
+            report = rt.stop()
+    devices = {
+        name: HealthSnapshot(
+            d["device"],
+            d["port"],
+            LinkState(d["state"]),
+            d["since_s"],
+            d["message"],
+            d["losses"],
+            d["recoveries"],
+            d["faults"],
+            d["stale_events"],
+            d["last_problem"],
+        )
+        for name, d in report.devices.items()
+        if name in ("ft300", "forearm")
+    }
+    events = [dict(e) for e in path.safe_events]
+    return _result(path, fa, ft, devices, events, interrupted)
 
 
 def _result(path, fa, ft, devices, events, interrupted) -> WrenchRunResult:
@@ -232,5 +236,12 @@ def _result(path, fa, ft, devices, events, interrupted) -> WrenchRunResult:
         interrupted=interrupted,
         devices={k: v.as_dict() for k, v in devices.items()},
         readback=None if rb is None else rb.as_dict(),
-        safe_events=[{k: v for k, v in e.items() if k not in ("t_fault_s", "t_safe_s", "t_neutral_s")} for e in events],
+        safe_events=[
+            {
+                k: v
+                for k, v in e.items()
+                if k not in ("t_fault_s", "t_safe_s", "t_neutral_s", "t_action_s", "t_resume_s")
+            }
+            for e in events
+        ],
     )
