@@ -24,7 +24,7 @@ DEMO_ARGS ?=
         bench gen stl wiring clean test-lerobot
 
 help:
-	@echo "make demo           the whole rig on its twins: glove -> RH56 + haptics, FT300 -> forearm (no hardware)"
+	@echo "make demo           30 s of glovity teleop on its twins (configs/sim.toml: the scripted page flip), then the summary"
 	@echo "make test           run every test (CPython, MicroPython unix port, WebAssembly port)"
 	@echo "make lint           ruff check and ruff format --check over the whole tree"
 	@echo "make firmware-test  firmware tests only, on the three interpreters"
@@ -57,8 +57,9 @@ $(GL_STAMP): $(STAMP)
 
 setup: $(STAMP) $(NPM_STAMP)
 
+# The whole rig on its twins for 30 s, headless, with the scripted page flip; ends with the summary.
 demo: $(STAMP) $(GL_STAMP)
-	$(PY) -m glovity.demo $(DEMO_ARGS)
+	$(PY) -m glovity teleop --config configs/sim.toml --duration-s 30 --no-tui $(DEMO_ARGS)
 
 # Lint and format check over the whole tree (settings in ./pyproject.toml).
 lint: $(STAMP)

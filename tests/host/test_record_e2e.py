@@ -1,6 +1,6 @@
-"""End to end on today's twins: the Rig (glove twin -> GloveLink -> RH56 twin with haptics back,
-FT300 twin -> wrench path -> forearm twin) recorded through the Recorder API and the taps, read back
-with the same values and timestamps as the devices and paths delivered them."""
+"""End to end on the twins: the teleop runtime on each device's twin (glove twin -> GloveLink -> RH56 twin
+with haptics back, FT300 twin -> wrench path -> forearm twin) recorded through the Recorder API and the
+taps, read back with the same values and timestamps as the devices and paths delivered them."""
 
 import threading
 import time
@@ -11,7 +11,16 @@ from record_helpers import check_replay_buffer_contract, wait_for, wait_until
 
 from glovity.record import Dataset, Recorder, RecorderConfig
 from glovity.record.taps import ft_values, glove_values, hand_values, tap_rig
-from glovity.runtime.rig import Rig
+from glovity.runtime.rig_config import rig_config_from_mapping
+from glovity.runtime.runtime import Runtime
+
+TWINS = {
+    "twin": {"kind": "devices", "operator": "none", "glove_motion": "demo", "hand_object": "card"},
+    "glove": {"port": "twin"},
+    "hand": {"port": "twin"},
+    "ft300": {"port": "twin", "tare": "none"},
+    "forearm": {"port": "twin", "device_id": "twin", "rx_timeout_floor_ms": 250.0, "bus_watchdog_ms": 500},
+}
 
 
 class Truth:
@@ -54,7 +63,7 @@ class Truth:
 
 @pytest.mark.slow
 def test_an_episode_recorded_on_the_twin_rig_reads_back_with_the_same_values_and_timestamps(tmp_path):
-    with Rig(glove_motion="demo") as rig:
+    with Runtime(rig_config_from_mapping(TWINS, "twins")) as rig:
         with Recorder(RecorderConfig(out_dir=str(tmp_path / "ds"), task="twin rig")) as rec:
             tap = tap_rig(rec, rig)
             truth = Truth(rig)

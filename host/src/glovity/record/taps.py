@@ -5,7 +5,7 @@ its stream's fields (schema.py); the teleop runtime calls them from its device
 threads: ``streams["glove"].append(state.t_host_s, glove_values(state))``.
 
 The `tap_*` functions attach those appends as listeners to what exists now (GloveLink,
-HandPath, HandBus, WrenchPath, a PoseSource, the twin Rig), so a recording runs on
+HandPath, HandBus, WrenchPath, a PoseSource, the teleop Runtime), so a recording runs on
 the twins today. Each returns a `Tap` whose `remove()` detaches it.
 """
 
@@ -137,7 +137,8 @@ def _ft_limits(ft) -> tuple[float, float]:
 
 
 def tap_rig(rec: Recorder, rig) -> Tap:
-    """Every stream of today's twin Rig (glove -> hand with haptics, FT300 -> forearm)."""
+    """Every stream of the teleop runtime's hand and wrench paths (`runtime.runtime.Runtime`: its `glove`,
+    `hand_path`, `wrench_path`, `loop_hz`): glove -> hand with haptics, FT300 -> forearm."""
     tap = tap_glove(rec, rig.glove, float(getattr(rig, "loop_hz", 100)))
     tap.merge(tap_hand_path(rec, rig.hand_path, float(getattr(rig, "loop_hz", 100))))
     tap.merge(tap_wrench_path(rec, rig.wrench_path))
