@@ -319,9 +319,15 @@ class HapticsPath:
         if ev is not None or self.last_duty != OFF:
             t_out = self._send(OFF, None)
             if t_out is None:
-                self.safety.action_failed(
-                    f"glove on {getattr(self.glove, 'port', '?')}: the ERM all-off could not be sent", ev
-                )
+                g = _health_of(self.glove)
+                if g is not None and g.state is LinkState.LOST:
+                    # the glove is gone: nothing can be sent; its firmware turns the ERMs off by itself
+                    # 200 ms after the last HAPTICS command (the backstop)
+                    self.safety.mark("unreachable (glove lost)", ev)
+                else:
+                    self.safety.action_failed(
+                        f"glove on {getattr(self.glove, 'port', '?')}: the ERM all-off could not be sent", ev
+                    )
             else:
                 self.safety.acted(t_out, "sent", ev)
                 if self.on_haptics is not None:

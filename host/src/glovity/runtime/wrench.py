@@ -349,7 +349,13 @@ class WrenchPath:
             else:
                 self._next_neutral_try = now + 0.2  # retry, without flooding the log
                 if ev is not None:
-                    self._set_action(ev, f"failed: {self.last_neutral_error}")
+                    ah = _health_of(self.forearm)
+                    if ah is not None and ah.state is LinkState.LOST:
+                        # the bus went away during the write: nothing can reach the servos; their Bus
+                        # Watchdog stops them (the hardware backstop), and the path stays safe
+                        self._set_action(ev, "unreachable")
+                    else:
+                        self._set_action(ev, f"failed: {self.last_neutral_error}")
             return True
 
     def _watch(self, now: float) -> None:
