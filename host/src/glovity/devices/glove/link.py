@@ -562,7 +562,8 @@ class GloveLink:
         rate = 0.0
         if len(recent) >= 2:
             rate = (len(recent) - 1) / (recent[-1] - recent[0]) if recent[-1] > recent[0] else 0.0
-        lat = sorted(o - min(offsets) for o in offsets) if offsets else []
+        best = min(offsets) if offsets else 0.0  # once: per element it made stats() quadratic (30 % of a core)
+        lat = sorted(o - best for o in offsets) if offsets else []
         health = self.health.snapshot()
         return {
             "port": self._port,
