@@ -1,0 +1,140 @@
+"""Benchmark: the teleop runtime on the world twin for 60 s (configs/sim.toml): per path rate, p50/p99
+host-side latency (arrival of the input -> the command's bytes written) and the host's CPU use.
+
+The runtime runs in this process, exactly what `glovity teleop` runs (the status taken at 4 Hz, as the
+live view does); the world twin (MuJoCo, the UR controller, the FT300, RH56, glove and forearm twins and
+the scripted operator) is its own process, so it is excluded from the host's CPU by construction. The
+scripted operator flips the page once; the arm is kept engaged (`Runtime.engage_arm()`) for the whole
+window so the arm path steps (IK per pose) throughout.
+
+CPU: `time.process_time()` of this process over the window (every host thread: drivers, paths, watchdogs,
+the status), against wall time, in % of one core. The UR driver's servo process (ur_rtde at 500 Hz, a
+child of the host that exists on the real rig too) is reported beside it from /proc.
+
+Targets (exit 1 on a miss): the glove -> hand path and the FT300 -> forearm path at their device rates
+(>= 97 % of the glove's loop rate and of the FT300's 100 Hz) with p99 < 2 ms; the host process under 30 %
+of one core.
+
+Usage: .venv/bin/python tests/bench/bench_teleop.py [--duration-s 60] [--config configs/sim.toml]
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(REPO / "host" / "src"))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from targets import Report  # noqa: E402
+
+FT300_HZ = 100.0
+
+
+def proc_cpu_s(pid: int) -> float | None:
+    """utime + stime of a process (s), from /proc."""
+    try:
+        with open(f"/proc/{pid}/stat") as fh:
+            fields = fh.read().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, IndexError, ValueError):
+        return None
+
+
+def ur_servo_pid(rt) -> int | None:
+    child = getattr(rt.arm, "_child", None) if rt.arm is not None else None
+    return None if child is None else child.proc.pid
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--duration-s", type=float, default=60.0)
+    ap.add_argument("--config", default=None, help="rig config (default: the packaged configs/sim.toml)")
+    args = ap.parse_args()
+
+    from glovity.runtime.rig_config import default_config_path, load_rig_config
+    from glovity.runtime.runtime import Runtime
+    from glovity.world.channels import ControlClient
+
+    cfg = load_rig_config(args.config or default_config_path())
+    if cfg.twin is not None and cfg.twin.kind == "world":
+        cfg.twin = dataclasses.replace(cfg.twin, operator_start="manual")
+    glove_hz = float(cfg.twin.glove_loop_hz) if cfg.twin is not None else 100.0
+    load0 = os.getloadavg()[0]
+    rt = Runtime(cfg).start()
+    try:
+        ctl = ControlClient(rt.twin_info["channels"]["control"]).connect() if rt.twin_info.get("channels") else None
+        if rt.arm_teleop is not None:
+            rt.engage_arm()
+        if ctl is not None and cfg.twin.operator != "none":
+            ctl.operator("start")
+        time.sleep(2.0)  # past the start-up ramps
+        for p in (rt.hand_path.hand, rt.hand_path.haptics, rt.wrench_path, rt.arm_teleop):
+            if p is not None:
+                p.meter.clear()
+        out0 = {n: p["outputs"] for n, p in rt.status()["paths"].items()}
+        in0 = {n: p["inputs"] for n, p in rt.status()["paths"].items()}
+        ur_pid = ur_servo_pid(rt)
+        ur0 = proc_cpu_s(ur_pid) if ur_pid else None
+        cpu0, t0 = time.process_time(), time.monotonic()
+        engaged_again = False
+        while time.monotonic() - t0 < args.duration_s:
+            time.sleep(0.25)
+            st = rt.status()  # what the live view does, 4 times a second
+            if not engaged_again and st.get("task") and st["task"]["results"] and rt.arm_teleop is not None:
+                rt.engage_arm()  # the operator's run is over: keep the arm path stepping
+                engaged_again = True
+        cpu1, t1 = time.process_time(), time.monotonic()
+        ur1 = proc_cpu_s(ur_pid) if ur_pid else None
+        st = rt.status()
+        lat = {
+            "hand": rt.hand_path.hand.meter.latencies_s() if rt.hand_path else None,
+            "haptics": rt.hand_path.haptics.meter.latencies_s() if rt.hand_path else None,
+            "wrench": rt.wrench_path.latencies_s() if rt.wrench_path else None,
+            "arm": rt.arm_teleop.meter.latencies_s() if rt.arm_teleop else None,
+        }
+    finally:
+        rep_stop = rt.stop()
+    wall = t1 - t0
+    rep = Report(f"teleop runtime on the world twin, {wall:.0f} s (load average at the start {load0:.1f})")
+    device_hz = {"hand": glove_hz, "wrench": FT300_HZ}
+    for name, p in st["paths"].items():
+        rate = (p["outputs"] - out0.get(name, 0)) / wall
+        in_rate = (p["inputs"] - in0.get(name, 0)) / wall
+        a = lat[name]
+        p50 = float(np.percentile(a, 50) * 1e3) if a is not None and a.size else None
+        p99 = float(np.percentile(a, 99) * 1e3) if a is not None and a.size else None
+        rep.figure(f"{name}: inputs", in_rate, "Hz")
+        if name in device_hz:
+            rep.check(
+                f"{name}: commands (device rate {device_hz[name]:g} Hz)", rate, ">=", 0.97 * device_hz[name], "Hz"
+            )
+            rep.check(f"{name}: p99 arrival -> command bytes", p99, "<", 2.0, "ms")
+        else:
+            rep.figure(f"{name}: commands", rate, "Hz")
+            rep.figure(f"{name}: p99 arrival -> command bytes", p99, "ms")
+        rep.figure(f"{name}: p50 arrival -> command bytes", p50, "ms")
+        rep.figure(f"{name}: safe episodes", p["episodes"])
+    host_pct = 100.0 * (cpu1 - cpu0) / wall
+    rep.check("host process CPU (all its threads)", host_pct, "<", 30.0, "% of one core")
+    if ur0 is not None and ur1 is not None:
+        ur_pct = 100.0 * (ur1 - ur0) / wall
+        rep.figure("UR driver's servo process CPU (ur_rtde, 500 Hz)", ur_pct, "% of one core")
+        rep.figure("host incl. the UR servo process", host_pct + ur_pct, "% of one core")
+    phys = (st.get("twin") or {}).get("physics") or {}
+    rep.figure("twin world real-time factor", phys.get("real_time_factor"))
+    res = (st.get("task") or {}).get("results") or []
+    rep.figure("page flip (scripted operator)", None if not res else float(bool(res[-1].get("success"))))
+    rep.figure("left safe (every device read back)", float(rep_stop.left_safe))
+    return rep.finish()
+
+
+if __name__ == "__main__":
+    sys.exit(main())
