@@ -32,6 +32,7 @@ STATUS_NAME = {
     "tracker": "tracker",
     "ur": "ur5e",
 }
+POLICY_SINK = {"hand": "rh56", "haptics": "glove", "wrench": "forearm", "arm": "ur"}
 SAFE_WITHIN_MS = 100.0
 KEPT = 0.5  # the other paths' output rate during the fault, against just before it (a loaded host wobbles)
 FIGURES: list[dict] = []
@@ -126,6 +127,17 @@ def inject_and_recover(rig: FaultRig, device: str, fault: str) -> None:
     time.sleep(0.3)
     base = {p: (rig.outputs()[p] - before[p]) / (time.monotonic() - t_b) for p in others}
     babble = threading.Event()
+    end = {"unplug": "replug", "stall": "resume", "garbage": "resume", "invalid": "valid", "drop": None}[fault]
+    ended = []
+    try:
+        _fault(rig, device, fault, babble, base, affected, others, ended)
+    finally:  # the fault ends whatever happened, so the next test finds the rig whole
+        babble.set()
+        if end is not None and not ended:
+            rig.ctl.inject(end, device)
+
+
+def _fault(rig, device, fault, babble, base, affected, others, ended) -> None:
     t0 = time.monotonic()
     if fault == "unplug":
         assert rig.ctl.inject("unplug", device)["ok"]
@@ -160,13 +172,14 @@ def inject_and_recover(rig: FaultRig, device: str, fault: str) -> None:
         assert not str(ev["action"]).startswith("failed"), ev
         if ev["t_safe_s"] < t0:  # already safe when the fault came
             safe_ms[p] = 0.0
-        elif ev["fault_to_safe_ms"] is not None:
-            safe_ms[p] = ev["fault_to_safe_ms"]
-            assert ev["fault_to_safe_ms"] < SAFE_WITHIN_MS, ev
-        else:  # the device is gone: nothing can be written; its hardware backstop acts
-            assert ev["action"].startswith("unreachable"), ev
+        elif POLICY_SINK[p] == device or ev["fault_to_safe_ms"] is None:
+            # the faulty device is the path's output: the path stops commanding it at once (its safe action
+            # goes to a device that does not answer, or nowhere: then its hardware backstop acts)
             safe_ms[p] = 1000.0 * (ev["t_safe_s"] - ev["t_fault_s"])
             assert safe_ms[p] < SAFE_WITHIN_MS, ev
+        else:
+            safe_ms[p] = ev["fault_to_safe_ms"]
+            assert ev["fault_to_safe_ms"] < SAFE_WITHIN_MS, ev
     for p in others:
         assert kept[p] > KEPT, (p, kept)
         caused = [e for e in rig.events_since(p, t0) if STATUS_NAME[device] in e["devices"]]
@@ -179,6 +192,7 @@ def inject_and_recover(rig: FaultRig, device: str, fault: str) -> None:
     end = {"unplug": "replug", "stall": "resume", "garbage": "resume", "invalid": "valid", "drop": None}[fault]
     if end is not None:
         assert rig.ctl.inject(end, device)["ok"]
+    ended.append(True)
     if "arm" in affected:
         assert wait_for(lambda: not rig.rt.arm_teleop._reasons(time.monotonic()), 15.0), rig.rt.status()["arm"]
         n = rig.outputs()["arm"]

@@ -187,7 +187,8 @@ class ArmTeleopPath:
                 self.tracker_health.stale(next(m for d, m in reasons if d == "tracker"))
             elif self._last_pose_t is not None:
                 self.tracker_health.ok()
-            engaged = self.path.state in ("engaged", "stale")
+            # engaged, or held by the path itself because the arm stopped (paused) or the tracker went stale
+            engaged = self.path.state in ("engaged", "stale", "paused")
             if not reasons or (not engaged and not self.safety.safe and not self._want_engage):
                 # nothing to protect while the clutch is open: the arm holds anyway
                 return self.safety.safe

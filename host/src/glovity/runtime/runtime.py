@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -127,7 +128,15 @@ class Runtime:
         return self._loop_hz
 
     # -- start ------------------------------------------------------------------------------------
+    # The GIL switch interval while the rig runs: about a dozen threads share one interpreter, and a thread
+    # with a frame due waited up to CPython's 5 ms per busy thread for the GIL (measured on the world twin:
+    # p99 arrival -> command bytes 23 ms on the glove path and 178 ms on the FT path at 5 ms, 6.4 and 5.3 ms
+    # at 1 ms, with the host's CPU about the same).
+    SWITCH_INTERVAL_S = 0.001
+
     def start(self) -> Runtime:
+        self._switch_interval = sys.getswitchinterval()
+        sys.setswitchinterval(min(self._switch_interval, self.SWITCH_INTERVAL_S))
         try:
             self._start_twins()
             self._resolve_ports()
@@ -693,6 +702,9 @@ class Runtime:
             if name in ("hand_path", "wrench_path", "forearm", "arm"):
                 continue
             step(f"closing the {name}", closer)
+        if getattr(self, "_switch_interval", None) is not None:
+            sys.setswitchinterval(self._switch_interval)
+            self._switch_interval = None
         if self.twin is not None:
             why = self.twin.died()
             if why:
