@@ -105,6 +105,8 @@ def _twin_world(args) -> int:
         operator_start=args.operator_start,
         arm_start=args.arm_start,
         channels_dir=args.channels_dir,
+        cameras=tuple(c.strip() for c in (args.camera or "").split(",") if c.strip()),
+        camera_fps=args.camera_fps,
     )
     cfg.validate()  # a ConfigError names the field; cli.main prints it and exits 2
     return serve_world(cfg, status_period_s=1.0 / args.print_hz, duration_s=args.duration_s)
@@ -298,5 +300,18 @@ def register(cli) -> None:
         type=A.text(200),
         default=None,
         help="directory for the channel sockets (default: a new temp dir)",
+    )
+    p.add_argument(
+        "--camera",
+        type=A.text(40),
+        default=None,
+        help="render these cameras for the recorder (scene, top, wrist; comma-separated) in a renderer process "
+        "of their own into shared memory (channels.camera); default none",
+    )
+    p.add_argument(
+        "--camera-fps",
+        type=A.number(1.0, 60.0, "fps"),
+        default=30.0,
+        help="the camera's configured rate, 1..60 (default 30; the status line reports the achieved rate)",
     )
     p.set_defaults(func=_twin_world)

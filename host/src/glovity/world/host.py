@@ -65,6 +65,12 @@ class WorldTwinConfig:
     # The physics thread catches up a backlog up to this long (a busy 2-core machine pauses it for tens of
     # ms) instead of dropping it; beyond it the backlog is dropped (a late reset) and real time is lost.
     max_lag_s: float = 0.25
+    # The recorder's camera (world/camera.py): a renderer process of its own rendering these cameras
+    # (scene, top, wrist) into shared-memory rings; empty: no camera.
+    cameras: tuple[str, ...] = ()
+    camera_fps: float = 30.0
+    camera_width: int = 640
+    camera_height: int = 480
 
     def validate(self) -> None:
         if self.task not in TASKS:
@@ -106,6 +112,21 @@ class WorldTwinConfig:
             raise ConfigError(f"max_lag_s: must be 0.01..2 s, got {self.max_lag_s}")
         if not 10.0 <= self.tracker_hz <= 500.0:
             raise ConfigError(f"tracker_hz: must be 10..500 Hz, got {self.tracker_hz}")
+        if self.cameras:
+            self._renderer_config("").validate()
+
+    def _renderer_config(self, world_sock: str):
+        from glovity.world.camera import RendererConfig
+
+        return RendererConfig(
+            world_sock=world_sock,
+            task=self.task,
+            seed=self.seed,
+            cameras=list(self.cameras),
+            width=self.camera_width,
+            height=self.camera_height,
+            fps=self.camera_fps,
+        )
 
 
 def _ur_twin_factory():
@@ -138,6 +159,9 @@ class WorldTwinHost:
         self.operator_results: list[dict] = []
         self._person: _Person | None = None
         self._timers: list[threading.Timer] = []
+        self.camera_proc = None  # the renderer process (world/camera.py) when config.cameras
+        self.camera_info: dict | None = None
+        self._camera_rings: dict = {}
 
     def hosts(self, device: str) -> bool:
         return device in self.config.devices
@@ -223,6 +247,38 @@ class WorldTwinHost:
         self.control_server.start()
         self._person = _Person(self)
         self._person.start()
+        if c.cameras:
+            self._start_camera()
+
+    def _start_camera(self) -> None:
+        from glovity.record.ring import FrameRing
+        from glovity.world.camera import spawn
+
+        self.camera_proc, self.camera_info = spawn(self.config._renderer_config(self.world_server.path))
+        for name, ring in self.camera_info["cameras"].items():
+            self._camera_rings[name] = FrameRing.attach(ring["shm"])  # read-only: the status' achieved rate
+
+    def camera_channel(self) -> dict | None:
+        """channels.camera: the first camera's ring ({"shm", "slots", "width", "height", "fps", "camera"}),
+        every camera under "cameras", the renderer's pid and render quality."""
+        if self.camera_info is None:
+            return None
+        cams = self.camera_info["cameras"]
+        first = cams[self.config.cameras[0]]
+        return {
+            **first,
+            "cameras": cams,
+            "renderer_pid": self.camera_info["renderer_pid"],
+            "quality": self.camera_info["quality"],
+        }
+
+    def camera_status(self) -> dict | None:
+        if not self._camera_rings:
+            return None
+        out = {}
+        for name, ring in self._camera_rings.items():
+            out[name] = {"fps": ring.fps, "achieved_fps": round(ring.achieved_fps, 2), "frames": ring.newest + 1}
+        return out
 
     # -- the start-up line and status ------------------------------------------------------------
     def info(self) -> dict:
@@ -249,7 +305,7 @@ class WorldTwinHost:
             "tracker": self.tracker.path,
             "world": self.world_server.path,
             "control": self.control_server.path,
-            "camera": None,  # reserved: see world/README.md, "Channels"
+            "camera": self.camera_channel(),  # null without --camera; see world/README.md, "Channels"
         }
         out["tracker"] = {
             "frame": "zup",
@@ -279,6 +335,9 @@ class WorldTwinHost:
         }
         if self._person is not None and self._person.error is not None:
             errors["operator"] = repr(self._person.error)
+        if self.camera_proc is not None and self.camera_proc.poll() is not None:
+            errors["camera"] = f"the camera renderer exited with code {self.camera_proc.returncode}"
+        cam = self.camera_status()
         return {
             "event": "status",
             "physics": w.stats.as_dict(),
@@ -286,6 +345,7 @@ class WorldTwinHost:
             "task": w.task_status(),
             "operator": self.operator_status(),
             "errors": errors,
+            **({"camera": cam} if cam is not None else {}),
         }
 
     def operator_status(self) -> dict:
@@ -315,9 +375,14 @@ class WorldTwinHost:
             "hand_angles": snap.hand_angles,
             "pad_forces_n": snap.pad_forces_n,
             "ft300_wrench": snap.ft300_wrench,
+            "qpos": snap.qpos,
             "physics": self.world.stats.as_dict(),
             "operator": self.operator_status(),
         }
+
+    def _qpos_state(self) -> dict:
+        time_s, wall_s, qpos = self.world.qpos_state()
+        return {"ok": True, "time_s": time_s, "wall_s": wall_s, "qpos": qpos}
 
     def _world_request(self, msg: dict):
         if msg.get("get") == "state":
@@ -326,6 +391,12 @@ class WorldTwinHost:
             rate = float(msg.get("rate_hz", 30.0))
             if not 0.1 <= rate <= 200.0:
                 raise ValueError(f"rate_hz: must be 0.1..200, got {rate}")
+            fields = msg.get("fields")
+            if fields is not None:
+                # the light stream the camera renderer uses: no snapshot of every body, no detector
+                if fields != ["qpos"]:
+                    raise ValueError(f'fields: only ["qpos"] is supported, got {fields!r}')
+                return ("stream", self._qpos_state, rate)
             return ("stream", lambda: {"ok": True, **self.world_state()}, rate)
         raise ValueError('world channel: send {"get": "state"} or {"subscribe": "state", "rate_hz": 30}')
 
@@ -471,7 +542,27 @@ class WorldTwinHost:
         log.info("operator: %s", json.dumps({k: result[k] for k in ("task", "feedback", "success", "failure")}))
 
     # -- stop ---------------------------------------------------------------------------------------------
+    def _stop_camera(self) -> None:
+        p = self.camera_proc
+        if p is not None:
+            if p.poll() is None:
+                p.terminate()
+                try:
+                    p.wait(5.0)
+                except Exception:  # noqa: BLE001 - a renderer that hangs is killed
+                    p.kill()
+                    p.wait(5.0)
+            for f in (p.stdin, p.stdout, getattr(p, "_glovity_stderr", None)):
+                if f is not None:
+                    f.close()
+            self.camera_proc = None
+        for ring in self._camera_rings.values():
+            ring.owner = True  # a killed renderer cannot unlink its rings: whoever stops last does
+            ring.close()
+        self._camera_rings.clear()
+
     def stop(self) -> None:
+        self._stop_camera()
         for t in self._timers:
             t.cancel()
         if self._person is not None:

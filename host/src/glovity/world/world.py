@@ -65,6 +65,7 @@ class WorldSnapshot:
     flange_pose: np.ndarray  # 4x4 in the base frame
     contacts: tuple[Contact, ...]
     task: dict
+    qpos: np.ndarray | None = None  # every joint's position (the camera renderer's input)
 
 
 @dataclass
@@ -438,8 +439,14 @@ class World:
                 flange_pose=self._site_pose(self._flange_site),
                 contacts=self.contacts() if with_contacts else (),
                 task=self.detector.status(),
+                qpos=d.qpos.copy(),
             )
         return snap
+
+    def qpos_state(self) -> tuple[float, float, np.ndarray]:
+        """(simulated time, time.monotonic(), qpos copy) taken together: what a renderer needs."""
+        with self.lock:
+            return float(self.data.time), time.monotonic(), self.data.qpos.copy()
 
     def task_status(self) -> dict:
         return self.detector.status()
