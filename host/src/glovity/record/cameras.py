@@ -305,6 +305,113 @@ class MujocoCamera:
             self._renderer = None
 
 
+# -- the world twin's camera (a renderer process writing a shared-memory ring) -------------------------
+
+
+@dataclass
+class TwinCameraConfig:
+    shm: str = ""  # the ring's name: channels.camera["shm"] of the twin world's start-up line
+    width: int = 640
+    height: int = 480
+    fps: float = 30.0  # must be the ring's configured rate (the renderer's --camera-fps)
+    name: str = "camera_0"
+    first_frame_timeout_s: float = 30.0  # the renderer's first frame after connect
+
+
+class TwinCamera:
+    """Frames the twin's renderer process (world/camera.py) publishes in a `FrameRing`.
+
+    `read()` returns the next frame in order (`seq` = the renderer's frame number + 1); when this reader
+    fell more than a ring behind, it jumps to the newest and the gap in `seq` counts the lost frames.
+    `t_s` is the twin's time.monotonic() when the rendered state was taken (the "exposure")."""
+
+    def __init__(self, config: TwinCameraConfig | None = None):
+        self.config = config or TwinCameraConfig()
+        c = self.config
+        self.name, self.width, self.height, self.fps = c.name, c.width, c.height, c.fps
+        self.ring = None
+        self._next = 0
+        self.torn = 0  # reads rejected by the seqlock (retried)
+
+    def connect(self) -> None:
+        from glovity.record.ring import FrameRing, RingError
+
+        c = self.config
+        try:
+            ring = FrameRing.attach(c.shm)
+        except RingError as exc:
+            raise CameraError(f"camera {c.name}: {exc}") from None
+        if (ring.width, ring.height) != (c.width, c.height) or abs(ring.fps - c.fps) > 1e-6:
+            ring.close()
+            raise CameraError(
+                f"camera {c.name}: the twin renders {ring.width}x{ring.height} at {ring.fps:g} fps, the config asks "
+                f"for {c.width}x{c.height} at {c.fps:g} fps; set camera.width/height/fps to the twin's"
+            )
+        self.ring = ring
+        deadline = time.monotonic() + c.first_frame_timeout_s
+        while ring.newest < 0:
+            if time.monotonic() > deadline:
+                self.close()
+                raise CameraError(
+                    f"camera {c.name}: the twin's renderer published no frame within {c.first_frame_timeout_s:g} s"
+                )
+            time.sleep(0.01)
+        probe = self.read(timeout_s=5.0)
+        if int(probe.rgb.max()) == int(probe.rgb.min()):
+            self.close()
+            raise CameraError(f"camera {c.name}: the twin's frame is one flat colour; refusing to record blank frames")
+        self._next = probe.seq - 1  # the probe is delivered again by the first read()
+
+    def read(self, timeout_s: float = 1.0, out: np.ndarray | None = None) -> Frame:
+        from glovity.record.ring import TornRead
+
+        ring = self.ring
+        if ring is None:
+            raise CameraError(f"camera {self.name}: not connected")
+        deadline = time.monotonic() + timeout_s
+        poll = min(0.002, 0.1 / self.fps)
+        while True:
+            newest = ring.newest
+            if newest >= self._next:
+                n = self._next if newest - self._next < ring.slots - 1 else newest  # fell a ring behind: skip
+                try:
+                    f = ring.read(n, out)
+                except TornRead:
+                    self.torn += 1
+                    self._next = max(self._next, ring.newest - ring.slots + 2)
+                    continue
+                self._next = n + 1
+                return Frame(f.wall_s, f.rgb, n + 1)
+            if time.monotonic() > deadline:
+                raise CameraError(
+                    f"camera {self.name}: no frame from the twin's renderer within {timeout_s:g} s "
+                    f"(renderer pid {ring.producer_pid}; is `glovity twin world` still running?)"
+                )
+            time.sleep(poll)
+
+    def close(self) -> None:
+        if self.ring is not None:
+            self.ring.close()
+            self.ring = None
+
+
+# -- a camera from a small picklable spec (a rig config's [camera], the image writer process) ----------
+
+CAMERA_KINDS = ("opencv", "realsense", "twin")
+
+
+def camera_from_spec(spec: dict) -> Camera:
+    """{"kind": "twin"|"opencv"|"realsense", ...that config's fields} -> the camera (not connected)."""
+    spec = dict(spec)
+    kind = spec.pop("kind", None)
+    cls = {"twin": (TwinCamera, TwinCameraConfig), "opencv": (OpenCVCamera, OpenCVConfig)}.get(kind)
+    if kind == "realsense":
+        cls = (RealSenseCamera, RealSenseConfig)
+    if cls is None:
+        raise CameraError(f"camera kind {kind!r}: must be one of {', '.join(CAMERA_KINDS)}")
+    return cls[0](cls[1](**spec))
+
+
 # -- running a camera into the recorder ------------------------------------------------------------------
 
 

@@ -171,6 +171,14 @@ class Stream:
         return len(self._q)
 
 
+@dataclass(frozen=True)
+class _Written:
+    """An image stream's index record: frame `i` of the episode is already a chunk file (image writer process)."""
+
+    i: int
+    seq: int
+
+
 @dataclass
 class _Cmd:
     kind: str
@@ -208,6 +216,7 @@ class Recorder:
         self.last_report: EpisodeReport | None = None
         self.recovered: list[EpisodeReport] = []
         self.discarded_partials: list[str] = []
+        self._sources: dict = {}  # image stream name -> ImageWriterProcess (stream(..., source=spec))
 
     # -- lifecycle -----------------------------------------------------------------------
     def open(self) -> Recorder:
@@ -248,6 +257,9 @@ class Recorder:
                 self._call("quit")
                 self._thread.join(timeout=10.0)
             self._thread = None
+        for proc in self._sources.values():
+            proc.close()
+        self._sources = {}
         self._writer.close()
         return report
 
@@ -258,8 +270,15 @@ class Recorder:
         self.close()
 
     # -- streams -------------------------------------------------------------------------
-    def stream(self, name: str, schema: StreamSchema) -> Stream:
-        """Register a stream (once; a second call with the same schema returns the same handle)."""
+    def stream(self, name: str, schema: StreamSchema, source: dict | None = None) -> Stream:
+        """Register a stream (once; a second call with the same schema returns the same handle).
+
+        `source` (image streams): a camera spec (`cameras.camera_from_spec`: {"kind": "twin", "shm": ...},
+        "opencv", "realsense") run by an image writer process of its own (record/image_writer.py): its
+        frames are written there and never enter this process; do not append to such a stream.
+        """
+        if source is not None and schema.kind != "image":
+            raise ConfigError(f"stream {name!r}: a camera source needs an image schema (schema.camera())")
         if not name.isidentifier():
             raise ConfigError(f"stream name must be an identifier, got {name!r}")
         schema.validate(name)
@@ -272,8 +291,25 @@ class Recorder:
                 raise RecorderError(f"register stream {name!r} before starting an episode")
             cap = self.config.queue_frames if schema.kind == "image" else self.config.queue_samples
             s = Stream(self, name, schema, cap)
+            if source is not None:
+                self._sources = {**self._sources, name: self._start_source(s, source)}
             self._streams = {**self._streams, name: s}  # copy-on-write: the writer iterates a snapshot
             return s
+
+    def _start_source(self, s: Stream, source: dict):
+        from glovity.record.image_writer import ImageWriterProcess
+
+        h, w, _ = s.schema.fields[0].shape
+        spec = {**source, "width": w, "height": h, "fps": s.schema.rate_hz, "name": s.name}
+        proc = ImageWriterProcess(
+            s.name,
+            spec,
+            self.config.image_compressor,
+            on_frame=lambda i, t, seq: s._q.append((t, _Written(i, seq))),  # index records only: never refused
+            on_dropped=s.note_dropped,
+        )
+        proc.start()
+        return proc
 
     @property
     def streams(self) -> dict[str, Stream]:
@@ -323,6 +359,8 @@ class Recorder:
             # The episode starts once appends are accepted, so no sample stamped from here on is
             # refused; the writer leaves samples queued until it sees this time.
             ep.t_start_s = time.monotonic()
+            for name, proc in self._sources.items():
+                proc.begin(str(ep.staging.frame_dir(name)), ep.t_start_s)
 
     def save_episode(
         self, success: bool | None = None, meta: dict | None = None, progress: Callable[[int, int], None] | None = None
@@ -337,6 +375,8 @@ class Recorder:
             ep = self._require_episode()
             ep.t_end_s = time.monotonic()  # samples stamped later are cut off at finalize
             time.sleep(self.config.end_grace_s)  # samples stamped before the end, still on their way
+            for proc in self._sources.values():
+                proc.end(ep.t_end_s)  # its frames stamped before the end are rendered and written first
             self._active = False
             try:
                 self._writer.progress = progress
@@ -351,6 +391,8 @@ class Recorder:
     def discard_episode(self) -> None:
         with self._ctl:
             self._require_episode()
+            for proc in self._sources.values():
+                proc.end(time.monotonic(), wait_s=0.0)
             self._active = False
             try:
                 self._call("discard")
@@ -498,6 +540,12 @@ class Recorder:
     def _write_frames(self, ep: _Episode, s: Stream, items: list, lo: float, hi: float) -> None:
         shape = s.schema.fields[0].shape
         for t, frame in items:
+            if isinstance(frame, _Written):  # the writer process already wrote the chunk, inside the window
+                if frame.i != ep.staging.counts[s.name]:
+                    s.bad += 1
+                    continue
+                ep.staging.add_written_frame(s.name, float(t))
+                continue
             if not lo <= t <= hi:
                 continue
             a = np.asarray(frame)

@@ -126,6 +126,18 @@ class StagingEpisode:
         self._note_time(name, np.array([t_s]))
         self._files[name].write(np.float64(t_s).astype("<f8").tobytes())
 
+    def frame_dir(self, name: str) -> Path:
+        """The image stream's chunk directory (an image writer process writes `<i>.0.0.0` files into it)."""
+        return self.path / name / self.streams[name].fields[0].name
+
+    def add_written_frame(self, name: str, t_s: float) -> None:
+        """Frame number counts[name], whose chunk file another process wrote: record its time."""
+        arr = self._images[name]
+        if self.counts[name] >= arr.shape[0]:
+            arr.resize(2 * arr.shape[0], *arr.shape[1:])
+        self._note_time(name, np.array([t_s]))
+        self._files[name].write(np.float64(t_s).astype("<f8").tobytes())
+
     def flush(self) -> None:
         for f in self._files.values():
             f.flush()  # into the OS: survives the process being killed

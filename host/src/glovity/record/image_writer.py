@@ -1,0 +1,290 @@
+"""The image path's own process: a camera source -> the episode's staging chunk files.
+
+Why: encoding and writing 640x480 RGB at 30 fps (27.6 MB/s) from the control paths' process added
+about 1.4 ms to their p99 latency (tests/bench/bench_record.py). Here the frames never enter that
+process: this child opens the camera itself (the twin's shared-memory ring, an OpenCV device or a
+RealSense, from a small JSON spec), writes each frame of an episode as one zarr chunk file into the
+episode's staging directory (the same files `StagingEpisode.add_frame` writes: `<i>.0.0.0`, written
+to a temporary name and renamed), and reports a small index record per frame to the recorder, which
+appends the frame's time to the staging's `raw.f64` after the chunk exists (frame first, then its
+time: a crash leaves a chunk without a time, which `finalize` ignores, never a time without a chunk).
+
+    python -m glovity.record.image_writer '{"camera": {"kind": "twin", "shm": ..., ...}, "compressor": "none"}'
+
+stdin (JSON lines): {"start": DIR, "t0": T} writes frames stamped >= T as chunks 0, 1, ... into DIR;
+{"stop": T_END, "wait_s": S} writes the frames stamped <= T_END still coming (a frame is stamped when
+its scene was taken, and arrives a render later) until one stamped after T_END arrives or S passes,
+then replies; {"quit": true}. End of stdin (the recorder is gone, even by SIGKILL) ends it too.
+stdout (JSON lines): {"ready": {"width", "height", "fps"}} once; {"i": i, "t": t_s, "seq": seq} per
+frame written; {"dropped": n} for frames the source numbered but this process never got, while
+recording; {"stopped": n_written}; {"error": "..."} (then exit 1).
+
+`ImageWriterProcess` is the recorder's handle on it.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import json
+import logging
+import os
+import queue
+import select
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from collections.abc import Callable
+
+import numpy as np
+
+from glovity.errors import DeviceError
+
+log = logging.getLogger(__name__)
+
+
+def _write_chunk(d: str, i: int, frame: np.ndarray, codec) -> None:
+    tmp = f"{d}/.{i}.partial"
+    data = frame.data if codec is None else codec.encode(frame)
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+    try:
+        view = memoryview(data).cast("B")
+        while view:
+            view = view[os.write(fd, view) :]
+    finally:
+        os.close(fd)
+    os.replace(tmp, f"{d}/{i}.0.0.0")
+
+
+def _child(spec: dict) -> int:
+    from glovity.record.cameras import CameraError, TwinCamera, camera_from_spec
+    from glovity.record.store import compressor
+
+    out = sys.stdout
+
+    def say(msg: dict) -> None:
+        out.write(json.dumps(msg) + "\n")
+        out.flush()
+
+    cam = camera_from_spec(spec["camera"])
+    codec = compressor(spec.get("compressor", "none"))
+    try:
+        cam.connect()
+    except Exception as exc:  # noqa: BLE001 - the recorder shows the camera's own message
+        say({"error": str(exc)})
+        return 1
+    cmds: queue.Queue = queue.Queue()
+
+    def read_stdin() -> None:
+        for line in sys.stdin:
+            try:
+                cmds.put(json.loads(line))
+            except ValueError:
+                continue
+        cmds.put({"quit": True})
+
+    threading.Thread(target=read_stdin, daemon=True).start()
+    signal.signal(signal.SIGTERM, lambda *_: cmds.put({"quit": True}))
+    say({"ready": {"width": cam.width, "height": cam.height, "fps": cam.fps}})
+    buf = np.empty((cam.height, cam.width, 3), np.uint8)
+    twin = isinstance(cam, TwinCamera)
+    rec_dir: str | None = None
+    t0 = t_end = deadline = None
+    i = 0
+    last_seq = None
+    try:
+        while True:
+            try:
+                while True:
+                    c = cmds.get_nowait()
+                    if "quit" in c:
+                        return 0
+                    if "start" in c:
+                        rec_dir, t0, t_end, deadline, i = c["start"], float(c["t0"]), None, None, 0
+                    elif "stop" in c:
+                        if rec_dir is None:
+                            say({"stopped": 0})
+                        else:
+                            t_end = float(c["stop"])
+                            deadline = time.monotonic() + float(c.get("wait_s", 0.5))
+            except queue.Empty:
+                pass
+            if rec_dir is not None and t_end is not None and time.monotonic() > deadline:
+                say({"stopped": i})
+                rec_dir = None
+            try:
+                f = cam.read(timeout_s=0.1, out=buf) if twin else cam.read(timeout_s=1.0)
+            except CameraError as exc:
+                if twin and "no frame" in str(exc):
+                    continue  # a stalled renderer: the recording's stale and cadence gates show it
+                say({"error": str(exc)})
+                return 1
+            gap = 0 if last_seq is None else f.seq - last_seq - 1
+            last_seq = f.seq
+            if rec_dir is None or f.t_s < t0:
+                continue
+            if gap > 0:
+                say({"dropped": gap})
+            if t_end is not None and f.t_s > t_end:
+                say({"stopped": i})
+                rec_dir = None
+                continue
+            _write_chunk(rec_dir, i, np.ascontiguousarray(f.rgb), codec)
+            say({"i": i, "t": f.t_s, "seq": f.seq})
+            i += 1
+    finally:
+        cam.close()
+
+
+def _die_with_parent() -> None:  # pragma: no cover - runs in the child between fork and exec
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+
+
+class ImageWriterProcess:
+    """The recorder's handle on one image writer process (one camera stream)."""
+
+    def __init__(
+        self,
+        name: str,
+        camera_spec: dict,
+        compressor: str = "none",
+        on_frame: Callable[[int, float, int], None] | None = None,
+        on_dropped: Callable[[int], None] | None = None,
+    ) -> None:
+        self.name = name
+        self.spec = {"camera": dict(camera_spec), "compressor": compressor}
+        self.on_frame, self.on_dropped = on_frame, on_dropped
+        self.proc: subprocess.Popen | None = None
+        self.info: dict = {}
+        self.error: str | None = None
+        self.frames = 0  # written, over the process's life
+        self._stopped = threading.Event()
+        self._stopped_n = 0
+        self._err = None
+        self._reader: threading.Thread | None = None
+        self._lock = threading.Lock()
+
+    @property
+    def fps(self) -> float:
+        return float(self.info.get("fps") or self.spec["camera"].get("fps", 30.0))
+
+    def start(self, timeout_s: float = 60.0) -> dict:
+        self._err = tempfile.TemporaryFile()
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "glovity.record.image_writer", json.dumps(self.spec)],
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            stderr=self._err,
+            text=True,
+            env={**os.environ, "PYTHONUNBUFFERED": "1"},
+            preexec_fn=_die_with_parent,
+        )
+        deadline = time.monotonic() + timeout_s
+        line = ""
+        while time.monotonic() < deadline:
+            r, _, _ = select.select([self.proc.stdout], [], [], 0.2)
+            if r:
+                line = self.proc.stdout.readline()
+                break
+            if self.proc.poll() is not None:
+                break
+        msg = json.loads(line) if line.strip().startswith("{") else {}
+        if "ready" not in msg:
+            self.close()
+            why = msg.get("error") or self._stderr_tail() or f"no start-up line within {timeout_s:g} s"
+            raise DeviceError(f"camera {self.name}: the image writer process did not start: {why}")
+        self.info = msg["ready"]
+        self._reader = threading.Thread(target=self._read, name=f"image-writer-{self.name}", daemon=True)
+        self._reader.start()
+        return self.info
+
+    def _stderr_tail(self) -> str:
+        try:
+            self._err.seek(0)
+            return self._err.read().decode("utf-8", "replace").strip()[-600:]
+        except (OSError, ValueError, AttributeError):
+            return ""
+
+    def _read(self) -> None:
+        for line in self.proc.stdout:
+            try:
+                msg = json.loads(line)
+            except ValueError:
+                continue
+            if "i" in msg:
+                self.frames += 1
+                if self.on_frame is not None:
+                    self.on_frame(int(msg["i"]), float(msg["t"]), int(msg["seq"]))
+            elif "dropped" in msg:
+                if self.on_dropped is not None:
+                    self.on_dropped(int(msg["dropped"]))
+            elif "stopped" in msg:
+                self._stopped_n = int(msg["stopped"])
+                self._stopped.set()
+            elif "error" in msg:
+                self.error = str(msg["error"])
+                log.error("camera %s: %s", self.name, self.error)
+        if self.error is None and not self._closing:
+            self.error = f"the image writer process exited ({self._stderr_tail() or 'no message'})"
+        self._stopped.set()
+
+    _closing = False
+
+    def _send(self, msg: dict) -> None:
+        if self.proc is None or self.proc.poll() is not None:
+            raise DeviceError(f"camera {self.name}: the image writer process is gone ({self.error or 'exited'})")
+        with self._lock:
+            self.proc.stdin.write(json.dumps(msg) + "\n")
+            self.proc.stdin.flush()
+
+    def begin(self, directory: str, t0_s: float) -> None:
+        """Write the frames stamped from t0_s on as chunks 0, 1, ... into `directory`."""
+        self._stopped.clear()
+        self._send({"start": str(directory), "t0": t0_s})
+
+    def end(self, t_end_s: float, wait_s: float | None = None, timeout_s: float = 10.0) -> int:
+        """Stop at t_end_s (frames stamped before it that are still being rendered are waited for, up to
+        wait_s); returns when every index record of the episode has been delivered to on_frame."""
+        if wait_s is None:
+            wait_s = max(0.3, 3.0 / self.fps)
+        self._send({"stop": t_end_s, "wait_s": wait_s})
+        if not self._stopped.wait(timeout_s + wait_s):
+            raise DeviceError(f"camera {self.name}: the image writer process did not stop within {timeout_s:g} s")
+        return self._stopped_n
+
+    def close(self) -> None:
+        self._closing = True
+        p = self.proc
+        if p is None:
+            return
+        if p.poll() is None:
+            try:
+                self._send({"quit": True})
+                p.stdin.close()
+            except (OSError, DeviceError, ValueError):
+                pass
+            try:
+                p.wait(5.0)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait(5.0)
+        if self._reader is not None:
+            self._reader.join(2.0)
+        for f in (p.stdin, p.stdout):
+            try:
+                f.close()
+            except (OSError, ValueError):
+                pass
+        if self._err is not None:
+            self._err.close()
+        self.proc = None
+
+
+if __name__ == "__main__":
+    logging.basicConfig(level=logging.WARNING, format="%(message)s")
+    raise SystemExit(_child(json.loads(sys.argv[1])))
