@@ -107,6 +107,8 @@ def _twin_world(args) -> int:
         channels_dir=args.channels_dir,
         cameras=tuple(c.strip() for c in (args.camera or "").split(",") if c.strip()),
         camera_fps=args.camera_fps,
+        camera_width=args.camera_width,
+        camera_height=args.camera_height,
     )
     cfg.validate()  # a ConfigError names the field; cli.main prints it and exits 2
     return serve_world(cfg, status_period_s=1.0 / args.print_hz, duration_s=args.duration_s)
@@ -314,4 +316,6 @@ def register(cli) -> None:
         default=30.0,
         help="the camera's configured rate, 1..60 (default 30; the status line reports the achieved rate)",
     )
+    p.add_argument("--camera-width", type=A.integer(16, 1920, "px"), default=640, help="camera image width")
+    p.add_argument("--camera-height", type=A.integer(16, 1080, "px"), default=480, help="camera image height")
     p.set_defaults(func=_twin_world)

@@ -31,7 +31,7 @@ from typing import Literal
 from glovity.config import bounded, check_fields, from_mapping, load_file, short_repr
 from glovity.errors import ConfigError
 
-SECTIONS = ("rig", "twin", "glove", "hand", "ft300", "forearm", "wrench", "arm", "tracker")
+SECTIONS = ("rig", "twin", "glove", "hand", "ft300", "forearm", "wrench", "arm", "tracker", "camera")
 PATHS = ("hand", "haptics", "wrench", "arm")
 # the devices each path needs (config sections)
 PATH_DEVICES = {
@@ -196,6 +196,55 @@ class TrackerSection:
         return self.serial or self.name or self.source
 
 
+TWIN_CAMERAS = ("scene", "top", "wrist")
+
+
+@dataclass
+class CameraSection:
+    """[camera]: the recorder's camera. kind opencv: device = an index ("0"), /dev/videoN or a video file;
+    realsense: device = the serial number ("": the only one connected); twin: device = the world twin's
+    camera ("scene", default; "top", "wrist"), rendered by its renderer process at fps; none: no camera."""
+
+    kind: Literal["opencv", "realsense", "twin", "none"] = "none"
+    device: str = ""
+    width: int = bounded(640, 16, 1920, "px")
+    height: int = bounded(480, 16, 1080, "px")
+    fps: float = bounded(30.0, 1.0, 120.0, "fps")
+
+    def validate(self) -> None:
+        check_fields(self)
+        if self.kind == "twin":
+            if self.device not in ("", *TWIN_CAMERAS):
+                raise ConfigError(
+                    f"device: {short_repr(self.device)} is not a world twin camera (allowed: {', '.join(TWIN_CAMERAS)})"
+                )
+            if self.fps > 60.0:
+                raise ConfigError(f"fps: {self.fps:g} is out of range for kind = 'twin' (allowed: 1..60 fps)")
+
+    @property
+    def twin_camera(self) -> str:
+        return self.device or "scene"
+
+    def spec(self, twin_info: dict | None = None) -> dict | None:
+        """The camera spec for `Recorder.stream(name, schema.camera(height, width, fps), source=spec)`
+        (record.cameras.camera_from_spec); None for kind none. twin: the ring named by the twin's start-up line."""
+        size = {"width": self.width, "height": self.height, "fps": self.fps}
+        if self.kind == "none":
+            return None
+        if self.kind == "opencv":
+            dev = self.device or "0"
+            return {"kind": "opencv", "source": int(dev) if dev.isdigit() else dev, **size}
+        if self.kind == "realsense":
+            return {"kind": "realsense", "serial": self.device or None, **size}
+        cams = (((twin_info or {}).get("channels") or {}).get("camera") or {}).get("cameras") or {}
+        if self.twin_camera not in cams:
+            raise ConfigError(
+                f"camera.device: the world twin renders no {self.twin_camera!r} camera (it renders: "
+                f"{', '.join(cams) or 'none'}); start it with --camera {self.twin_camera}"
+            )
+        return {"kind": "twin", "shm": cams[self.twin_camera]["shm"], **size}
+
+
 @dataclass
 class DeviceSection:
     """A device section: its port, its driver's config, and the sub-tables/extras it takes."""
@@ -219,6 +268,7 @@ class RigConfig:
         None  # config: URDriverConfig ("twin" host: port.kind twin); extras (ArmPathConfig, ArmExtras)
     )
     tracker: TrackerSection | None = None
+    camera: CameraSection | None = None  # [camera] with kind other than "none"
     paths: tuple[str, ...] = ()
 
     def devices(self) -> list[str]:
@@ -345,6 +395,11 @@ def rig_config_from_mapping(data: dict, source: str = "") -> RigConfig:
         cfg.arm = DeviceSection(PortSpec("twin" if twin_host else "path", host), main, (apath, extras))
     if "tracker" in data:
         cfg.tracker = _build(TrackerSection, data["tracker"], "tracker")
+    if "camera" in data:
+        cam = _build(CameraSection, data["camera"], "camera")
+        if cam.kind == "twin" and (cfg.twin is None or cfg.twin.kind != "world"):
+            raise ConfigError('camera.kind: "twin" needs a [twin] section with kind = "world" (its renderer)')
+        cfg.camera = cam if cam.kind != "none" else None
     _check_twin_ports(cfg)
     cfg.paths = _decide_paths(cfg)
     return cfg

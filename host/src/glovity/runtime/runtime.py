@@ -163,7 +163,7 @@ class Runtime:
         if c.twin.kind == "world":
             from glovity.runtime.twins import WorldTwinProcess
 
-            self.twin = WorldTwinProcess(c.twin, c.twin_devices())
+            self.twin = WorldTwinProcess(c.twin, c.twin_devices(), camera=c.camera)
             self.twin_info = self.twin.start()
             self._loop_hz = c.twin.glove_loop_hz
         else:

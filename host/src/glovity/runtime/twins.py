@@ -136,9 +136,10 @@ def start_twin_process(
 class WorldTwinProcess:
     """`glovity twin world` for a rig config's [twin] (kind "world")."""
 
-    def __init__(self, twin, devices: list[str]) -> None:
+    def __init__(self, twin, devices: list[str], camera=None) -> None:
         self.config = twin
         self.devices = devices
+        self.camera = camera  # the rig config's [camera]: kind "twin" starts the twin's renderer
         self.tp: TwinProcess | None = None
         self.events: list[dict] = []  # every non-status line (operator results, "stopped", replies)
         self.last_status: dict | None = None
@@ -167,6 +168,10 @@ class WorldTwinProcess:
         if c.operator != "none":
             out += ["--operator", c.operator, "--feedback", "on" if c.feedback else "off"]
             out += ["--operator-start", c.operator_start]
+        cam = self.camera
+        if cam is not None and cam.kind == "twin":
+            out += ["--camera", cam.twin_camera, "--camera-fps", f"{cam.fps:g}"]
+            out += ["--camera-width", str(cam.width), "--camera-height", str(cam.height)]
         return out
 
     def start(self) -> dict:

@@ -144,7 +144,10 @@ class Renderer:
 
     def setup(self) -> dict:
         os.environ.setdefault("MUJOCO_GL", "egl")
-        import mujoco
+        try:
+            import mujoco
+        except Exception as exc:  # noqa: BLE001 - MuJoCo refuses a MUJOCO_GL it cannot load at import
+            raise SystemExit(_gl_error(exc)) from None
 
         from glovity.record.ring import FrameRing
         from glovity.world.model import WorldConfig, build_mjcf
