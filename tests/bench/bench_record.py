@@ -1,5 +1,13 @@
 """Benchmark: what recording costs a control path, and 640x480 RGB at 30 fps stored without drops.
 
+What is measured: the wrench path on its twins (FT300 -> Eq. 1-2 -> forearm, the runtime's WrenchPath)
+and an in-process 500 Hz control thread, not the whole teleop stack. The camera frames take the
+recorder's image path: a camera source in a process of its own (by default a synthetic 640x480 RGB
+30 fps producer writing the same shared-memory frame ring as the twin's renderer, because the twin's
+renderer needs the world twin), read and written into the episode by the image writer process
+(record/image_writer.py); the control paths' process only passes index records. `--camera-in-process`
+measures the old path instead (frames appended in this process, written by the recorder's thread).
+
 1. Control path on twins. The wrench path (FT300 and forearm twins in their own processes, as
    in bench_wrench.py): FT frame arrival -> Eq. 1-2 -> sync-write bytes. Short phases without
    and with the recorder alternate in one run. With it: an FT listener that runs BEFORE the
@@ -14,11 +22,16 @@
    Judged on the median, over adjacent pairs of phases, of p99 with - p99 without (a shared
    machine's load drifts less within a pair than over the run); the pooled figures are printed.
    Target for both: the recorder adds < 0.5 ms to the p99 latency.
-3. Camera storage. 640x480 RGB frames at 30 fps appended for --camera-s seconds, then saved.
-   Target: every frame appended is stored (0 dropped, stored count = appended count).
+3. Camera storage. 640x480 RGB frames at 30 fps for --camera-s seconds, then saved: (a) from the
+   synthetic ring producer (every frame carries its number: the stored frames must be consecutive
+   and as many as the producer made in the episode's window); (b) from the world twin's own
+   renderer process (`glovity twin world --camera scene --camera-fps 30`): its achieved rate, the
+   frames stored and dropped, and the episode's cadence gate (judged against the configured rate).
+   Target: 0 dropped frames at 30 fps, every frame produced in the window stored.
 
 Usage: .venv/bin/python tests/bench/bench_record.py [--phase-s 2] [--phases 15] [--camera-s 20]
-       [--no-camera] [--camera-source-only] [--skip-path] [--writer-apart]; BENCH_IMAGES=default
+       [--no-camera] [--camera-source-only] [--camera-in-process] [--skip-path] [--skip-twin-camera]
+       [--writer-apart]; BENCH_IMAGES=default
        compresses the loop's camera frames with lz4 (the recorder's image_compressor).
 """
 
@@ -59,6 +72,106 @@ def frame_pool(n: int = 16) -> list[np.ndarray]:
     return out
 
 
+RING_PRODUCER = r"""
+import signal, sys, time
+import numpy as np
+from glovity.record.ring import FrameRing
+H, W, FPS = int(sys.argv[1]), int(sys.argv[2]), float(sys.argv[3])
+rng = np.random.default_rng(1)
+yy, xx = np.mgrid[0:H, 0:W]
+base = np.stack([xx * 255 // W, yy * 255 // H, (xx + yy) * 255 // (W + H)], axis=-1).astype(np.int16)
+pool = []
+for k in range(16):
+    f = base + rng.integers(-6, 7, size=base.shape)
+    f[:, (k * 37) % W : (k * 37) % W + 40] = 240
+    pool.append(np.clip(f, 0, 255).astype(np.uint8))
+ring = FrameRing.create(int(FPS), H, W, FPS)
+log = open(sys.argv[4], "ab", buffering=0)  # (frame number, wall_s) of every frame made
+signal.signal(signal.SIGTERM, lambda *_: sys.exit(0))
+print(ring.name, flush=True)
+nxt = time.monotonic()
+k = 0
+try:
+    while True:
+        img = pool[k % 16].copy()
+        img[0, 0:8, 0] = np.frombuffer(np.uint64(k).tobytes(), np.uint8)  # the frame number, read back
+        t = time.monotonic()
+        ring.write(img, t)
+        log.write(np.array([k, t], "<f8").tobytes())
+        k += 1
+        nxt += 1.0 / FPS
+        d = nxt - time.monotonic()
+        if d > 0:
+            time.sleep(d)
+        elif d < -1.0 / FPS:
+            nxt = time.monotonic()
+finally:
+    ring.close()
+"""
+
+
+class RingProducer:
+    """A synthetic 640x480 RGB camera at FPS in a process of its own, writing a FrameRing (like the twin's
+    renderer); each frame carries its number in its first 8 bytes."""
+
+    def __init__(self, cpus=None):
+        import subprocess
+
+        fd, self.log = tempfile.mkstemp(prefix="ring_producer_", suffix=".f64")
+        os.close(fd)
+        self.proc = subprocess.Popen(
+            [sys.executable, "-c", RING_PRODUCER, str(H), str(W), str(FPS), self.log],
+            stdout=subprocess.PIPE,
+            text=True,
+            env=dict(os.environ, PYTHONPATH=str(REPO / "host" / "src")),
+        )
+        if cpus:
+            try:
+                os.sched_setaffinity(self.proc.pid, cpus)
+            except OSError:
+                pass
+        self.shm = self.proc.stdout.readline().strip()
+        if not self.shm:
+            raise RuntimeError("the synthetic ring producer did not start")
+
+    @property
+    def spec(self) -> dict:
+        return {"kind": "twin", "shm": self.shm}
+
+    def made(self, t0: float, t1: float) -> int:
+        """Frames the producer made stamped in [t0, t1]."""
+        a = np.fromfile(self.log, "<f8")
+        t = a[: a.size // 2 * 2].reshape(-1, 2)[:, 1]
+        return int(np.count_nonzero((t >= t0) & (t <= t1)))
+
+    def stop(self):
+        self.proc.terminate()
+        self.proc.wait(10)
+        os.unlink(self.log)
+
+
+WRITER_CPUS = {"value": "all"}  # where the image writer process runs: all, path, apart (--writer-*)
+
+
+def place_writer(rec, split) -> None:
+    """The image writer process is not the control paths' process: by default it may run on any CPU
+    (as on a rig, where nothing is pinned); --writer-apart: the twins' CPU; --writer-with-path: the path's."""
+    src = getattr(rec, "_sources", {}).get("camera_0")
+    if src is None or src.proc is None:
+        return
+    cpus = {"all": set(range(os.cpu_count() or 1)), "path": split[0] if split else None}
+    cpus["apart"] = split[1] if split else None
+    try:
+        if cpus[WRITER_CPUS["value"]]:
+            os.sched_setaffinity(src.proc.pid, cpus[WRITER_CPUS["value"]])
+    except OSError:
+        pass
+
+
+def frame_numbers(frames) -> np.ndarray:
+    return np.array([int(np.frombuffer(bytes(f[0, 0:8, 0]), np.uint64)[0]) for f in frames])
+
+
 class Producer(threading.Thread):
     """Appends frames at FPS and a 100 Hz low-dim stream while `on` is set."""
 
@@ -79,7 +192,7 @@ class Producer(threading.Thread):
         while not self.quit.is_set():
             now = time.monotonic()
             if self.on.is_set():
-                if now >= nxt:
+                if self.cam is not None and now >= nxt:
                     t = time.monotonic()
                     if self.cam.append(t, self.pool[k % len(self.pool)].copy()):
                         self.frames_sent.append(t)
@@ -94,7 +207,7 @@ class Producer(threading.Thread):
                     g_next += 0.01
             else:
                 nxt = g_next = now
-            wake = min(nxt, g_next) if self.glove is not None else nxt
+            wake = min(nxt if self.cam is not None else g_next, g_next) if self.glove is not None else nxt
             time.sleep(max(0.0005, min(0.01, wake - time.monotonic())))
 
 
@@ -103,7 +216,22 @@ class _Null:
         return True
 
 
-def control_path(phase_s: float, phases: int, root: Path, camera: bool = True, writer_apart: bool = False) -> dict:
+def camera_stream(rec, mode: str, twin_cpus):
+    """The camera stream of a bench recorder: ("process": through the image writer process, fed by a ring
+    producer process; "inproc": appended by this process's Producer thread) -> (stream or None, producer)."""
+    from glovity.record import schema as S
+
+    if mode == "process":
+        rp = RingProducer(twin_cpus)
+        rec.stream("camera_0", S.camera(H, W, FPS), source=rp.spec)
+        place_writer(rec, cpu_split())
+        return None, rp
+    if mode == "inproc":
+        return rec.stream("camera_0", S.camera(H, W, FPS)), None
+    return None, None
+
+
+def control_path(phase_s: float, phases: int, root: Path, camera: str = "process", writer_apart: bool = False) -> dict:
     from glovity.devices.forearm.bus import Forearm, ForearmConfig
     from glovity.devices.forearm.calibration import default_calibration
     from glovity.devices.ft300 import FT300, FT300Config
@@ -144,7 +272,7 @@ def control_path(phase_s: float, phases: int, root: Path, camera: bool = True, w
         st_ft = rec.stream("ft", S.ft(100.0))
         st_fc = rec.stream("forearm_cmd", S.forearm_cmd(100.0))
         st_glove = rec.stream("glove", S.glove(100.0))
-        st_cam = rec.stream("camera_0", S.camera(H, W, FPS))
+        st_cam, ring_prod = camera_stream(rec, camera, twin_cpus)
         direct: list[float] = []
 
         def tap(s):  # before the path's own listener: the append is inside the arrival -> bytes window
@@ -162,7 +290,7 @@ def control_path(phase_s: float, phases: int, root: Path, camera: bool = True, w
                 st_fc.append(fa.last_write_t, tuple(float(x) for x in path.last_command_deg))
 
         path.on_cycle = on_cycle
-        prod = Producer(st_cam if camera else _Null(), st_glove)
+        prod = Producer(st_cam, st_glove)
         prod.start()
         path.start()
         time.sleep(2.0)  # ramp and filter settle; not measured
@@ -188,13 +316,16 @@ def control_path(phase_s: float, phases: int, root: Path, camera: bool = True, w
         rec.close()
         stop_twin(ft_proc)
         stop_twin(fa_proc)
+        if "ring_prod" in locals() and ring_prod is not None:
+            ring_prod.stop()
     lat = {p: np.array([ms * 1000 for _, ms, ph in samples if ph == p]) for p in ("off", "on")}
 
     def pct(a, q):
         return float(np.percentile(a, q)) if a.size else float("nan")
 
-    cam_stored = sum(r.quality["streams"]["camera_0"]["samples"] for _, r in saves)
-    cam_dropped = sum(r.quality["streams"]["camera_0"]["dropped"] for _, r in saves)
+    cams = [r.quality["streams"].get("camera_0") for _, r in saves]
+    cam_stored = sum(c["samples"] for c in cams if c)
+    cam_dropped = sum(c["dropped"] for c in cams if c)
     return {
         "cycles_off": int(lat["off"].size),
         "cycles_on": int(lat["on"].size),
@@ -218,7 +349,7 @@ def inproc_loop(
     phases: int,
     root: Path,
     rate_hz: float = 500.0,
-    camera: bool = True,
+    camera: str = "process",
     source_only: bool = False,
     writer_apart: bool = False,
 ) -> dict:
@@ -236,6 +367,7 @@ def inproc_loop(
     split = cpu_split()
     if split:
         os.sched_setaffinity(0, split[0])
+    twin_cpus = split[1] if split else None
     cfg = load_map_config()
     mapper = WrenchMapper(cfg.with_servo_limits(np.full(4, 180.0), np.full(4, 120.0), np.full(4, 240.0)))
     rec = Recorder(
@@ -245,7 +377,14 @@ def inproc_loop(
     ).open()
     st_ft = rec.stream("ft", S.ft(rate_hz))
     st_fc = rec.stream("forearm_cmd", S.forearm_cmd(rate_hz))
-    cam = rec.stream("camera_0", S.camera(H, W, FPS)) if camera and not source_only else _Null()
+    ring_prod = cam = None  # cam None: this process makes no frames
+    if source_only:  # the camera source runs, nothing is recorded: its own cost
+        if camera == "process":
+            ring_prod = RingProducer(twin_cpus)
+        elif camera == "inproc":
+            cam = _Null()
+    elif camera != "none":
+        cam, ring_prod = camera_stream(rec, camera, twin_cpus)
     prod = Producer(cam, rec.stream("glove", S.glove(100.0)))
     prod.start()
     lat: dict[str, list[float]] = {"off": [], "on": []}
@@ -299,6 +438,8 @@ def inproc_loop(
         th.join()
         prod.quit.set()
         rec.close()
+        if ring_prod is not None:
+            ring_prod.stop()
     a = {p: np.array(v) * 1000 for p, v in lat.items()}
     diffs = [
         np.percentile(pairs[(i, "on")], 99) * 1000 - np.percentile(pairs[(i, "off")], 99) * 1000
@@ -315,41 +456,113 @@ def inproc_loop(
     }
 
 
-def camera_storage(seconds: float, root: Path) -> dict:
+def _all_cpus() -> None:
+    """Undo the phases' pinning: the camera runs below (and their children) use the machine as a rig would."""
+    try:
+        os.sched_setaffinity(0, range(os.cpu_count() or 1))
+    except (AttributeError, OSError):
+        pass
+
+
+def _store(rec, seconds: float) -> tuple[object, float]:
+    rec.start_episode()
+    time.sleep(seconds)
+    t1 = time.monotonic()
+    rep = rec.save_episode()
+    return rep, time.monotonic() - t1
+
+
+def camera_storage(seconds: float, root: Path, mode: str = "process") -> dict:
+    """640x480 RGB at 30 fps for `seconds` into one episode: through the image writer process from the
+    synthetic ring producer (mode "process"), or appended in this process (mode "inproc", the old path)."""
     from glovity.record import Dataset, Recorder, RecorderConfig
     from glovity.record import schema as S
 
-    with Recorder(RecorderConfig(out_dir=str(root / "cam"), task="camera")) as rec:
-        st = rec.stream("camera_0", S.camera(H, W, FPS))
-        prod = Producer(st)
-        prod.start()
-        rec.start_episode()
-        prod.on.set()
-        t0 = time.monotonic()
-        peak_queue = 0
-        while time.monotonic() - t0 < seconds:
-            peak_queue = max(peak_queue, st.queued)
-            time.sleep(0.01)
-        prod.on.clear()
-        t1 = time.monotonic()
-        rep = rec.save_episode()
-        save_s = time.monotonic() - t1
-        prod.quit.set()
+    _all_cpus()
+    rp = None
+    peak_queue = 0
+    try:
+        with Recorder(RecorderConfig(out_dir=str(root / "cam"), task="camera")) as rec:
+            if mode == "process":
+                rp = RingProducer()
+                rec.stream("camera_0", S.camera(H, W, FPS), source=rp.spec)
+                rep, save_s = _store(rec, seconds)
+                ep = Dataset(root / "cam").episodes[0]
+                appended, refused = rp.made(ep["t_start_s"], ep["t_end_s"]), 0
+            else:
+                st = rec.stream("camera_0", S.camera(H, W, FPS))
+                prod = Producer(st)
+                prod.start()
+                rec.start_episode()
+                prod.on.set()
+                t0 = time.monotonic()
+                while time.monotonic() - t0 < seconds:
+                    peak_queue = max(peak_queue, st.queued)
+                    time.sleep(0.01)
+                prod.on.clear()
+                t1 = time.monotonic()
+                rep = rec.save_episode()
+                save_s = time.monotonic() - t1
+                prod.quit.set()
+                appended, refused = len(prod.frames_sent), prod.refused
+    finally:
+        if rp is not None:
+            rp.stop()
     nat = Dataset(root / "cam").native(0)["camera_0"]
     r = rep.quality["streams"]["camera_0"]
     size = sum(f.stat().st_size for f in (root / "cam").rglob("*") if f.is_file())
-    return {
+    out = {
+        "mode": mode,
         "seconds": seconds,
-        "appended": len(prod.frames_sent),
-        "refused": prod.refused,
+        "duration_s": rep.duration_s,
         "stored": int(nat.n),
         "dropped": r["dropped"],
+        "refused": refused,
         "rate_hz": r["rate_hz"],
         "late_intervals": r["late"],
         "peak_queue_frames": peak_queue,
         "save_s": round(save_s, 2),
         "disk_mb": round(size / 1e6, 1),
         "raw_mb": round((nat.n + rep.steps) * H * W * 3 / 1e6, 1),  # native + table frames, uncompressed
+    }
+    if mode == "process":
+        ks = frame_numbers(nat.values["rgb"][i] for i in range(nat.n))
+        out["gaps"] = int(np.count_nonzero(np.diff(ks) != 1))
+    out["appended"] = appended  # process: frames the producer stamped inside the episode's window
+    shutil.rmtree(root / "cam", ignore_errors=True)
+    return out
+
+
+def twin_camera_storage(seconds: float, root: Path, fps: float = FPS) -> dict:
+    """The world twin's own renderer process at `fps` (640x480 `scene`) into one episode via the writer process."""
+    from glovity.record import Dataset, Recorder, RecorderConfig
+    from glovity.record import schema as S
+    from glovity.world.process import WorldTwinProcess
+
+    _all_cpus()
+    tw = WorldTwinProcess(["--devices", "ft300", "--camera", "scene", "--camera-fps", f"{fps:g}"])
+    try:
+        ch = tw.info["channels"]["camera"]
+        time.sleep(2.0)  # the renderer's first frames are slow (caches); not judged
+        with Recorder(RecorderConfig(out_dir=str(root / "twincam"), task="camera")) as rec:
+            rec.stream("camera_0", S.camera(H, W, fps), source={"kind": "twin", "shm": ch["shm"]})
+            rep, save_s = _store(rec, seconds)
+        status = tw.statuses[-1].get("camera", {}).get("scene", {}) if tw.statuses else {}
+    finally:
+        tw.stop()
+    nat = Dataset(root / "twincam").native(0)["camera_0"]
+    r = rep.quality["streams"]["camera_0"]
+    shutil.rmtree(root / "twincam", ignore_errors=True)
+    return {
+        "fps": fps,
+        "duration_s": rep.duration_s,
+        "stored": int(nat.n),
+        "dropped": r["dropped"],
+        "rate_hz": r["rate_hz"],
+        "late_intervals": r["late"],
+        "flags": sorted(rep.flag_codes()),
+        "renderer_achieved_fps": status.get("achieved_fps"),
+        "save_s": round(save_s, 2),
     }
 
 
@@ -394,18 +607,33 @@ def main(argv=None) -> int:
         action="store_true",
         help="in the loop phases, make the camera frames but do not record them (the source's own cost)",
     )
-    ap.add_argument("--writer-apart", action="store_true", help="pin the writer thread to the twins' CPU")
+    ap.add_argument("--writer-apart", action="store_true", help="pin the image writer to the twins' CPU")
+    ap.add_argument("--writer-with-path", action="store_true", help="pin the image writer process to the path's CPU")
+    ap.add_argument(
+        "--camera-in-process",
+        action="store_true",
+        help="the old image path: frames appended in this process and written by the recorder's thread",
+    )
+    ap.add_argument("--skip-twin-camera", action="store_true", help="no run of the world twin's renderer")
+    ap.add_argument("--twin-fps", default="30,15", help="the world twin camera's configured rates, comma-separated")
     args = ap.parse_args(argv)
     root = Path(tempfile.mkdtemp(prefix="bench_record_", dir=os.environ.get("BENCH_DIR")))
     ok = True
     rep = Report("recording: control-path latency and camera storage")
     print(f"load average at the start: {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs")
+    mode = "none" if args.no_camera else ("inproc" if args.camera_in_process else "process")
+    WRITER_CPUS["value"] = "apart" if args.writer_apart else ("path" if args.writer_with_path else "all")
+    print(
+        "camera path: "
+        + {
+            "none": "no camera",
+            "inproc": "frames appended in this process, written by the recorder's thread (the old path)",
+            "process": "synthetic ring producer process -> image writer process (this process: index records)",
+        }[mode]
+        + (f"; image writer process on CPUs: {WRITER_CPUS['value']}" if mode == "process" else "")
+    )
     try:
-        c = (
-            None
-            if args.skip_path
-            else control_path(args.phase_s, args.phases, root, not args.no_camera, args.writer_apart)
-        )
+        c = None if args.skip_path else control_path(args.phase_s, args.phases, root, mode, args.writer_apart)
         if c is not None:
             ok &= report_path(c, args, rep)
 
@@ -413,7 +641,7 @@ def main(argv=None) -> int:
             args.phase_s,
             args.phases,
             root,
-            camera=not args.no_camera,
+            camera=mode,
             source_only=args.camera_source_only,
             writer_apart=args.writer_apart,
         )
@@ -436,19 +664,39 @@ def main(argv=None) -> int:
             f"(target < {TARGET_ADDED_P99_MS} ms): {'met' if verdict else 'MISSED'}"
         )
 
-        s = camera_storage(args.camera_s, root)
-        print(f"== camera storage: {W}x{H} RGB at {FPS:g} fps for {s['seconds']:g} s")
+        s = camera_storage(args.camera_s, root, "inproc" if mode == "inproc" else "process")
+        src = "synthetic ring producer -> image writer process" if s["mode"] == "process" else "in process"
+        print(f"== camera storage: {W}x{H} RGB at {FPS:g} fps for {s['seconds']:g} s ({src})")
         print(
-            f"   appended {s['appended']}  stored {s['stored']}  dropped {s['dropped']}  refused {s['refused']}  "
-            f"rate {s['rate_hz']:.2f} Hz  late intervals {s['late_intervals']}  peak queue {s['peak_queue_frames']}"
+            f"   produced in the window {s['appended']}  stored {s['stored']}  dropped {s['dropped']}  "
+            f"refused {s['refused']}  rate {s['rate_hz']:.2f} Hz  late intervals {s['late_intervals']}"
+            + (f"  gaps in the frame numbers {s['gaps']}" if "gaps" in s else f"  peak queue {s['peak_queue_frames']}")
         )
         print(f"   save {s['save_s']} s  disk {s['disk_mb']} MB (uncompressed {s['raw_mb']} MB)")
         verdict = rep.check(
             "camera 640x480 at 30 fps: frames dropped or refused", s["dropped"] + s["refused"], "==", 0, ""
         )
-        verdict &= rep.check("camera: frames stored - appended", s["stored"] - s["appended"], "==", 0, "")
+        if "gaps" in s:
+            verdict &= rep.check("camera: gaps in the stored frame numbers", s["gaps"], "==", 0, "")
+        verdict &= rep.check("camera: frames stored - produced in the window", s["stored"] - s["appended"], "==", 0, "")
         ok &= verdict
         print(f"   every frame stored (target: 0 dropped): {'met' if verdict else 'MISSED'}")
+
+        for fps in [] if args.skip_twin_camera else [float(x) for x in args.twin_fps.split(",") if x.strip()]:
+            t = twin_camera_storage(args.camera_s, root, fps)
+            print(
+                f"== the world twin's renderer: {W}x{H} `scene` configured at {t['fps']:g} fps, {t['duration_s']:.1f} s "
+                f"(load average {os.getloadavg()[0]:.1f})"
+            )
+            print(
+                f"   stored {t['stored']}  dropped {t['dropped']}  rate {t['rate_hz']:.2f} Hz (renderer's own: "
+                f"{t['renderer_achieved_fps']})  late intervals {t['late_intervals']}  flags {t['flags']}  "
+                f"save {t['save_s']} s"
+            )
+            v = rep.check(f"twin camera at {fps:g} fps: frames dropped", t["dropped"], "==", 0, "")
+            v &= rep.check(f"twin camera at {fps:g} fps: achieved rate", t["rate_hz"], ">=", 0.9 * fps, "fps")
+            ok &= v
+            print(f"   twin camera at {fps:g} fps, 0 dropped, >= 90 % of the rate: {'met' if v else 'MISSED'}")
     finally:
         shutil.rmtree(root, ignore_errors=True)
     print(f"load average at the end: {os.getloadavg()[0]:.2f}")

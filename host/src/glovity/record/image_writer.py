@@ -13,8 +13,8 @@ time: a crash leaves a chunk without a time, which `finalize` ignores, never a t
 
 stdin (JSON lines): {"start": DIR, "t0": T} writes frames stamped >= T as chunks 0, 1, ... into DIR;
 {"stop": T_END, "wait_s": S} writes the frames stamped <= T_END still coming (a frame is stamped when
-its scene was taken, and arrives a render later) until one stamped after T_END arrives or S passes,
-then replies; {"quit": true}. End of stdin (the recorder is gone, even by SIGKILL) ends it too.
+its scene was taken, and arrives a render later) until one stamped after T_END arrives or no frame
+has come for S seconds (a stalled source), then replies; {"quit": true}. End of stdin (the recorder is gone, even by SIGKILL) ends it too.
 stdout (JSON lines): {"ready": {"width", "height", "fps"}} once; {"i": i, "t": t_s, "seq": seq} per
 frame written; {"dropped": n} for frames the source numbered but this process never got, while
 recording; {"stopped": n_written}; {"error": "..."} (then exit 1).
@@ -92,6 +92,7 @@ def _child(spec: dict) -> int:
     twin = isinstance(cam, TwinCamera)
     rec_dir: str | None = None
     t0 = t_end = deadline = None
+    wait_s = 0.5
     i = 0
     last_seq = None
     try:
@@ -107,8 +108,8 @@ def _child(spec: dict) -> int:
                         if rec_dir is None:
                             say({"stopped": 0})
                         else:
-                            t_end = float(c["stop"])
-                            deadline = time.monotonic() + float(c.get("wait_s", 0.5))
+                            t_end, wait_s = float(c["stop"]), float(c.get("wait_s", 0.5))
+                            deadline = time.monotonic() + wait_s
             except queue.Empty:
                 pass
             if rec_dir is not None and t_end is not None and time.monotonic() > deadline:
@@ -123,6 +124,8 @@ def _child(spec: dict) -> int:
                 return 1
             gap = 0 if last_seq is None else f.seq - last_seq - 1
             last_seq = f.seq
+            if t_end is not None:
+                deadline = time.monotonic() + wait_s  # frames still coming: the source is not stalled
             if rec_dir is None or f.t_s < t0:
                 continue
             if gap > 0:
