@@ -24,6 +24,7 @@ recording; {"stopped": n_written}; {"error": "..."} (then exit 1).
 
 from __future__ import annotations
 
+import collections
 import ctypes
 import json
 import logging
@@ -45,14 +46,45 @@ from glovity.errors import DeviceError
 log = logging.getLogger(__name__)
 
 
+_DIRECT = {"ok": hasattr(os, "O_DIRECT") and os.environ.get("GLOVITY_IMAGE_DIRECT", "1") != "0"}
+_BLOCK = 4096
+BACKLOG = 3  # frames kept for a start command that arrives after frames stamped after its t0
+
+
+def aligned_frame(height: int, width: int) -> np.ndarray:
+    """A frame buffer on a page boundary (anonymous mmap): what O_DIRECT writes need."""
+    import mmap
+
+    return np.frombuffer(mmap.mmap(-1, height * width * 3), np.uint8).reshape(height, width, 3)
+
+
 def _write_chunk(d: str, i: int, frame: np.ndarray, codec) -> None:
     tmp = f"{d}/.{i}.partial"
     data = frame.data if codec is None else codec.encode(frame)
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+    flags = os.O_WRONLY | os.O_CREAT | os.O_TRUNC
+    # O_DIRECT: the frame goes from this buffer to the disk in this process's own context, not through
+    # dirty pages the kernel's flusher threads write back later on whatever CPU (measured: that writeback
+    # on the control paths' CPU is what still cost them p99); raw page-aligned frames of whole blocks only
+    direct = _DIRECT["ok"] and codec is None and len(data) % _BLOCK == 0 and frame.ctypes.data % _BLOCK == 0
+    try:
+        fd = os.open(tmp, flags | (os.O_DIRECT if direct else 0), 0o644)
+    except OSError:  # a filesystem without O_DIRECT (tmpfs): the ordinary way from now on
+        _DIRECT["ok"] = direct = False
+        fd = os.open(tmp, flags, 0o644)
     try:
         view = memoryview(data).cast("B")
-        while view:
-            view = view[os.write(fd, view) :]
+        try:
+            while view:
+                view = view[os.write(fd, view) :]
+        except OSError:
+            if not direct:
+                raise
+            _DIRECT["ok"] = False  # refused on this filesystem: write it the ordinary way
+            os.close(fd)
+            fd = os.open(tmp, flags, 0o644)
+            view = memoryview(data).cast("B")
+            while view:
+                view = view[os.write(fd, view) :]
     finally:
         os.close(fd)
     os.replace(tmp, f"{d}/{i}.0.0.0")
@@ -88,13 +120,28 @@ def _child(spec: dict) -> int:
     threading.Thread(target=read_stdin, daemon=True).start()
     signal.signal(signal.SIGTERM, lambda *_: cmds.put({"quit": True}))
     say({"ready": {"width": cam.width, "height": cam.height, "fps": cam.fps}})
-    buf = np.empty((cam.height, cam.width, 3), np.uint8)
+    # A few frames read before a start command arrives may be stamped after its t0: they are kept (in
+    # rotating buffers, no copies) and written when it arrives, so the episode starts with its first frame.
+    backlog: collections.deque = collections.deque(maxlen=BACKLOG)
+    bufs = [aligned_frame(cam.height, cam.width) for _ in range(BACKLOG + 1)]
     twin = isinstance(cam, TwinCamera)
-    rec_dir: str | None = None
-    t0 = t_end = deadline = None
-    wait_s = 0.5
-    i = 0
+    st = {"dir": None, "t0": 0.0, "t_end": None, "deadline": 0.0, "wait_s": 0.5, "i": 0}
+
+    def handle(f, gap: int) -> None:
+        if st["dir"] is None or f.t_s < st["t0"]:
+            return
+        if gap > 0:
+            say({"dropped": gap})
+        if st["t_end"] is not None and f.t_s > st["t_end"]:
+            say({"stopped": st["i"]})
+            st["dir"] = None
+            return
+        _write_chunk(st["dir"], st["i"], np.ascontiguousarray(f.rgb), codec)
+        say({"i": st["i"], "t": f.t_s, "seq": f.seq})
+        st["i"] += 1
+
     last_seq = None
+    k = 0
     try:
         while True:
             try:
@@ -103,20 +150,26 @@ def _child(spec: dict) -> int:
                     if "quit" in c:
                         return 0
                     if "start" in c:
-                        rec_dir, t0, t_end, deadline, i = c["start"], float(c["t0"]), None, None, 0
+                        st.update(dir=c["start"], t0=float(c["t0"]), t_end=None, i=0)
+                        for f, gap in backlog:
+                            handle(f, gap)
                     elif "stop" in c:
-                        if rec_dir is None:
+                        if st["dir"] is None:
                             say({"stopped": 0})
                         else:
-                            t_end, wait_s = float(c["stop"]), float(c.get("wait_s", 0.5))
-                            deadline = time.monotonic() + wait_s
+                            st.update(t_end=float(c["stop"]), wait_s=float(c.get("wait_s", 0.5)))
+                            st["deadline"] = time.monotonic() + st["wait_s"]
             except queue.Empty:
                 pass
-            if rec_dir is not None and t_end is not None and time.monotonic() > deadline:
-                say({"stopped": i})
-                rec_dir = None
+            if st["dir"] is not None and st["t_end"] is not None and time.monotonic() > st["deadline"]:
+                say({"stopped": st["i"]})
+                st["dir"] = None
             try:
-                f = cam.read(timeout_s=0.1, out=buf) if twin else cam.read(timeout_s=1.0)
+                if twin:
+                    f = cam.read(timeout_s=0.1, out=bufs[k % len(bufs)])
+                    k += 1
+                else:
+                    f = cam.read(timeout_s=1.0)
             except CameraError as exc:
                 if twin and "no frame" in str(exc):
                     continue  # a stalled renderer: the recording's stale and cadence gates show it
@@ -124,19 +177,10 @@ def _child(spec: dict) -> int:
                 return 1
             gap = 0 if last_seq is None else f.seq - last_seq - 1
             last_seq = f.seq
-            if t_end is not None:
-                deadline = time.monotonic() + wait_s  # frames still coming: the source is not stalled
-            if rec_dir is None or f.t_s < t0:
-                continue
-            if gap > 0:
-                say({"dropped": gap})
-            if t_end is not None and f.t_s > t_end:
-                say({"stopped": i})
-                rec_dir = None
-                continue
-            _write_chunk(rec_dir, i, np.ascontiguousarray(f.rgb), codec)
-            say({"i": i, "t": f.t_s, "seq": f.seq})
-            i += 1
+            if st["t_end"] is not None:
+                st["deadline"] = time.monotonic() + st["wait_s"]  # frames still coming: the source is not stalled
+            backlog.append((f, gap))
+            handle(f, gap)
     finally:
         cam.close()
 
