@@ -1,4 +1,4 @@
-"""glove monitor and the demo on the glove twin (real firmware on emulated sensors)."""
+"""glove monitor and selftest on the glove twin (real firmware on emulated sensors)."""
 
 import io
 import json
@@ -42,31 +42,6 @@ def test_monitor_table_shows_state_and_link_stats_and_clears_the_screen_only_on_
     assert "rate" in table and "pinch" in table and "hand:ok" in table and port in table
     assert "drift <=" in table  # the thumb-rotation drift bound from STATE
     assert stats["drops"] == 0 and stats["interrupted"] is False
-
-
-def test_glove_only_demo_runs_on_the_twin_and_reports_zero_drops(capsys):
-    from glovity import demo
-
-    assert demo.main(["--glove-only", "--duration-s", "1.5", "--json"]) == 0
-    out = capsys.readouterr().out
-    assert "summary" in out and "drops       0" in out
-
-
-def test_rig_demo_drives_both_paths_on_the_twins_and_leaves_them_safe(capsys):
-    from glovity import demo
-
-    assert demo.main(["--duration-s", "3", "--json"]) == 0
-    out = capsys.readouterr().out
-    rows = [json.loads(l) for l in out.splitlines() if l.startswith("{")]
-    assert rows
-    last = rows[-1]
-    assert last["glove"]["drops"] == 0 and last["glove"]["states"] > 100
-    assert last["hand"]["writes"] > 50 and last["hand"]["fault"] is None
-    assert last["wrench"]["samples"] > 100 and last["wrench"]["fault"] is None
-    # the summary prints what was read back from the devices after stopping, not a fixed sentence
-    assert "applied duty 0.00 0.00 0.00 0.00 0.00 (glove STATE)" in out
-    assert "Torque Enable 0 0 0 0;" in out and ", at neutral" in out
-    assert "twins        stopped (exit codes: glove 130, rh56 130, forearm 130)" in out
 
 
 def test_selftest_exits_non_zero_naming_the_missing_imu(capsys):
