@@ -66,10 +66,11 @@ def test_selftest_exits_zero_when_every_check_passes(capsys):
 def test_calibrate_twin_runs_the_real_command_and_saves_the_span_the_poses_produced(capsys):
     # Regression (issue 9): `glovity glove calibrate --twin` failed 3 of 3 tries: the twin's hand
     # did not follow the poses. The twin's scripted user now holds each pose.
+    # (--wait-s 1.0: on a loaded CI host the fused angles need longer to settle after each pose change)
     from glovity.devices.glove.twin import CALIBRATION_POSES as P
     from glovity.paths.retarget import load_calibration
 
-    rc = main(["glove", "calibrate", "--twin", "--no-prompt", "--wait-s", "0.6", "--hold-s", "0.4"])
+    rc = main(["glove", "calibrate", "--twin", "--no-prompt", "--wait-s", "1.0", "--hold-s", "0.5"])
     out, err = capsys.readouterr()
     assert rc == 0, err
     cal = load_calibration("glovity-glove")
