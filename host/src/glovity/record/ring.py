@@ -64,6 +64,7 @@ class FrameRing:
     def __init__(self, shm: shared_memory.SharedMemory, owner: bool) -> None:
         self.shm = shm
         self.owner = owner
+        self._tracked = owner  # registered with this process's resource tracker (the creator only)
         buf = shm.buf
         magic, version, slots, h, w, c, _pad, fps, _newest, _ach, _pid = HEADER.unpack_from(buf, 0)
         if magic != MAGIC or version != VERSION:
@@ -191,10 +192,19 @@ class FrameRing:
         except BufferError:  # a caller still holds a view: the mapping goes with the process
             pass
         if self.owner:
+            if not self._tracked:  # an attached ring made owner (a producer that died): balance the tracker
+                try:
+                    resource_tracker.register(self.shm._name, "shared_memory")
+                except Exception:  # noqa: BLE001
+                    pass
             try:
                 self.shm.unlink()
             except FileNotFoundError:
-                pass
+                if not self._tracked:
+                    try:
+                        resource_tracker.unregister(self.shm._name, "shared_memory")
+                    except Exception:  # noqa: BLE001
+                        pass
 
     def __enter__(self) -> FrameRing:
         return self
