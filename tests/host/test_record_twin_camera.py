@@ -19,6 +19,7 @@ from glovity.errors import DeviceError  # noqa: E402
 from glovity.record import Dataset, Recorder, RecorderConfig  # noqa: E402
 from glovity.record import schema as S  # noqa: E402
 from glovity.record.cameras import CameraError, TwinCamera, TwinCameraConfig  # noqa: E402
+from glovity.record.recorder import RecorderError  # noqa: E402
 from glovity.record.ring import FrameRing, RingError, TornRead  # noqa: E402
 
 H, W = 24, 32
@@ -352,3 +353,24 @@ def test_rig_config_camera_section_is_validated_and_a_twin_camera_starts_the_twi
             {"ft300": {"port": "/dev/ttyUSB0"}, "forearm": {"port": "/dev/ttyUSB1"}, "camera": {"kind": "twin"}}
             | {k: v for k, v in hw.items() if k == "rig"}
         )
+
+
+def test_a_writer_process_that_dies_mid_episode_leaves_the_episode_saved_and_the_next_start_refused(tmp_path):
+    with FrameRing.create(30, H, W, 30.0) as ring, RingProducer(ring):
+        with Recorder(RecorderConfig(out_dir=str(tmp_path / "ds"), table_rate_hz=10.0)) as rec:
+            rec.stream("camera_0", S.camera(H, W, 30.0), source={"kind": "twin", "shm": ring.name})
+            rec.start_episode()
+            assert wait_for(lambda: rec.status()["streams"]["camera_0"]["written"] >= 3, 20.0)
+            proc = rec._sources["camera_0"].proc
+            proc.kill()
+            proc.wait(10)
+            time.sleep(0.5)
+            rep = rec.save_episode()
+            assert rep.quality["streams"]["camera_0"]["samples"] >= 3 and "stale" in rep.flag_codes()
+            assert "exited" in rec.status()["streams"]["camera_0"]["source_error"]
+            with pytest.raises(
+                RecorderError, match="stream 'camera_0': camera camera_0: the image writer process is gone"
+            ):
+                rec.start_episode()
+            assert not rec.recording
+    assert Dataset(tmp_path / "ds").n_episodes == 1

@@ -299,9 +299,14 @@ class ImageWriterProcess:
         wait_s); returns when every index record of the episode has been delivered to on_frame."""
         if wait_s is None:
             wait_s = max(0.3, 3.0 / self.fps)
-        self._send({"stop": t_end_s, "wait_s": wait_s})
+        try:
+            self._send({"stop": t_end_s, "wait_s": wait_s})
+        except (DeviceError, OSError, ValueError) as exc:
+            # the episode is still saved: its camera stream ends where the process died (stale gate)
+            log.error("camera %s: %s", self.name, exc)
+            return self._stopped_n
         if not self._stopped.wait(timeout_s + wait_s):
-            raise DeviceError(f"camera {self.name}: the image writer process did not stop within {timeout_s:g} s")
+            log.error("camera %s: the image writer process did not stop within %g s", self.name, timeout_s)
         return self._stopped_n
 
     def close(self) -> None:

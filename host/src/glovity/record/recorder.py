@@ -360,7 +360,13 @@ class Recorder:
             # refused; the writer leaves samples queued until it sees this time.
             ep.t_start_s = time.monotonic()
             for name, proc in self._sources.items():
-                proc.begin(str(ep.staging.frame_dir(name)), ep.t_start_s)
+                try:
+                    proc.begin(str(ep.staging.frame_dir(name)), ep.t_start_s)
+                except GlovityError as exc:  # a dead camera: no episode rather than one without it
+                    self._active = False
+                    self._ep = None
+                    self._call("discard")
+                    raise RecorderError(f"stream {name!r}: {exc}") from exc
 
     def save_episode(
         self, success: bool | None = None, meta: dict | None = None, progress: Callable[[int, int], None] | None = None
@@ -414,6 +420,7 @@ class Recorder:
                     "queued": s.queued,
                     "dropped": s.dropped - (ep.start_counts.get(n, (0, 0, 0))[0] if ep else 0),
                     "written": ep.staging.counts.get(n, 0) if ep else 0,
+                    **({"source_error": self._sources[n].error} if n in self._sources else {}),
                 }
                 for n, s in self._streams.items()
             },
