@@ -48,6 +48,7 @@ log = logging.getLogger(__name__)
 
 _DIRECT = {"ok": hasattr(os, "O_DIRECT") and os.environ.get("GLOVITY_IMAGE_DIRECT", "1") != "0"}
 _BLOCK = 4096
+IMAGE_WRITER_NICE = int(os.environ.get("GLOVITY_IMAGE_WRITER_NICE", "10"))
 BACKLOG = 3  # frames kept for a start command that arrives after frames stamped after its t0
 
 
@@ -100,6 +101,12 @@ def _child(spec: dict) -> int:
         out.write(json.dumps(msg) + "\n")
         out.flush()
 
+    # Below the control paths' threads: a frame waits in the ring (a second) or the backlog, a control
+    # command cannot; the scheduler lets them preempt this process when they wake
+    try:
+        os.nice(int(spec.get("nice", IMAGE_WRITER_NICE)))
+    except (OSError, ValueError):
+        pass
     cam = camera_from_spec(spec["camera"])
     codec = compressor(spec.get("compressor", "none"))
     try:
