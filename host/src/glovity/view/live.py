@@ -1,0 +1,229 @@
+"""LiveView: the dashboard (or the plain log) on its own thread, at the display rate.
+
+    view = LiveView(runtime.status, print_hz=4.0, mode="auto")   # auto: the dashboard on a terminal
+    view.start()
+    ...                                                          # the control paths run on their threads
+    view.stop()                                                  # one last frame, the terminal restored
+    view.stats()                                                 # frames, this thread's CPU time and share
+
+The thread calls `status_fn()` (a plain dict: it never touches a device), renders it and writes it;
+nothing on a control path waits for it. Its own CPU time is measured with `time.thread_time()`
+around each frame, so the cost of the view is a figure, not a guess.
+
+Modes: "tui" (rich Live, updating in place; log warnings are printed above it), "plain" (one line
+per period, plus one line when a problem appears and when it clears; no escape codes), "auto"
+(tui when `out` is a terminal, else plain), "off".
+"""
+
+from __future__ import annotations
+
+import logging
+import sys
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+
+from glovity.view.status import problems, teleop_view
+
+log = logging.getLogger(__name__)
+
+MODES = ("auto", "tui", "plain", "off")
+
+
+def _is_terminal(out) -> bool:
+    try:
+        return bool(out.isatty())
+    except (AttributeError, ValueError):
+        return False
+
+
+def resolve_mode(mode: str, out) -> str:
+    if mode not in MODES:
+        raise ValueError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
+    if mode == "auto":
+        return "tui" if _is_terminal(out) else "plain"
+    return mode
+
+
+class LiveView:
+    """Render `status_fn()` at `print_hz` on a thread of its own."""
+
+    def __init__(
+        self,
+        status_fn: Callable[[], dict],
+        print_hz: float = 4.0,
+        mode: str = "auto",
+        out=None,
+        console=None,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        if not (0.0 < print_hz <= 100.0):
+            raise ValueError(f"print_hz must be > 0 and <= 100 Hz, got {print_hz!r}")
+        self.status_fn = status_fn
+        self.period_s = 1.0 / print_hz
+        self.out = out if out is not None else sys.stdout
+        self.mode = resolve_mode(mode, self.out)
+        self._console = console
+        self._clock = clock
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._live = None
+        self._swapped: list[tuple[logging.StreamHandler, object]] = []
+        self._lock = threading.Lock()
+        self._frame_cpu_s: deque[float] = deque(maxlen=2000)
+        self.frames = 0
+        self.status_errors = 0
+        self.render_errors = 0
+        self.cpu_s = 0.0
+        self._t_start: float | None = None
+        self._t_stop: float | None = None
+        self._shown_problems: set[str] = set()
+        self.last_view: dict | None = None
+
+    # -- lifecycle ---------------------------------------------------------------------------------
+    def start(self) -> LiveView:
+        if self._thread is not None or self.mode == "off":
+            return self
+        self._t_start = self._clock()
+        if self.mode == "tui":
+            self._start_live()
+        self._stop.clear()
+        self._thread = threading.Thread(target=self._run, name="live-view", daemon=True)
+        self._thread.start()
+        return self
+
+    def stop(self, final_status: dict | None = None) -> None:
+        """Stop the thread, draw one last frame (from `final_status` if given) and restore the terminal."""
+        if self._thread is None:
+            return
+        self._stop.set()
+        self._thread.join(timeout=5.0)
+        self._thread = None
+        try:
+            self._frame(final_status)
+        finally:
+            self._t_stop = self._clock()
+            if self._live is not None:
+                try:
+                    self._live.stop()
+                finally:
+                    self._live = None
+                    self._restore_log_streams()
+
+    def __enter__(self) -> LiveView:
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+    # -- the terminal ------------------------------------------------------------------------------
+    def _start_live(self) -> None:
+        from rich.console import Console
+        from rich.live import Live
+        from rich.text import Text
+
+        console = self._console or Console(file=self.out)
+        self._live = Live(
+            Text("waiting for the first status ..."),
+            console=console,
+            auto_refresh=False,  # no refresh thread of rich's own: every frame is drawn (and timed) here
+            redirect_stdout=False,
+            redirect_stderr=True,
+            transient=False,
+        )
+        self._live.start()
+        # Log lines go through the stderr proxy, printed above the dashboard instead of into it.
+        for h in logging.getLogger().handlers:
+            if isinstance(h, logging.StreamHandler) and getattr(h, "stream", None) is sys.__stderr__:
+                self._swapped.append((h, h.stream))
+                h.setStream(sys.stderr)
+
+    def _restore_log_streams(self) -> None:
+        for h, stream in self._swapped:
+            h.setStream(stream)
+        self._swapped.clear()
+
+    # -- the thread ------------------------------------------------------------------------------------
+    def _run(self) -> None:
+        next_t = self._clock()
+        while True:
+            delay = next_t - self._clock()
+            if self._stop.wait(max(0.0, delay)):
+                return
+            self._frame(None)
+            next_t += self.period_s
+            now = self._clock()
+            if next_t < now:  # a late frame is not caught up with a burst
+                next_t = now + self.period_s
+
+    def _frame(self, status: dict | None) -> None:
+        c0 = time.thread_time()
+        try:
+            if status is None:
+                try:
+                    status = self.status_fn()
+                except Exception as exc:  # noqa: BLE001 - a status that fails once must not end the view
+                    self.status_errors += 1
+                    log.debug("status() failed", exc_info=True)
+                    status = dict(self.last_view or {})
+                    status.setdefault("faults", [])
+                    status["faults"] = [*status["faults"], f"status unavailable: {type(exc).__name__}: {exc}"]
+            try:
+                view = teleop_view(status)
+                self.last_view = view
+                if self.mode == "tui":
+                    from glovity.view.dashboard import render
+
+                    self._live.update(render(view), refresh=True)
+                elif self.mode == "plain":
+                    self._write_plain(view)
+            except Exception:  # noqa: BLE001 - a render bug is logged once per message, the view goes on
+                self.render_errors += 1
+                log.warning("live view: rendering the status failed", exc_info=True)
+        finally:
+            dt = time.thread_time() - c0
+            with self._lock:
+                self.frames += 1
+                self.cpu_s += dt
+                self._frame_cpu_s.append(dt)
+
+    def _write_plain(self, view: dict) -> None:
+        from glovity.view.dashboard import plain_line
+
+        lines = []
+        now = set(problems(view))
+        for p in sorted(now - self._shown_problems):
+            lines.append(f"PROBLEM: {p}")
+        for p in sorted(self._shown_problems - now):
+            lines.append(f"cleared: {p}")
+        self._shown_problems = now
+        lines.append(plain_line(view))
+        try:
+            self.out.write("\n".join(lines) + "\n")
+            self.out.flush()
+        except (OSError, ValueError):  # the reader went away: the control paths go on
+            self.mode = "off"
+
+    # -- figures ---------------------------------------------------------------------------------------
+    def stats(self) -> dict:
+        """Frames drawn, the view thread's CPU time, its share of one core over the run, CPU per frame."""
+        import numpy as np
+
+        with self._lock:
+            per = np.array(self._frame_cpu_s, dtype=float)
+            frames, cpu = self.frames, self.cpu_s
+        t0 = self._t_start
+        t1 = self._t_stop if self._t_stop is not None else self._clock()
+        wall = (t1 - t0) if t0 is not None else 0.0
+        return {
+            "mode": self.mode,
+            "frames": frames,
+            "status_errors": self.status_errors,
+            "render_errors": self.render_errors,
+            "cpu_s": round(cpu, 4),
+            "wall_s": round(wall, 3),
+            "cpu_share_pct": round(100.0 * cpu / wall, 2) if wall > 0 else None,
+            "frame_cpu_ms_p50": round(float(np.percentile(per, 50)) * 1e3, 3) if per.size else None,
+            "frame_cpu_ms_p99": round(float(np.percentile(per, 99)) * 1e3, 3) if per.size else None,
+        }
