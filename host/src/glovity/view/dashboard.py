@@ -233,7 +233,9 @@ def plain_line(view: dict) -> str:
         parts.append(s)
     devs = view.get("devices") or {}
     if devs:
-        parts.append("devices " + " ".join(f"{n}={'ok' if d['state'] == 'ok' else d['state'].upper()}" for n, d in devs.items()))
+        parts.append(
+            "devices " + " ".join(f"{n}={'ok' if d['state'] == 'ok' else d['state'].upper()}" for n, d in devs.items())
+        )
     w = view.get("wrench") or {}
     if w.get("compensated") is not None:
         parts.append("wrench " + ",".join(_f(x, "{:.2f}") for x in w["compensated"]))

@@ -79,6 +79,7 @@ class LiveView:
         self._t_start: float | None = None
         self._t_stop: float | None = None
         self._shown_problems: set[str] = set()
+        self._final_status: dict | None = None
         self.last_view: dict | None = None
 
     # -- lifecycle ---------------------------------------------------------------------------------
@@ -97,19 +98,17 @@ class LiveView:
         """Stop the thread, draw one last frame (from `final_status` if given) and restore the terminal."""
         if self._thread is None:
             return
-        self._stop.set()
+        self._final_status = final_status
+        self._stop.set()  # the thread draws the last frame itself, then ends
         self._thread.join(timeout=5.0)
         self._thread = None
-        try:
-            self._frame(final_status)
-        finally:
-            self._t_stop = self._clock()
-            if self._live is not None:
-                try:
-                    self._live.stop()
-                finally:
-                    self._live = None
-                    self._restore_log_streams()
+        self._t_stop = self._clock()
+        if self._live is not None:
+            try:
+                self._live.stop()
+            finally:
+                self._live = None
+                self._restore_log_streams()
 
     def __enter__(self) -> LiveView:
         return self.start()
@@ -150,6 +149,7 @@ class LiveView:
         while True:
             delay = next_t - self._clock()
             if self._stop.wait(max(0.0, delay)):
+                self._frame(self._final_status)
                 return
             self._frame(None)
             next_t += self.period_s
