@@ -14,6 +14,9 @@ GL_STAMP := $(VENV)/.gl-ok
 LEROBOT_VENV := .venv-lerobot
 LEROBOT_STAMP := $(LEROBOT_VENV)/.installed
 LEROBOT_TORCH ?= torch==2.14.1 torchvision==0.29.1
+# the 3D view check: its own venv (rerun-sdk and pyarrow are ~800 MB installed; not part of make test)
+VIZ_VENV := .venv-viz
+VIZ_STAMP := $(VIZ_VENV)/.installed
 # Device port for flash/deploy; empty means auto-detect by USB VID:PID.
 PORT ?=
 FIRMWARE ?=
@@ -21,7 +24,7 @@ PYTEST_ARGS ?=
 DEMO_ARGS ?=
 
 .PHONY: help setup lint demo test firmware-test firmware-build firmware-check deploy flash repl \
-        bench gen stl wiring clean test-lerobot
+        bench gen stl wiring clean test-lerobot test-viz
 
 help:
 	@echo "make demo           the whole rig on its twins: glove -> RH56 + haptics, FT300 -> forearm (no hardware)"
@@ -34,6 +37,7 @@ help:
 	@echo "make firmware-check FIRMWARE=....bin  show what a downloaded MicroPython image is (esptool image-info)"
 	@echo "make bench          benchmarks (prints figures; not part of make test)"
 	@echo "make test-lerobot   export a recorded dataset with LeRobot 0.4.4 and load it back (own venv, torch)"
+	@echo "make test-viz       the 3D view (Rerun): write a recording and read it back (own venv, rerun-sdk)"
 	@echo "make gen            regenerate protocol codecs from protocol/glove_protocol.json"
 	@echo "make stl            regenerate hardware/stl from the parametric CAD (installs the cad extra)"
 	@echo "make wiring         regenerate hardware/wiring.md from the firmware pin map"
@@ -124,6 +128,15 @@ $(LEROBOT_STAMP): host/pyproject.toml
 
 test-lerobot: $(LEROBOT_STAMP) $(GL_STAMP)
 	HF_HUB_OFFLINE=1 $(LEROBOT_VENV)/bin/python -m pytest -c tests/pytest.ini tests/lerobot_export/lerobot_export_check.py $(PYTEST_ARGS)
+
+$(VIZ_STAMP): host/pyproject.toml
+	$(PYTHON) -m venv $(VIZ_VENV)
+	$(VIZ_VENV)/bin/pip install --quiet --upgrade pip
+	$(VIZ_VENV)/bin/pip install --quiet -e 'host[dev,viz]'
+	@touch $@
+
+test-viz: $(VIZ_STAMP)
+	$(VIZ_VENV)/bin/python -m pytest -c tests/pytest.ini tests/viz/viz_rerun_check.py $(PYTEST_ARGS)
 
 gen: $(STAMP)
 	$(PY) protocol/generate.py
