@@ -328,3 +328,18 @@ def test_the_live_view_refuses_a_display_rate_out_of_range():
         LiveView(dict, print_hz=0.0)
     with pytest.raises(ValueError, match="mode"):
         LiveView(dict, mode="fancy")
+
+
+def test_the_runtimes_status_renders_with_its_own_fault_line_not_repeated():
+    """The shape runtime/runtime.py's Runtime.status() gives (extra keys, task None on the real rig)."""
+    st = copy.deepcopy(SAMPLE)
+    st.update(t_monotonic_s=123.4, task=None, twin=None, tracker={"source": "vive", "valid": True})
+    st["rig"] = {"name": "ur5e-rh56-ft300", "config": "configs/ur5e-rh56-ft300.toml", "twin": None}
+    st["paths"]["hand"].update(source="glove", sink="rh56", episodes=0, events=[])
+    st["wrench"].update(filtered=[0.2, -0.1, 3.0, 0.0, 0.0, 0.0], tare="saved", ft_rate_hz=100.0)
+    st["arm"].update(path_reason=None, engage_pending=False, driver_state="following", force_stop=False)
+    st["devices"]["ft300"].update(state="lost", message="FT300 on /dev/pts/6: gone; replug it")
+    st["faults"] = ["ft300: FT300 on /dev/pts/6: gone; replug it"]
+    out = _text(st)
+    assert "1 PROBLEM" in out and out.count("gone; replug it") == 2  # the banner once, the device row once
+    assert "configs/ur5e-rh56-ft300.toml" in out and "task" not in out.split("── arm")[1]

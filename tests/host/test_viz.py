@@ -180,8 +180,50 @@ def test_start_views_logs_plain_lines_with_no_tui_and_reports_what_it_cost():
     out = io.StringIO()
     args = _parser().parse_args(["--no-tui", "--print-hz", "50"])
     status = {"schema": SCHEMA, "t_s": 1.0, "paths": {"hand": {"rate_hz": 99.0}}}
-    views = start_views(args, lambda: status, out=out)
+    view = start_views(args, lambda: status, out=out)
     assert _wait(lambda: out.getvalue().count("\n") >= 3)
-    lines = views.stop(final_status=status)
-    assert out.getvalue().splitlines()[0] == "t=1.0s | hand 99.0Hz | ok"
-    assert len(lines) == 1 and lines[0].startswith("  view     plain: ") and "of one core" in lines[0]
+    view.update({**status, "t_s": 2.0})  # the runtime's newest status: the last frame
+    view.stop()
+    lines = out.getvalue().splitlines()
+    assert lines[0] == "t=1.0s | hand 99.0Hz | ok" and lines[-1] == "t=2.0s | hand 99.0Hz | ok"
+    cost = view.cost_lines()
+    assert len(cost) == 1 and cost[0].startswith("  view     plain: ") and "of one core" in cost[0]
+
+
+class _FakeRuntime:
+    """What run_teleop hands the view: a runtime with status() and, on the twin, world_state()."""
+
+    def __init__(self):
+        self.calls = 0
+
+    def status(self):
+        self.calls += 1
+        return {"schema": SCHEMA, "t_s": 0.5, "arm": {"q_rad": [0, -1.57, 1.57, -1.57, -1.57, 0]}}
+
+    def world_state(self):
+        return WORLD
+
+
+def test_the_teleop_view_seam_drives_the_dashboard_and_the_3d_view_from_the_runtime(tmp_path, monkeypatch):
+    import glovity.view.viz as viz_mod
+
+    sinks = []
+
+    class Sink(_Sink):
+        def __init__(self, config):
+            super().__init__()
+            sinks.append(self)
+
+    monkeypatch.setattr(viz_mod, "RerunSink", Sink)
+    out = io.StringIO()
+    args = _parser().parse_args(["--no-tui", "--print-hz", "50", "--viz", str(tmp_path / "run.rrd"), "--viz-hz", "50"])
+    from glovity.cli._live import teleop_view
+
+    view = teleop_view(args, out=out)
+    rt = _FakeRuntime()
+    view.start(rt)
+    assert _wait(lambda: rt.calls >= 4 and len(sinks[0].frames) >= 2)
+    view.stop()
+    assert "world/objects/page_0" in {r.path for r in sinks[0].frames[-1][1]}  # the twin's world, not FK
+    assert sinks[0].closed and "t=0.5s" in out.getvalue()
+    assert [line.split()[0] for line in view.cost_lines()] == ["view", "3D"]

@@ -1,12 +1,11 @@
-"""The operator-facing views of a long-running command (`glovity teleop`): flags and start/stop.
+"""The operator-facing views of a long-running command (`glovity teleop`): flags, and the view object.
 
-    add_view_flags(p)                                   # --print-hz, --no-tui, --viz [FILE.rrd]
-    views = start_views(args, runtime.status, world_fn=...)
-    try:
-        ...                                             # the runtime runs
-    finally:
-        for line in views.stop(final_status=runtime.status()):
-            print(line)                                 # what the views cost (CPU), for the summary
+    add_view_flags(p)                                   # --print-hz, --no-tui, --viz [FILE.rrd], --viz-hz
+    view = teleop_view(args)                            # a StatusView for runtime.teleop.run_teleop
+    res = run_teleop(opts, view=view)                   # view.start(runtime) ... view.stop()
+    summary += view.cost_lines()                        # what the views cost (CPU), for the summary
+
+    view = start_views(args, status_fn)                 # the same for a command with only a status function
 
 The dashboard runs when stdout is a terminal and `--no-tui` is not given, else a plain log line per
 period; `--viz` spawns a Rerun viewer, `--viz run.rrd` saves the recording to a file (extra `viz`).
@@ -17,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-from dataclasses import dataclass
 
 from glovity.cli import _args as A
 
@@ -51,56 +49,33 @@ def add_view_flags(p, print_hz: float = 4.0) -> None:
     )
 
 
-@dataclass
-class Views:
-    live: object = None
-    viz: object = None
+def teleop_view(args, out=None, console=None):
+    """The `StatusView` for `run_teleop` from the view flags: the dashboard on a terminal (plain lines with
+    --no-tui or when piped), and the 3D view with --viz."""
+    from glovity.view.live import TeleopView
 
-    def stop(self, final_status: dict | None = None) -> list[str]:
-        """Stop both views (the dashboard draws `final_status` last) and say what they cost."""
-        lines = []
-        if self.live is not None:
-            self.live.stop(final_status)
-            s = self.live.stats()
-            if s["mode"] != "off":
-                lines.append(
-                    f"  view     {s['mode']}: {s['frames']} frames, {s['cpu_s']:.2f} s CPU "
-                    f"({_pct(s['cpu_share_pct'])} of one core), {_ms(s['frame_cpu_ms_p50'])} per frame"
-                )
-        if self.viz is not None:
-            self.viz.stop()
-            s = self.viz.stats()
-            where = self.viz.config.save_path or "viewer"
-            lines.append(
-                f"  3D view  {s['frames']} frames to {where}, {s['cpu_s']:.2f} s CPU ({_pct(s['cpu_share_pct'])} of one core)"
-                + (f", {s['errors']} failed" if s["errors"] else "")
-            )
-        return lines
-
-
-def _pct(x) -> str:
-    return "-" if x is None else f"{x:.1f}%"
-
-
-def _ms(x) -> str:
-    return "-" if x is None else f"{x:.2f} ms"
-
-
-def start_views(args, status_fn, world_fn=None, out=None) -> Views:
-    """Start the dashboard (or plain log) and, with --viz, the 3D view; both read `status_fn()` only."""
-    from glovity.view.live import LiveView
-
-    views = Views()
-    views.live = LiveView(status_fn, args.print_hz, "plain" if args.no_tui else "auto", out or sys.stdout).start()
+    viz = None
     if args.viz:
-        from glovity.view.viz import VizConfig, VizView
+        from glovity.view.viz import VizConfig
 
-        cfg = VizConfig(
+        viz = VizConfig(
             spawn=args.viz == "spawn", save_path=None if args.viz == "spawn" else args.viz, rate_hz=args.viz_hz
         )
-        try:
-            views.viz = VizView(status_fn, cfg, world_fn=world_fn).start()
-        except BaseException:
-            views.live.stop()
-            raise
-    return views
+        viz.validate()
+    return TeleopView(args.print_hz, "plain" if args.no_tui else "auto", viz, out or sys.stdout, console)
+
+
+class _Runtime:
+    """What `TeleopView.start` needs of a runtime, for commands that have only a status function."""
+
+    def __init__(self, status_fn, world_fn=None) -> None:
+        self.status = status_fn
+        if world_fn is not None:
+            self.world_state = world_fn
+
+
+def start_views(args, status_fn, world_fn=None, out=None):
+    """Start the views on `status_fn()` (and `world_fn()`); returns the TeleopView (`stop()`, `cost_lines()`)."""
+    view = teleop_view(args, out)
+    view.start(_Runtime(status_fn, world_fn))
+    return view

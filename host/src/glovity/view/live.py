@@ -227,3 +227,74 @@ class LiveView:
             "frame_cpu_ms_p50": round(float(np.percentile(per, 50)) * 1e3, 3) if per.size else None,
             "frame_cpu_ms_p99": round(float(np.percentile(per, 99)) * 1e3, 3) if per.size else None,
         }
+
+
+class TeleopView:
+    """The runtime's `StatusView` seam (runtime/teleop.py: `start(runtime)`, `update(status)`, `stop()`)
+    for the dashboard, the plain log and, with a `VizConfig`, the 3D view.
+
+    `start(runtime)` starts the views on their own threads, reading `runtime.status()` at `print_hz` (and
+    the newest world snapshot, `runtime.world_state()`, when the runtime has one: the twin; else the 3D
+    view draws the arm from FK of the measured joints). `update(status)` only keeps the newest status
+    for the last frame: the runtime's loop never waits for a render. `stop()` draws the last frame and
+    keeps `cost_lines()` (what the views cost in CPU) for the summary.
+    """
+
+    def __init__(self, print_hz: float = 4.0, mode: str = "auto", viz=None, out=None, console=None) -> None:
+        self.print_hz = print_hz
+        self.mode = mode
+        self.viz_config = viz
+        self.out = out
+        self.console = console
+        self.live: LiveView | None = None
+        self.viz = None
+        self._last: dict | None = None
+
+    def start(self, runtime) -> None:
+        self.live = LiveView(runtime.status, self.print_hz, self.mode, self.out, self.console).start()
+        if self.viz_config is not None:
+            from glovity.view.viz import VizView
+
+            world_fn = getattr(runtime, "world_state", None)
+            try:
+                self.viz = VizView(runtime.status, self.viz_config, world_fn=world_fn if callable(world_fn) else None)
+                self.viz.start()
+            except BaseException:
+                self.viz = None
+                self.live.stop()
+                raise
+
+    def update(self, status: dict) -> None:
+        self._last = status
+
+    def stop(self) -> None:
+        if self.viz is not None:
+            self.viz.stop()
+        if self.live is not None:
+            self.live.stop(self._last)
+
+    def cost_lines(self) -> list[str]:
+        """One line per view: frames and the CPU it took (its thread's time), as a share of one core."""
+        lines = []
+        if self.live is not None and self.live.mode != "off":
+            s = self.live.stats()
+            lines.append(
+                f"  view     {s['mode']}: {s['frames']} frames, {s['cpu_s']:.2f} s CPU "
+                f"({_pct(s['cpu_share_pct'])} of one core), {_ms(s['frame_cpu_ms_p50'])} per frame"
+            )
+        if self.viz is not None:
+            s = self.viz.stats()
+            where = self.viz.config.save_path or "the viewer"
+            lines.append(
+                f"  3D view  {s['frames']} frames to {where}, {s['cpu_s']:.2f} s CPU ({_pct(s['cpu_share_pct'])} "
+                "of one core)" + (f", {s['errors']} failed" if s["errors"] else "")
+            )
+        return lines
+
+
+def _pct(x) -> str:
+    return "-" if x is None else f"{x:.1f}%"
+
+
+def _ms(x) -> str:
+    return "-" if x is None else f"{x:.2f} ms"

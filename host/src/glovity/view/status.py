@@ -223,14 +223,16 @@ def problems(view: dict) -> list[str]:
     """Everything an operator must not miss, one line each: devices stale/lost/faulted, paths in their safe
     state, the runtime's faults. Empty when all is well."""
     out = []
+    said = set()  # the runtime's own fault line for a device already listed ("ft300: <message>")
     for name, d in view.get("devices", {}).items():
         if d["state"] in BAD_STATES:
             where = f" on {d['port']}" if d["port"] else ""
             out.append(f"{name}{where} {d['state'].upper()}" + (f": {d['message']}" if d["message"] else ""))
+            said.add(f"{name}: {d['message']}")
     for name, p in view.get("paths", {}).items():
         if p["safe"]:
             out.append(f"{name} path in its SAFE state" + (f": {p['reason']}" if p["reason"] else ""))
     if view.get("arm", {}).get("force_stop"):
         out.append("arm FORCE STOP: re-engage the clutch after the contact is released")
-    out.extend(view.get("faults", []))
+    out.extend(f for f in view.get("faults", []) if f not in said)
     return list(dict.fromkeys(out))
