@@ -82,15 +82,23 @@ def test_doctor_passes_on_every_twin_and_names_what_answered(twins, ur, no_usb, 
 
 def test_doctor_takes_the_ports_from_a_rig_config_and_checks_it(twins, tmp_path, capsys):
     cfg = tmp_path / "rig.toml"
-    cfg.write_text(
-        f'[glove]\nport = "{twins["glove"].path}"\n\n[ft300]\nport = "{twins["ft300"].path}"\nstale_after_s = 0.05\n\n'
-        f'[rh56]\nport = "{twins["rh56"].path}"\nhand_id = 1\n'
-    )
+    # the runtime's section names: [hand] is the RH56
+    cfg.write_text(f'[glove]\nport = "{twins["glove"].path}"\n\n[hand]\nport = "{twins["rh56"].path}"\nhand_id = 1\n')
     rc, out, _ = _run(capsys, ["doctor", "--json", "--config", str(cfg)])
     report = json.loads(out)
     assert rc == 0, report
-    assert {c["role"] for c in report["checks"] if c["kind"] == "identity"} == {"glove", "ft300", "rh56"}
+    assert {c["role"] for c in report["checks"] if c["kind"] == "identity"} == {"glove", "rh56"}
     assert all(c["ok"] for c in report["checks"] if c["kind"] == "config")
+
+
+def test_config_ports_by_usb_id_serial_number_and_twin(tmp_path, no_usb):
+    cfg = tmp_path / "rig.toml"
+    cfg.write_text('[glove]\nport = "usb:303a:4001"\n\n[hand]\nport = "A12B3C"\n\n[forearm]\nport = "twin"\n')
+    report = run_doctor(DoctorOptions(config=str(cfg)))
+    found = {c.role: c for c in report.checks if c.kind == "found"}
+    assert not found["glove"].ok and "no port has USB id 303a:4001" in found["glove"].detail
+    assert not found["rh56"].ok and "no connected adapter has USB serial number A12B3C" in found["rh56"].detail
+    assert found["forearm"].ok and "on the twin" in found["forearm"].detail
 
 
 @pytest.mark.parametrize(
@@ -98,7 +106,7 @@ def test_doctor_takes_the_ports_from_a_rig_config_and_checks_it(twins, tmp_path,
     [
         ("[ft300]\nstale_after_s = 5.0\n", "ft300.stale_after_s: 5.0 is out of range (allowed: 0.015..0.5 s)"),
         ('[forearm]\ncolour = "red"\n', "unknown config field forearm.colour"),
-        ('[rh56]\nhand_id = "one"\n', "rh56.hand_id"),
+        ('[hand]\nhand_id = "one"\n', "hand.hand_id"),
         ("[glove\n", "is not valid TOML"),
     ],
 )

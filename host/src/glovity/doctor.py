@@ -190,6 +190,10 @@ def check_permissions(port: str, user: User, st: os.stat_result | None = None, r
 # -- the rig config ----------------------------------------------------------------------------------------
 
 
+# Rig config sections -> doctor's roles (the runtime's config calls the RH56 "hand").
+SECTION_ROLE = {"glove": "glove", "hand": "rh56", "rh56": "rh56", "ft300": "ft300", "forearm": "forearm", "arm": "arm"}
+
+
 def _config_classes() -> dict[str, type]:
     from glovity.devices.arm.driver import URDriverConfig
     from glovity.devices.forearm.bus import ForearmConfig
@@ -206,62 +210,98 @@ def _config_classes() -> dict[str, type]:
     }
 
 
+def _settings_of(obj) -> dict:
+    keys = ("baud", "servo_ids", "slave_id", "hand_id", "host")
+    return {k: getattr(obj, k) for k in keys if getattr(obj, k, None) is not None}
+
+
+def _with_runtime_loader(path: str) -> tuple[list[Check], dict[str, dict]] | None:
+    """The runtime's own rig config loader (runtime/rig_config.py), when this checkout has it: the config is
+    valid for doctor exactly when it is valid for `glovity teleop`."""
+    try:
+        from glovity.runtime.rig_config import load_rig_config
+    except ImportError:
+        return None
+    from glovity.errors import ConfigError
+
+    try:
+        cfg = load_rig_config(path)
+    except ConfigError as exc:
+        return [Check(f"config {path}", False, str(exc), f"edit {path} at the field named", None, "config")], {}
+    devices: dict[str, dict] = {}
+    for section, role in SECTION_ROLE.items():
+        sec = getattr(cfg, section, None)
+        if sec is None or role in devices:
+            continue
+        settings = _settings_of(getattr(sec, "config", None))
+        spec = getattr(sec, "port", None)
+        settings["port"] = (
+            None if spec is None or spec.kind == "auto" else ("twin" if spec.kind == "twin" else spec.value)
+        )
+        if role == "arm" and settings["port"] == "twin":
+            settings["host"] = "twin"
+        devices[role] = settings
+    summary = cfg.summary() if hasattr(cfg, "summary") else "valid"
+    return [Check(f"config {path}", True, f"valid ({summary})", None, None, "config")], devices
+
+
 def check_config(path: str) -> tuple[list[Check], dict[str, dict]]:
-    """Each device section of the rig config through its driver's config dataclass (unknown keys, types,
-    ranges: the error names the dotted field and the allowed values). Returns the checks and, per device
-    present, its settings (port, hand_id, baud, host, ...)."""
+    """The rig config's validity and, per device present, its settings (port, hand_id, baud, host, ...).
+
+    With the runtime's loader (runtime/rig_config.py) the whole file is checked as `glovity teleop` reads
+    it; without it each device section goes through its driver's config dataclass (unknown keys, types,
+    ranges: the error names the dotted field and the allowed values)."""
     from glovity import config as cfg
     from glovity.errors import ConfigError
 
+    got = _with_runtime_loader(path)
+    if got is not None:
+        return got
     checks: list[Check] = []
     try:
         data = cfg.load_file(path)
     except ConfigError as exc:
         return [Check(f"config {path}", False, str(exc), "fix the file (TOML)", None, "config")], {}
-    sections = data.get("devices") if isinstance(data.get("devices"), dict) else data
     classes = _config_classes()
     devices: dict[str, dict] = {}
-    for role, cls in classes.items():
-        sec = sections.get(role)
-        if sec is None:
+    for section, role in SECTION_ROLE.items():
+        sec = data.get(section)
+        if sec is None or role in devices:
             continue
-        where = f"devices.{role}" if sections is not data else role
         if not isinstance(sec, dict):
             checks.append(
                 Check(
-                    f"config [{where}]",
+                    f"config [{section}]",
                     False,
                     f"expected a table, got {sec!r}",
-                    f"write [{where}] as a table",
+                    f"write [{section}] as a table",
                     role,
                     "config",
                 )
             )
             continue
-        settings = dict(sec)
+        settings = {k: v for k, v in sec.items() if not isinstance(v, dict)}  # sub-tables are the paths' settings
+        port = settings.pop("port", None)
         try:
-            cfg.from_mapping(cls, settings, where)
+            obj = cfg.from_mapping(classes[role], settings, section)
+            if port is not None and (not isinstance(port, str) or not port.strip()):
+                raise ConfigError(
+                    f'{section}.port: {port!r} is not a port (a path, "usb:VID:PID", a USB serial number, "twin")'
+                )
         except ConfigError as exc:
             checks.append(
-                Check(
-                    f"config [{where}]",
-                    False,
-                    str(exc),
-                    f"edit {path}: {where} (see `glovity doctor --help`)",
-                    role,
-                    "config",
-                )
+                Check(f"config [{section}]", False, str(exc), f"edit {path}: the field named", role, "config")
             )
             continue
-        devices[role] = settings
-        checks.append(Check(f"config [{where}]", True, "valid", None, role, "config"))
+        devices[role] = {**_settings_of(obj), "port": port}
+        checks.append(Check(f"config [{section}]", True, "valid", None, role, "config"))
     if not devices and not checks:
         checks.append(
             Check(
                 f"config {path}",
                 False,
                 f"names no device (sections: {', '.join(sorted(data)) or 'none'})",
-                "add a section per device present: [glove], [forearm], [ft300], [rh56], [arm]",
+                "add a section per device present: [glove], [forearm], [ft300], [hand], [arm]",
                 None,
                 "config",
             )
@@ -283,11 +323,40 @@ def _latency_limit(role: str) -> int | None:
     }.get(role)
 
 
+def _from_spec(role: str, spec: str) -> tuple[str | None, str]:
+    """A config's port value -> a device path: "usb:VID:PID" (the one port with that id), a USB serial
+    number, or a path. Returns (path or None, how it was found or why not)."""
+    import re
+
+    from serial.tools import list_ports
+
+    ports = list(list_ports.comports())
+    m = re.match(r"^usb:([0-9a-fA-F]{4}):([0-9a-fA-F]{4})$", spec)
+    if m:
+        vid, pid = int(m.group(1), 16), int(m.group(2), 16)
+        found = [p.device for p in ports if p.vid == vid and p.pid == pid]
+        if len(found) == 1:
+            return found[0], f"by USB id {spec}"
+        why = "no port has" if not found else f"{len(found)} ports ({', '.join(found)}) have"
+        return None, f"{why} USB id {spec[4:]}"
+    if spec.startswith(("/", "./", "../")) or "://" in spec:
+        return spec, "given"
+    found = [p.device for p in ports if p.serial_number == spec]
+    if found:
+        return found[0], f"by USB serial number {spec}"
+    return None, f"no connected adapter has USB serial number {spec}"
+
+
 def _resolve(role: str, explicit: str | None) -> tuple[str | None, Check]:
     from glovity.devices import usb
     from glovity.errors import DeviceNotFound
 
     ids = usb.role_ids()[role]
+    if explicit is not None and not explicit.startswith(("/", "./", "../")):
+        path, how = _from_spec(role, explicit)
+        if path is None:
+            return None, Check(f"{role}: found", False, how, _not_found_fix(role), role, "found")
+        return path, Check(f"{role} {path}: found", True, f"port {how}", None, role, "found")
     try:
         port = usb.resolve_port(role, explicit, ids, ROLE_DEVICE[role])
     except DeviceNotFound as exc:
@@ -323,6 +392,18 @@ def check_device(role: str, port: str | None, opts: DoctorOptions, settings: dic
     from glovity.devices.ports import lock_holders
 
     out: list[Check] = []
+    if port == "twin":
+        return [
+            Check(
+                f"{role}: found",
+                True,
+                "on the twin (`glovity teleop` starts `glovity twin world`); to check the twin's device, run "
+                "doctor with its port (the twin's start-up line names it)",
+                None,
+                role,
+                "found",
+            )
+        ]
     port, found = _resolve(role, port)
     out.append(found)
     if port is None:
@@ -415,6 +496,9 @@ def run_doctor(opts: DoctorOptions) -> DoctorReport:
             port = settings[role].get("port")
             roles[role] = port if isinstance(port, str) and port else None
     arm_host = opts.arm_host or (settings.get("arm") or {}).get("host")
+    if arm_host == "twin":
+        checks.append(Check("arm: found", True, "on the twin (`glovity teleop` starts it)", None, "arm", "found"))
+        arm_host = None
     if not roles and not opts.config and not opts.ports and not opts.arm_host:
         # nothing named: every role whose adapter is connected (by saved role, else by USB id)
         for r in inventory:
