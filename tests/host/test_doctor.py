@@ -77,7 +77,7 @@ def test_doctor_passes_on_every_twin_and_names_what_answered(twins, ur, no_usb, 
         assert _by_kind(report, role, "permissions")["ok"] and _by_kind(report, role, "free")["ok"]
     # the text form: the port list first (glovity ports'), then one line per check
     rc, out, _ = _run(capsys, argv[:1] + argv[2:])
-    assert rc == 0 and "no serial ports found" in out and out.rstrip().endswith("all checks passed")
+    assert rc == 0 and "no serial ports found" in out and out.rstrip().endswith("all checks passed"), out
 
 
 def test_doctor_takes_the_ports_from_a_rig_config_and_checks_it(twins, tmp_path, capsys):
@@ -93,7 +93,11 @@ def test_doctor_takes_the_ports_from_a_rig_config_and_checks_it(twins, tmp_path,
 
 def test_config_ports_by_usb_id_serial_number_and_twin(tmp_path, no_usb):
     cfg = tmp_path / "rig.toml"
-    cfg.write_text('[glove]\nport = "usb:303a:4001"\n\n[hand]\nport = "A12B3C"\n\n[forearm]\nport = "twin"\n')
+    # valid for the runtime's loader too: the twin ports need [twin], and each device a path that uses it
+    cfg.write_text(
+        '[twin]\nkind = "world"\noperator = "none"\n\n[glove]\nport = "usb:303a:4001"\n\n[hand]\nport = "A12B3C"\n\n'
+        '[ft300]\nport = "twin"\n\n[forearm]\nport = "twin"\n'
+    )
     report = run_doctor(DoctorOptions(config=str(cfg)))
     found = {c.role: c for c in report.checks if c.kind == "found"}
     assert not found["glove"].ok and "no port has USB id 303a:4001" in found["glove"].detail

@@ -505,7 +505,7 @@ def run_doctor(opts: DoctorOptions) -> DoctorReport:
             for role in [r["role"]] if r["role"] else r["candidate_roles"]:
                 if role and role not in roles:
                     roles[role] = None
-    if not roles and not arm_host:
+    if not roles and not arm_host and not opts.config:
         checks.append(
             Check(
                 "devices",

@@ -167,7 +167,14 @@ def identify_glove(port: str, timeout_s: float = 1.0) -> Identity:
 # -- FT300 ----------------------------------------------------------------------------------------------
 
 
-def identify_ft300(port: str, slave_id: int = 9, baud: int = 19200, reply_timeout_s: float = 0.25) -> Identity:
+# Identification is not on a control path: a reply may come late (a loaded host, a twin in another
+# process) and still be an answer, so the probes wait longer and ask again before saying "no reply".
+ATTEMPTS = 3
+
+
+def identify_ft300(
+    port: str, slave_id: int = 9, baud: int = 19200, reply_timeout_s: float = 0.5, attempts: int = ATTEMPTS
+) -> Identity:
     """A running stream identifies the FT300 (left running: stopping it would be a write); else Modbus reads."""
     from glovity.devices.ft300 import codec
 
@@ -200,7 +207,7 @@ def identify_ft300(port: str, slave_id: int = 9, baud: int = 19200, reply_timeou
 
         def read(address: int, count: int) -> list[int]:
             req = codec.read_holding_request(address, count, slave_id)
-            for _ in range(2):
+            for _ in range(attempts):
                 ser.reset_input_buffer()
                 ser.write(req)
                 buf = bytearray()
@@ -250,7 +257,13 @@ def identify_ft300(port: str, slave_id: int = 9, baud: int = 19200, reply_timeou
 # -- forearm (XL330 on dynamixel-sdk) -------------------------------------------------------------------
 
 
-def identify_forearm(port: str, baud: int = 1_000_000, servo_ids=(1, 2, 3, 4)) -> Identity:
+def identify_forearm(
+    port: str,
+    baud: int = 1_000_000,
+    servo_ids=(1, 2, 3, 4),
+    attempts: int = ATTEMPTS,
+    reply_floor_ms: float | None = 200.0,
+) -> Identity:
     """Protocol 2.0 PING of each servo, then its firmware version and hardware error bits."""
     import dynamixel_sdk as sdk
 
@@ -258,7 +271,7 @@ def identify_forearm(port: str, baud: int = 1_000_000, servo_ids=(1, 2, 3, 4)) -
     from glovity.devices.forearm.bus import open_port_handler
 
     try:
-        _, ph = open_port_handler(sdk, port, None, "forearm (U2D2)")
+        _, ph = open_port_handler(sdk, port, reply_floor_ms, "forearm (U2D2)")
     except (DeviceBusy, DeviceNotFound) as exc:
         return _open_failed("forearm", port, exc)
     found: dict[int, dict] = {}
@@ -267,12 +280,20 @@ def identify_forearm(port: str, baud: int = 1_000_000, servo_ids=(1, 2, 3, 4)) -
         if not ph.setBaudRate(baud):
             return Identity("forearm", port, False, problem=f"{port} refused {baud} bps", fix=_open_fix(port))
         pk = sdk.PacketHandler(2.0)
+
+        def ask(fn, *a):
+            for _ in range(attempts):
+                value, res, _ = fn(ph, *a)
+                if res == sdk.COMM_SUCCESS:
+                    break
+            return value, res
+
         for sid in servo_ids:
-            model, res, _ = pk.ping(ph, sid)
+            model, res = ask(pk.ping, sid)
             if res != sdk.COMM_SUCCESS:
                 continue
-            fw, res_fw, _ = pk.read1ByteTxRx(ph, sid, ADDR_FIRMWARE_VERSION)
-            bits, res_hw, _ = pk.read1ByteTxRx(ph, sid, xl330.ADDR_HARDWARE_ERROR_STATUS)
+            fw, res_fw = ask(pk.read1ByteTxRx, sid, ADDR_FIRMWARE_VERSION)
+            bits, res_hw = ask(pk.read1ByteTxRx, sid, xl330.ADDR_HARDWARE_ERROR_STATUS)
             found[sid] = {
                 "model": model,
                 "firmware": fw if res_fw == sdk.COMM_SUCCESS else None,
@@ -325,12 +346,14 @@ def identify_forearm(port: str, baud: int = 1_000_000, servo_ids=(1, 2, 3, 4)) -
 # -- RH56 -------------------------------------------------------------------------------------------------
 
 
-def identify_rh56(port: str, hand_id: int = 1, baud: int = 115200) -> Identity:
+def identify_rh56(
+    port: str, hand_id: int = 1, baud: int = 115200, attempts: int = ATTEMPTS, timeout_s: float = 0.25
+) -> Identity:
     """READ of ERROR and TEMP on the hand's id (RH56.connect() itself only reads)."""
     from glovity.devices.rh56 import codec as c
     from glovity.devices.rh56.driver import RH56, RH56Config, RH56Error
 
-    hand = RH56(RH56Config(port=port, hand_id=hand_id, baud=baud))
+    hand = RH56(RH56Config(port=port, hand_id=hand_id, baud=baud, timeout_s=timeout_s, retries=attempts - 1))
     try:
         hand.connect()
         errors = hand.read_error()
@@ -386,7 +409,16 @@ def identify_arm(host: str, timeout_s: float = 1.0, dashboard_port: int = 29999,
     details: dict = {}
     try:
         f = sock.makefile("rwb", buffering=0)
-        greeting = f.readline().decode(errors="replace").strip()
+        try:
+            greeting = f.readline().decode(errors="replace").strip()
+        except OSError as exc:
+            return Identity(
+                "arm",
+                host,
+                False,
+                problem=f"{where} accepts a connection but sends no dashboard greeting ({exc})",
+                fix="check the address: a UR controller greets at once on 29999 (pendant: Settings > System > Network)",
+            )
         details["greeting"] = greeting
         for key, cmd in (
             ("software", "PolyscopeVersion"),
@@ -447,17 +479,25 @@ def identify(role: str, port: str, **kwargs) -> Identity:
     return PROBES[role](port, **kwargs)
 
 
+# One quick try per device when several could be on a port (a wrong guess costs little); the full,
+# patient identification when only one can be, and again for all when no quick try got an answer.
+QUICK = {
+    "ft300": {"attempts": 1, "reply_timeout_s": 0.15},
+    "glove": {"timeout_s": 0.5},
+    "forearm": {"attempts": 1, "reply_floor_ms": None},
+    "rh56": {"attempts": 1, "timeout_s": 0.1},
+}
+
+
 def probe_port(port: str, roles=None) -> Identity | None:
-    """Try each role's read-only identification on `port` in turn (passive ones first: the FT300 listens
-    before it sends, the glove answers PING at any baud); the first that answers, or a port that is held,
-    ends the search. None when nothing answered."""
+    """Try each role's read-only identification on `port` in turn (the FT300 first: it only listens unless
+    the line is quiet); the first that answers, or a port that is held, ends the search. None when
+    nothing answered."""
     order = [r for r in ("ft300", "glove", "forearm", "rh56") if roles is None or r in roles]
-    last = None
-    for role in order:
-        ident = identify(role, port)
-        if ident.answered:
-            return ident
-        if ident.details.get("holders") is not None or "in use by" in (ident.problem or ""):
-            return ident
-        last = ident
-    return None if last is None or not last.answered else last
+    passes = [False] if len(order) == 1 else [True, False]
+    for quick in passes:
+        for role in order:
+            ident = identify(role, port, **(QUICK[role] if quick else {}))
+            if ident.answered or ident.details.get("holders") is not None:
+                return ident
+    return None
