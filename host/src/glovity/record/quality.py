@@ -115,6 +115,7 @@ def assess(
     table_rate_hz: float,
     cfg: QualityConfig,
     success: bool | None = None,
+    failure: str | None = None,
 ) -> dict:
     """All gates for one episode: {"streams": {...}, "contact": {...}, "success", "flags": [...], "ok"}."""
     flags: list[dict] = []
@@ -172,5 +173,13 @@ def assess(
                 f"contact force never exceeded {cfg.contact_threshold_n:g} N (max {contact['max_force_n']:.2f} N)",
             )
     if success is False:
-        _flag(flags, "unsuccessful", None, "the success detector reported failure")
-    return {"streams": reports, "contact": contact, "success": success, "flags": flags, "ok": not flags}
+        why = f": {failure}" if failure else ""
+        _flag(flags, "unsuccessful", None, f"the success detector reported failure{why}")
+    return {
+        "streams": reports,
+        "contact": contact,
+        "success": success,
+        "failure": failure,
+        "flags": flags,
+        "ok": not flags,
+    }

@@ -325,9 +325,16 @@ class Recorder:
             ep.t_start_s = time.monotonic()
 
     def save_episode(
-        self, success: bool | None = None, meta: dict | None = None, progress: Callable[[int, int], None] | None = None
+        self,
+        success: bool | None = None,
+        meta: dict | None = None,
+        progress: Callable[[int, int], None] | None = None,
+        failure: str | None = None,
     ) -> EpisodeReport:
         """End the episode now, store it (blocks the caller, not the device threads) and return its report.
+
+        `success`: the world's success detector (None: no detector); `failure`: its failure type (slipped,
+        excessive force stop, ...), kept in the episode's meta and in the `unsuccessful` flag's detail.
 
         `progress(done, total)` is called (on the writer thread) while camera frames are copied into
         the table, for a live counter on long episodes.
@@ -340,7 +347,10 @@ class Recorder:
             self._active = False
             try:
                 self._writer.progress = progress
-                report: EpisodeReport = self._call("save", success=success, meta=meta or {})
+                meta = dict(meta or {})
+                if failure is not None:
+                    meta["failure"] = failure
+                report: EpisodeReport = self._call("save", success=success, meta=meta)
             finally:
                 self._writer.progress = None
                 self._ep = None
@@ -558,7 +568,8 @@ class Recorder:
     def _commit(self, path: Path, man: dict, native: dict, success: bool | None) -> EpisodeReport:
         cfg = self.config
         t0, t1 = man["t_start_s"], man["t_end_s"]
-        quality = assess(native, t0, t1, cfg.table_rate_hz, cfg.quality, success)
+        failure = (man.get("meta") or {}).get("failure")
+        quality = assess(native, t0, t1, cfg.table_rate_hz, cfg.quality, success, failure=failure)
         if man.get("recovered"):
             quality["flags"].append(
                 {"code": "recovered", "stream": None, "detail": "rebuilt after a crash; the end may be missing"}

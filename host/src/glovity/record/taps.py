@@ -11,6 +11,7 @@ the twins today. Each returns a `Tap` whose `remove()` detaches it.
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -136,10 +137,60 @@ def _ft_limits(ft) -> tuple[float, float]:
     return (getattr(cfg, "saturation_force_n", 300.0), getattr(cfg, "saturation_torque_nm", 30.0))
 
 
+def arm_values(st) -> tuple | None:
+    """ArmStatus -> the arm stream's fields (None until the arm reports joints and the TCP)."""
+    if st.q_rad is None or st.tcp_pose is None:
+        return None
+    return (*np.asarray(st.q_rad, dtype=float), *np.asarray(st.tcp_pose, dtype=float))
+
+
+def arm_cmd_values(cmd) -> tuple:
+    """paths.arm.ArmCommand -> the arm_cmd stream's fields (TCP target, then the joint target)."""
+    return (*np.asarray(cmd.tcp_pose, dtype=float), *np.asarray(cmd.q_rad, dtype=float))
+
+
+def tap_arm(rec: Recorder, teleop, driver, rate_hz: float = 100.0, cmd_rate_hz: float = 100.0) -> Tap:
+    """The UR5e's measured joints and TCP pose (every status the servo process relays, stamped with its
+    own `t_s`), and the arm path's targets: after the path ran on a pose (a tracker listener added after
+    the path's own, so on the same thread right after `set_target_q`), the command it sent when moving."""
+    arm = rec.stream("arm", S.arm(rate_hz))
+    cmd = rec.stream("arm_cmd", S.arm_cmd(cmd_rate_hz))
+    last_t = [None]
+
+    def on_status(st):
+        v = arm_values(st)
+        if v is not None and st.t_s != last_t[0]:
+            last_t[0] = st.t_s
+            arm.append(float(st.t_s), v)
+
+    def on_pose(_sample):
+        c = teleop.last_command
+        if c is not None and c.moving and not teleop.safety.safe:
+            cmd.append(time.monotonic(), arm_cmd_values(c))
+
+    driver.add_status_listener(on_status)
+    teleop.tracker.add_listener(on_pose)
+    return Tap(
+        {"arm": arm, "arm_cmd": cmd},
+        [lambda: driver.remove_status_listener(on_status), lambda: teleop.tracker.remove_listener(on_pose)],
+    )
+
+
 def tap_rig(rec: Recorder, rig) -> Tap:
-    """Every stream of the teleop runtime's hand and wrench paths (`runtime.runtime.Runtime`: its `glove`,
-    `hand_path`, `wrench_path`, `loop_hz`): glove -> hand with haptics, FT300 -> forearm."""
-    tap = tap_glove(rec, rig.glove, float(getattr(rig, "loop_hz", 100)))
-    tap.merge(tap_hand_path(rec, rig.hand_path, float(getattr(rig, "loop_hz", 100))))
-    tap.merge(tap_wrench_path(rec, rig.wrench_path))
+    """Every stream of the teleop runtime (`runtime.runtime.Runtime`) that the rig runs: the glove, the hand
+    path (hand_cmd, erm_cmd, hand), the wrench path (ft, forearm_cmd), the tracker and the arm (arm,
+    arm_cmd). Call it on a started runtime (the arm's command tap must come after the path's listener)."""
+    loop_hz = float(getattr(rig, "loop_hz", 100))
+    tap = Tap()
+    if getattr(rig, "glove", None) is not None:
+        tap.merge(tap_glove(rec, rig.glove, loop_hz))
+    if getattr(rig, "hand_path", None) is not None:
+        tap.merge(tap_hand_path(rec, rig.hand_path, loop_hz))
+    if getattr(rig, "wrench_path", None) is not None:
+        tap.merge(tap_wrench_path(rec, rig.wrench_path))
+    tracker = getattr(rig, "tracker", None)
+    if tracker is not None:
+        tap.merge(tap_pose(rec, tracker, 100.0))
+    if getattr(rig, "arm_teleop", None) is not None:
+        tap.merge(tap_arm(rec, rig.arm_teleop, rig.arm))
     return tap

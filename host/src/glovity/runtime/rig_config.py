@@ -31,7 +31,7 @@ from typing import Literal
 from glovity.config import bounded, check_fields, from_mapping, load_file, short_repr
 from glovity.errors import ConfigError
 
-SECTIONS = ("rig", "twin", "glove", "hand", "ft300", "forearm", "wrench", "arm", "tracker")
+SECTIONS = ("rig", "twin", "glove", "hand", "ft300", "forearm", "wrench", "arm", "tracker", "record")
 PATHS = ("hand", "haptics", "wrench", "arm")
 # the devices each path needs (config sections)
 PATH_DEVICES = {
@@ -197,6 +197,27 @@ class TrackerSection:
 
 
 @dataclass
+class RecordSection:
+    """`glovity record`: the resampled table (`table_steps` in `table_s`: the paper's 150 steps in 13 s), the
+    task's contact threshold (the `no_contact` gate) and the default episode length."""
+
+    table_steps: int = bounded(150, 2, 1_000_000)
+    table_s: float = bounded(13.0, 0.1, 86400.0, "s")
+    episode_s: float = bounded(13.0, 0.5, 86400.0, "s")
+    contact_threshold_n: float = bounded(2.0, 0.0, 1000.0, "N")
+
+    def validate(self) -> None:
+        check_fields(self)
+        rate = self.table_steps / self.table_s
+        if not 0.1 <= rate <= 1000.0:
+            raise ConfigError(f"table_steps: {self.table_steps} in {self.table_s} s is {rate:g} Hz (allowed: 0.1..1000 Hz)")
+
+    @property
+    def table_rate_hz(self) -> float:
+        return self.table_steps / self.table_s
+
+
+@dataclass
 class DeviceSection:
     """A device section: its port, its driver's config, and the sub-tables/extras it takes."""
 
@@ -219,6 +240,7 @@ class RigConfig:
         None  # config: URDriverConfig ("twin" host: port.kind twin); extras (ArmPathConfig, ArmExtras)
     )
     tracker: TrackerSection | None = None
+    record: RecordSection = field(default_factory=RecordSection)  # `glovity record` only
     paths: tuple[str, ...] = ()
 
     def devices(self) -> list[str]:
@@ -345,6 +367,11 @@ def rig_config_from_mapping(data: dict, source: str = "") -> RigConfig:
         cfg.arm = DeviceSection(PortSpec("twin" if twin_host else "path", host), main, (apath, extras))
     if "tracker" in data:
         cfg.tracker = _build(TrackerSection, data["tracker"], "tracker")
+    if "record" in data:
+        rec = data["record"]
+        if not isinstance(rec, dict):
+            raise ConfigError(f"record: expected a table ([record]), got {short_repr(rec)}")
+        cfg.record = _build(RecordSection, rec, "record")
     _check_twin_ports(cfg)
     cfg.paths = _decide_paths(cfg)
     return cfg

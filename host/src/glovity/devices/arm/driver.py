@@ -189,6 +189,15 @@ class URDriver:
         self.left_safe: bool | None = None
         self.left_safe_detail = ""
         self.health = Health(self.device, self.config.host)
+        self._status_listeners: list = []  # fn(ArmStatus) on the supervisor thread (the recorder's arm stream)
+
+    def add_status_listener(self, fn) -> None:
+        """fn(ArmStatus) for every status the servo process relays (about 100 Hz); keep it short."""
+        self._status_listeners.append(fn)
+
+    def remove_status_listener(self, fn) -> None:
+        if fn in self._status_listeners:
+            self._status_listeners.remove(fn)
 
     # -- lifecycle ---------------------------------------------------------------------
     def connect(self, timeout_s: float = 20.0) -> URDriver:
@@ -330,6 +339,11 @@ class URDriver:
             self._status = st
             self._changed.notify_all()
         self._report_health(st)
+        for fn in list(self._status_listeners):
+            try:
+                fn(st)
+            except Exception:  # noqa: BLE001 - an observer never stops the supervisor
+                log.exception("UR5e status listener failed")
 
     def _report_health(self, st: ArmStatus) -> None:
         """The shared fault model (devices.health): OK while the link works, LOST, FAULT for the
