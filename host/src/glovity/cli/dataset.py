@@ -56,6 +56,28 @@ def register(cli) -> None:
 
     p = cli.add(
         "dataset",
+        "replay",
+        help="send an episode's recorded commands to the twin (or, confirmed, to the real rig)",
+        description="Replay one episode's commands at their recorded times: hand angles, arm targets (through\n"
+        "the arm path's limits and ramp from where the arm is, with the FT300 force stop), forearm servo\n"
+        "commands (clamped to the safe range), ERM levels. Default: the world twin (configs/sim.toml, no\n"
+        "scripted operator). A config without [twin] is the real rig: it needs --confirm-real-rig.\n"
+        "At the end every device is made safe and read back, and the summary says what was sent.",
+        epilog=INFO_EPILOG,
+    )
+    p.add_argument("dir", metavar="DIR", type=A.PORT, help="dataset directory")
+    p.add_argument(
+        "episode", metavar="EPISODE", type=A.integer(0, 10**9), help="episode index (see `glovity dataset info`)"
+    )
+    p.add_argument("--config", type=A.existing_file, default=None, help="rig config, TOML (default: configs/sim.toml)")
+    p.add_argument(
+        "--confirm-real-rig", action="store_true", help="allow a config without [twin]: move the real devices"
+    )
+    p.add_argument("--speed", type=A.number(0.1, 4.0), default=1.0, help="replay speed factor, 0.1..4 (default 1)")
+    p.set_defaults(func=_replay)
+
+    p = cli.add(
+        "dataset",
         "export",
         help="convert a dataset to LeRobot v3.0 with LeRobot's own writer (extra `lerobot`)",
         description="Write every episode with LeRobotDataset.create / add_frame / save_episode / finalize.\n"
@@ -157,6 +179,19 @@ def _plot(args) -> int:
     plot_episode(ds, args.episode, out)
     print(out)
     return 0
+
+
+def _replay(args) -> int:
+    from glovity.record.replay import replay_episode
+
+    _open(args.dir)
+    res = replay_episode(
+        args.dir, args.episode, config=args.config, confirm_real_rig=args.confirm_real_rig, speed=args.speed
+    )
+    print("\n".join(res.lines), flush=True)
+    for p in res.problems:
+        print(f"glovity: error: {p}", file=sys.stderr)
+    return res.exit_code
 
 
 def _export(args) -> int:

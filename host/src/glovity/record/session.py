@@ -449,11 +449,7 @@ def run_record(opts: RecordOptions, view=None, keys: Keys | None = None, out=Non
                     break
                 session.start_episode()
                 _say(out, f"episode {session.recorder.episodes_saved}: recording {session.target_s:g} s")
-            if (
-                todo is not None
-                and session.state == "recording"
-                and session.elapsed_s() >= (session.target_s or 0.0)
-            ):
+            if todo is not None and session.state == "recording" and session.elapsed_s() >= (session.target_s or 0.0):
                 _save_and_report(session, out)
             if session.state == "recording":
                 counter.update(int(session.elapsed_s() or 0), None, _counter_extra(session))
@@ -495,8 +491,7 @@ def run_record(opts: RecordOptions, view=None, keys: Keys | None = None, out=Non
     lines = summary_lines(st, report, peaks.d, session.runtime, problems)
     lines.insert(
         -1,
-        f"  record   {session.saved} saved ({len(flagged)} flagged), {session.discarded} discarded, to "
-        f"{opts.out_dir}",
+        f"  record   {session.saved} saved ({len(flagged)} flagged), {session.discarded} discarded, to {opts.out_dir}",
     )
     return RecordResult(code, lines, list(session.reports), problems, interrupted, st)
 

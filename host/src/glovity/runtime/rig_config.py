@@ -210,7 +210,9 @@ class RecordSection:
         check_fields(self)
         rate = self.table_steps / self.table_s
         if not 0.1 <= rate <= 1000.0:
-            raise ConfigError(f"table_steps: {self.table_steps} in {self.table_s} s is {rate:g} Hz (allowed: 0.1..1000 Hz)")
+            raise ConfigError(
+                f"table_steps: {self.table_steps} in {self.table_s} s is {rate:g} Hz (allowed: 0.1..1000 Hz)"
+            )
 
     @property
     def table_rate_hz(self) -> float:
