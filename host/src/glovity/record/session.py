@@ -168,7 +168,9 @@ class RecordSession:
                 reply = self.control.operator("start", seed=self._run_seed)
                 if not reply.get("ok"):
                     raise RuntimeError(f"world twin: the operator run did not start: {reply.get('error')}")
+                engaged = self._wait_engaged(self.ENGAGE_TIMEOUT_S)
                 info.update(
+                    arm_engaged_at_start=engaged,
                     operator_seed=self._run_seed,
                     feedback=reply.get("feedback"),
                     world_seed=self.config.twin.seed,
@@ -179,6 +181,23 @@ class RecordSession:
             self.t_episode_s = now()
             self.state = "recording"
             return self.recorder.episodes_saved
+
+    # the episode starts when the operator has taken the arm (its clutch in), so the arm's command stream
+    # runs from the first sample; a run that does not engage within this is recorded anyway (meta says so)
+    ENGAGE_TIMEOUT_S = 10.0
+
+    def _wait_engaged(self, timeout_s: float) -> bool | None:
+        at = self.runtime.arm_teleop
+        if at is None:
+            return None
+        t_end = now() + timeout_s
+        ev = threading.Event()
+        while now() < t_end:
+            if at.path.state == "engaged":
+                return True
+            ev.wait(0.01)
+        log.warning("the operator's run did not engage the arm within %.0f s; recording anyway", timeout_s)
+        return False
 
     def elapsed_s(self) -> float | None:
         return None if self.t_episode_s is None or self.state == "idle" else now() - self.t_episode_s

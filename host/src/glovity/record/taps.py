@@ -93,7 +93,8 @@ def tap_pose(rec: Recorder, source, rate_hz: float = 90.0) -> Tap:
 def tap_hand_path(rec: Recorder, path, glove_rate_hz: float = 100.0) -> Tap:
     """Hand commands (one per glove frame), ERM duty sent, and the RH56 angles and forces read."""
     cmd = rec.stream("hand_cmd", S.hand_cmd(glove_rate_hz))
-    erm = rec.stream("erm_cmd", S.erm_cmd(path.config.haptics_rate_hz))
+    # the haptics path sends once per FORCE_ACT read (its watchdog at haptics_rate_hz only turns them off)
+    erm = rec.stream("erm_cmd", S.erm_cmd(_force_read_hz(path.bus)))
     hand = rec.stream("hand", S.hand(_force_read_hz(path.bus)))
     undo = [
         _chain(path, "on_command", lambda t, a: cmd.append(t, a)),
