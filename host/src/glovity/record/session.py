@@ -23,6 +23,7 @@ the previous run left it (a flipped page stays flipped); the episode's meta says
 from __future__ import annotations
 
 import dataclasses
+import json
 import logging
 import sys
 import threading
@@ -459,6 +460,9 @@ def run_record(opts: RecordOptions, view=None, keys: Keys | None = None, out=Non
         _say(out, f"recording to {opts.out_dir}: streams {', '.join(session.streams)}")
         if not session.cameras:
             _say(out, "recording without a camera: the rig config names no camera source")
+        chans = (session.runtime.twin_info or {}).get("channels")
+        if chans:
+            _say(out, f"world twin channels: {json.dumps(chans)}")
         if keys is not None:
             _say(out, Keys.HELP)
         todo = opts.episodes

@@ -1,0 +1,144 @@
+"""`glovity record` as a real process on the world twin (configs/sim.toml, the scripted operator): the saved
+episode reads back with the values the twin published and their timestamps, opens with zarr 2.x in the
+replay-buffer layout, and a SIGKILL during the next episode leaves it intact and valid."""
+
+import json
+import os
+import select
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+from record_helpers import check_replay_buffer_contract, wait_for
+
+from glovity.devices.tracker.remote import RemoteTracker, RemoteTrackerConfig
+from glovity.record import Dataset, Recorder, RecorderConfig
+from glovity.record.resample import build_table
+
+
+class Lines:
+    """The record process's stdout, read as it comes (never a fixed sleep)."""
+
+    def __init__(self, proc):
+        self.proc = proc
+        self.lines: list[str] = []
+
+    def wait(self, pred, timeout_s: float) -> str | None:
+        deadline = time.monotonic() + timeout_s
+        for ln in self.lines:
+            if pred(ln):
+                return ln
+        while time.monotonic() < deadline:
+            r, _, _ = select.select([self.proc.stdout], [], [], 0.1)
+            if r:
+                ln = self.proc.stdout.readline()
+                if not ln:
+                    return None
+                self.lines.append(ln.rstrip("\n"))
+                if pred(self.lines[-1]):
+                    return self.lines[-1]
+            elif self.proc.poll() is not None:
+                return None
+        return None
+
+
+@pytest.mark.slow
+def test_glovity_record_saves_an_episode_of_the_twin_that_reads_back_exactly_and_survives_a_sigkill(tmp_path):
+    out = tmp_path / "ds"
+    cmd = [sys.executable, "-m", "glovity", "record", "--out", str(out), "--episodes", "2", "--episode-s", "4"]
+    proc = subprocess.Popen(
+        [*cmd, "--no-tui"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.DEVNULL,
+        text=True,
+        env=dict(os.environ, PYTHONUNBUFFERED="1"),
+    )
+    seen = []  # what the twin published on its tracker channel, read by a client of our own
+    tracker = None
+    try:
+        lines = Lines(proc)
+        ch = lines.wait(lambda ln: ln.startswith("world twin channels: "), 90.0)
+        assert ch, "\n".join(lines.lines[-20:])
+        chans = json.loads(ch.split(": ", 1)[1])
+        tracker = RemoteTracker(RemoteTrackerConfig(path=chans["tracker"]))
+        tracker.add_listener(lambda p: seen.append((tuple(p.position_m), tuple(p.quat_wxyz), p.t_s)))
+        tracker.connect()
+        t_connected = time.monotonic()
+        saved = lines.wait(lambda ln: ln.startswith("saved episode 0"), 60.0)
+        assert saved, "\n".join(lines.lines[-30:])
+        # the next episode is being recorded: kill the process in the middle of it
+        assert lines.wait(lambda ln: ln.startswith("episode 1: recording"), 30.0), "\n".join(lines.lines[-30:])
+        assert wait_for(lambda: any((out / ".staging").glob("*/*")), 10.0)
+        staged_at = time.monotonic()
+        assert wait_for(lambda: time.monotonic() - staged_at > 1.0, 5.0)
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(10)
+    finally:
+        if tracker is not None:
+            tracker.close()
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(10)
+    assert proc.returncode == -signal.SIGKILL
+
+    # only the saved episode is visible; what the kill cut off stays in staging
+    ds = Dataset(out)
+    assert ds.n_episodes == 1
+    check_replay_buffer_contract(ds.path)
+    assert ds.uncommitted()["partial_episodes"], ds.uncommitted()
+    rec = ds.episodes[0]
+    assert rec["task"] == "page-flip" and rec["duration_s"] == pytest.approx(4.0, abs=0.5)
+    assert rec["meta"]["scene"] == "fresh" and "world" in rec["meta"]
+    # the printed report is the stored one
+    flags = {f["code"] + (f" {f['stream']}" if f["stream"] else "") for f in rec["quality"]["flags"]}
+    assert ("[FLAGGED]" in saved) == bool(flags), (saved, flags)
+    for f in flags:
+        assert any(ln.startswith(f"  flag {f}:") for ln in lines.lines), (f, lines.lines)
+
+    nat = ds.native(0)
+    want = {"glove", "hand", "hand_cmd", "erm_cmd", "ft", "forearm_cmd", "tracker", "arm", "arm_cmd"}
+    assert want <= set(nat), sorted(nat)
+    for name, st in nat.items():
+        assert st.n > 0, name
+        assert st.t_s.dtype == np.float64 and np.all(np.diff(st.t_s) >= 0), name
+        assert rec["t_start_s"] <= st.t_s[0] and st.t_s[-1] <= rec["t_end_s"], name
+
+    # the tracker stream: every pose after our client connected is one the twin published, unchanged, in
+    # its order, stamped on arrival on the one monotonic clock (after the twin's own stamp)
+    tr = nat["tracker"]
+    published = {(p, q): t for p, q, t in seen}
+    rows = [
+        (tuple(tr.values["position_m"][i]), tuple(tr.values["quat_wxyz"][i]), tr.t_s[i])
+        for i in range(tr.n)
+        if tr.t_s[i] > t_connected + 0.05
+    ]
+    assert len(rows) > 50, len(rows)
+    matched = [(p, q, t) for p, q, t in rows if (p, q) in published]
+    assert len(matched) >= 0.95 * len(rows), (len(matched), len(rows))
+    for p, q, t in matched:
+        assert abs(t - published[(p, q)]) < 0.5  # both stamped on arrival here, from the same line
+    assert np.all(tr.values["valid"][: tr.n])
+
+    # the table is the native streams resampled on the fixed grid (the library's own rule)
+    tab = ds.table(0)
+    t_grid, cols, _ = build_table(
+        nat, rec["t_start_s"], rec["t_end_s"], rec["table_rate_hz"], ds.attrs["aliases"], "float32"
+    )
+    assert rec["steps"] == len(t_grid) == tab["t_s"].shape[0]
+    np.testing.assert_array_equal(tab["t_s"], t_grid)
+    for key in ("ft_wrench", "hand_cmd_angles", "arm_q_rad", "tracker_position_m", "agent_pose", "action"):
+        np.testing.assert_array_equal(tab[key], cols[key], err_msg=key)
+    assert rec["table_rate_hz"] == pytest.approx(150 / 13)
+
+    # the next open (a recorder, or `glovity dataset repair`) discards the partial one; episode 0 is untouched
+    before = {k: np.asarray(v) for k, v in tab.items()}
+    with Recorder(RecorderConfig(out_dir=str(out))) as r:
+        assert r.episodes_saved == 1 and r.discarded_partials
+    ds = Dataset(out)
+    check_replay_buffer_contract(ds.path)
+    assert ds.n_episodes == 1 and not ds.uncommitted()["partial_episodes"]
+    for k, v in ds.table(0).items():
+        np.testing.assert_array_equal(np.asarray(v), before[k], err_msg=k)
