@@ -46,6 +46,7 @@ class ReplayResult:
     skipped: dict[str, str] = field(default_factory=dict)  # stream -> why it was not sent
     clamped: dict[str, int] = field(default_factory=dict)  # stream -> commands changed by a limit
     due: dict[str, int] = field(default_factory=dict)  # stream -> samples whose time came (sent or superseded)
+    held: dict[str, int] = field(default_factory=dict)  # stream -> samples not sent: its device was not OK
     hand_angles_start: list | None = None
     hand_angles_end: list | None = None
     duration_s: float = 0.0
@@ -201,10 +202,11 @@ def replay_episode(
         if name in res.skipped:
             res.lines.append(f"  {name:12} not sent: {res.skipped[name]}")
         else:
-            n, due = res.sent.get(name, 0), res.due.get(name, 0)
+            n, due, held = res.sent.get(name, 0), res.due.get(name, 0), res.held.get(name, 0)
             res.lines.append(
                 f"  {name:12} {n} of {res.available[name]} sent"
-                + (f" ({due - n} superseded by a newer one while the loop was late)" if due > n else "")
+                + (f", {held} held while the device was not OK" if held else "")
+                + (f" ({due - n - held} superseded by a newer one while the loop was late)" if due > n + held else "")
                 + (f", {res.clamped.get(name, 0)} changed by a limit" if res.clamped.get(name) else "")
             )
     if res.hand_angles_start is not None:
@@ -274,50 +276,79 @@ def _plan(rt, streams: dict, res: ReplayResult) -> dict:
 
             def arm(v):
                 t = now()
+                n0 = ar.limited
                 q = ar.step(t, v)
                 if q is None:
                     return True
                 rt.arm.set_target_q(q, t)
-                return bool(ar.limited)
+                return ar.limited > n0
 
+            def restart():
+                # after the arm held (a fault, a stop): from where it is now, with the driver resumed
+                ar.__init__(path_cfg, rt.arm.status().q_rad)
+                rt.arm.resume()
+
+            arm.restart = restart
             plan["arm_cmd"] = (arm, st.t_s, np.asarray(st.values["tcp_target"], float))
     return plan
 
 
+DEVICE_OF = {"hand_cmd": "hand", "forearm_cmd": "forearm", "erm_cmd": "glove", "arm_cmd": "arm"}
+
+
 def _run(rt, plan: dict, t0: float, speed: float, res: ReplayResult, bar) -> bool:
-    """Send every stream's samples when due; False at the end, True when interrupted."""
+    """Send every stream's samples when due. As in teleop, a device that is not OK gets nothing (its
+    stream's commands are counted as held) and resumes from where it is (ramped) when it is OK again; a
+    twin that dies ends the replay. Returns False at the end."""
     idx = {k: 0 for k in plan}
     res.sent = {k: 0 for k in plan}
     res.clamped = {k: 0 for k in plan}
+    res.held = {k: 0 for k in plan}
     t_start = now()
     t_last = max((float(p[1][-1]) for p in plan.values()), default=t0)
     wake = threading.Event()
-    total_sent = 0
+    total = 0
+    was_bad: set[str] = set()
     while True:
         el = (now() - t_start) * speed
-        due_all = True
+        health = rt.health()
+        bad = {d for d, h in health.items() if h["state"] not in ("ok", "connecting")}
+        for d in was_bad - bad:
+            _resume(rt, d, plan)
+        was_bad = bad
         for k, (send, ts, vals) in plan.items():
             i = idx[k]
             j = int(np.searchsorted(ts, t0 + el, side="right"))
             if j > i:
+                if DEVICE_OF[k] in bad:
+                    res.held[k] += j - i
                 # the newest due sample (a late tick sends the present command, never a burst of old ones)
-                if send(vals[j - 1]):
+                elif send(vals[j - 1]):
                     res.clamped[k] += 1
-                res.sent[k] += 1
-                total_sent += j - i
+                    res.sent[k] += 1
+                else:
+                    res.sent[k] += 1
+                total += j - i
                 res.due[k] = res.due.get(k, 0) + j - i
                 idx[k] = j
-            if idx[k] < len(ts):
-                due_all = False
-        bar.update(total_sent)
+        bar.update(total)
         died = rt.problems_now()
-        bad = [f"{d}: {h['message']}" for d, h in rt.health().items() if h["state"] not in ("ok", "connecting")]
-        if died or bad:
-            res.problems += died + [f"replay stopped: {b}" for b in bad]
+        if died:
+            res.problems += died
             break
-        if due_all or t0 + el > t_last + 0.05:
+        if all(idx[k] >= len(p[1]) for k, p in plan.items()) or t0 + el > t_last + 0.05:
             break
         wake.wait(TICK_S)
     res.duration_s = now() - t_start
     wake.wait(0.2)  # the last commands reach the devices before the stop makes them safe
     return False
+
+
+def _resume(rt, device: str, plan: dict) -> None:
+    """A device OK again: ramp from where it is, as the teleop paths do."""
+    if device == "forearm" and rt.forearm is not None:
+        rt.forearm.restart_ramp()
+    elif device == "hand" and rt.hand_bus is not None:
+        rt.hand_bus.restart_ramp()
+    elif device == "arm" and "arm_cmd" in plan:
+        plan["arm_cmd"][0].restart()

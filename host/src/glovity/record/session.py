@@ -71,6 +71,10 @@ class RecordSession:
     """See the module docstring. `cameras`: `record.cameras.Camera` objects to record as camera_0, ...
     (each on its own CameraStreamer thread); the CLI passes none until the rig config names a camera."""
 
+    # samples stamped before the save reach the recorder this late at most: a path's cycle runs after the
+    # arrival it stamps, and on a loaded 2-core host that was seen up to ~0.3 s (the wrench path's max)
+    END_GRACE_S = 0.5
+
     def __init__(self, opts: RecordOptions, rig_config=None, cameras=(), out=None) -> None:
         opts.validate()
         self.opts = opts
@@ -118,6 +122,7 @@ class RecordSession:
                 task=self.task,
                 table_rate_hz=rc.table_rate_hz,
                 recover_partial=self.opts.recover_partial,
+                end_grace_s=self.END_GRACE_S,
                 quality=QualityConfig(contact_threshold_n=rc.contact_threshold_n),
             )
         )
@@ -191,10 +196,12 @@ class RecordSession:
         at = self.runtime.arm_teleop
         if at is None:
             return None
-        t_end = now() + timeout_s
+        t0 = now()
+        t_end = t0 + timeout_s
         ev = threading.Event()
         while now() < t_end:
-            if at.path.state == "engaged":
+            # engaged now, or engaged since the run started (and already made safe again by a stale input)
+            if at.path.state == "engaged" or any(t >= t0 and what == "engaged" for t, what in list(at.events)):
                 return True
             ev.wait(0.01)
         log.warning("the operator's run did not engage the arm within %.0f s; recording anyway", timeout_s)
