@@ -201,59 +201,13 @@ def test_a_nan_or_a_string_never_shows_as_a_value():
     assert "nan" not in out.lower() and "inf" not in out.lower()
 
 
-def test_todays_rig_status_is_converted_to_the_teleop_schema():
-    rig = {
-        "glove": {"port": "/dev/pts/1", "rate_hz": 100.0, "states": 10, "drops": 0, "crc_errors": 0, "gaps": 0},
-        "glove_state": {
-            "bend_deg": {"index": 5.0, "middle": 6.0, "ring": 7.0, "little": 8.0},
-            "thumb_bend_deg": 1.0,
-            "thumb_rot_deg": 2.0,
-            "pinch": 0.7,
-            "erm_duty": {"thumb": 0.1, "index": 0.2, "middle": 0.0, "ring": 0.0, "little": 0.0},
-        },
-        "hand": {
-            "port": "/dev/pts/2",
-            "command": [1, 2, 3, 4, 5, 6],
-            "angles": [1, 2, 3, 4, 5, 6],
-            "forces_g": [0, 0, 0, 99, 0, 0],
-            "erm_duty": (0.1, 0.2, 0.0, 0.0, 0.0),
-            "haptics_hz": 60.0,
-            "write_hz": 99.0,
-            "writes": 100,
-            "fault": None,
-            "hand_lost": False,
-        },
-        "wrench": {
-            "ft_port": "/dev/pts/3",
-            "forearm_port": "/dev/pts/4",
-            "samples": 50,
-            "rate_hz": 100.0,
-            "latency_p50_ms": 0.3,
-            "latency_p99_ms": 0.9,
-            "stale": True,
-            "wrench": [0, 0, 1.5, 0, 0, 0],
-            "command_deg": [180, 181, 182, 183],
-            "fault": None,
-        },
-        "twins": {"glove": {"pid": 7, "alive": False}},
-        "health": {"glove": {**_ok("glove", "/dev/pts/1")}},
-    }
-    view = teleop_view(rig)
-    assert view["paths"]["hand"]["rate_hz"] == 99.0 and view["paths"]["haptics"]["rate_hz"] == 60.0
-    assert view["paths"]["wrench"]["latency_p99_ms"] == 0.9 and view["paths"]["wrench"]["safe"]
-    assert view["wrench"]["compensated"][2] == 1.5 and view["wrench"]["raw"] is None
-    assert view["glove"]["pinch"] == 0.7 and view["glove"]["erm_applied"] == [0.1, 0.2, 0.0, 0.0, 0.0]
-    assert view["servos"]["command_deg"] == [180, 181, 182, 183]
-    assert "twin glove (pid 7) is not running" in problems(view)
-
-
 def test_the_plain_line_has_no_escape_codes_and_names_problems_in_capitals():
     st = _with(devices__ft300={**_ok("Robotiq FT300", "/dev/pts/6"), "state": "lost"})
     st["paths"]["wrench"]["safe"] = True
     line = plain_line(teleop_view(st))
     assert not ANSI.search(line) and "\n" not in line
-    assert "ft300=LOST" in line and "wrench 100.0Hz p99 1.27ms SAFE" in line and line.endswith("2 PROBLEMS")
-    assert "hand 99.8Hz p99 0.74ms" in line and "pinch 0.42" in line and "clutch engaged" in line
+    assert "ft300=LOST" in line and "wrench 100.0Hz p50 0.35ms p99 1.27ms SAFE" in line and line.endswith("2 PROBLEMS")
+    assert "hand 99.8Hz p50 0.21ms p99 0.74ms" in line and "pinch 0.42" in line and "clutch engaged" in line
 
 
 def _wait(pred, timeout_s: float = 5.0) -> bool:

@@ -222,8 +222,10 @@ def test_the_teleop_view_seam_drives_the_dashboard_and_the_3d_view_from_the_runt
     view = teleop_view(args, out=out)
     rt = _FakeRuntime()
     view.start(rt)
+    view.update(rt.status())  # what run_teleop's loop does each period: the dashboard draws what it is given
     assert _wait(lambda: rt.calls >= 4 and len(sinks[0].frames) >= 2)
     view.stop()
     assert "world/objects/page_0" in {r.path for r in sinks[0].frames[-1][1]}  # the twin's world, not FK
     assert sinks[0].closed and "t=0.5s" in out.getvalue()
+    assert view.live.status_fn is None  # the dashboard never takes a second Runtime.status() per period
     assert [line.split()[0] for line in view.cost_lines()] == ["view", "3D"]

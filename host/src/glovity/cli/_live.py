@@ -8,8 +8,10 @@
     view = start_views(args, status_fn)                 # the same for a command with only a status function
 
 The dashboard runs when stdout is a terminal and `--no-tui` is not given, else a plain log line per
-period; `--viz` spawns a Rerun viewer, `--viz run.rrd` saves the recording to a file (extra `viz`).
-Both render on threads of their own, from the status dict only.
+period; with `--json` (a command that has it) one status object per line instead; `--viz` spawns a
+Rerun viewer, `--viz run.rrd` saves the recording to a file (extra `viz`). Both render on threads of
+their own, from the status dict only. On the dashboard, `e` re-engages the arm and `q` quits
+(KEYS_HELP below: the --help text).
 """
 
 from __future__ import annotations
@@ -49,9 +51,18 @@ def add_view_flags(p, print_hz: float = 4.0) -> None:
     )
 
 
+KEYS_HELP = """\
+Keys on the dashboard (a terminal):
+  e       re-engage the arm after a stale tracker, a force stop or a pause (it follows from the next
+          fresh pose)
+  q       quit: every device is made safe and read back, the summary prints, the exit code is that
+          of the end of --duration-s
+  Ctrl-C  stop as always (exit 130)"""
+
+
 def teleop_view(args, out=None, console=None):
     """The `StatusView` for `run_teleop` from the view flags: the dashboard on a terminal (plain lines with
-    --no-tui or when piped), and the 3D view with --viz."""
+    --no-tui or when piped; JSON lines with --json), and the 3D view with --viz."""
     from glovity.view.live import TeleopView
 
     viz = None
@@ -62,7 +73,12 @@ def teleop_view(args, out=None, console=None):
             spawn=args.viz == "spawn", save_path=None if args.viz == "spawn" else args.viz, rate_hz=args.viz_hz
         )
         viz.validate()
-    return TeleopView(args.print_hz, "plain" if args.no_tui else "auto", viz, out or sys.stdout, console)
+    out = out or sys.stdout
+    if getattr(args, "json", False):
+        from glovity.runtime.teleop import JsonView
+
+        return TeleopView(args.print_hz, "off", viz, out, console, extra=[JsonView(out)])
+    return TeleopView(args.print_hz, "plain" if args.no_tui else "auto", viz, out, console)
 
 
 class _Runtime:
@@ -77,5 +93,6 @@ class _Runtime:
 def start_views(args, status_fn, world_fn=None, out=None):
     """Start the views on `status_fn()` (and `world_fn()`); returns the TeleopView (`stop()`, `cost_lines()`)."""
     view = teleop_view(args, out)
+    view.pull = True  # nothing calls update(): the view's thread takes the status itself
     view.start(_Runtime(status_fn, world_fn))
     return view

@@ -7,7 +7,9 @@
     view.stats()                                                 # frames, this thread's CPU time and share
 
 The thread calls `status_fn()` (a plain dict: it never touches a device), renders it and writes it;
-nothing on a control path waits for it. Its own CPU time is measured with `time.thread_time()`
+nothing on a control path waits for it. With `status_fn=None` the view draws what is `push`ed to it
+instead (the runtime's loop already takes `Runtime.status()` once per period: taking it twice would
+double its cost), one frame per push, the newest only. Its own CPU time is measured with `time.thread_time()`
 around each frame, so the cost of the view is a figure, not a guess.
 
 Modes: "tui" (rich Live, updating in place; log warnings are printed above it), "plain" (one line
@@ -51,12 +53,13 @@ class LiveView:
 
     def __init__(
         self,
-        status_fn: Callable[[], dict],
+        status_fn: Callable[[], dict] | None,
         print_hz: float = 4.0,
         mode: str = "auto",
         out=None,
         console=None,
         clock: Callable[[], float] = time.monotonic,
+        ui_fn: Callable[[], dict] | None = None,
     ) -> None:
         if not (0.0 < print_hz <= 100.0):
             raise ValueError(f"print_hz must be > 0 and <= 100 Hz, got {print_hz!r}")
@@ -66,6 +69,9 @@ class LiveView:
         self.mode = resolve_mode(mode, self.out)
         self._console = console
         self._clock = clock
+        self.ui_fn = ui_fn  # what the dashboard adds of its own (the keys, a notice): view["ui"]
+        self._pushed: dict | None = None
+        self._wake = threading.Event()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._live = None
@@ -100,6 +106,7 @@ class LiveView:
             return
         self._final_status = final_status
         self._stop.set()  # the thread draws the last frame itself, then ends
+        self._wake.set()
         self._thread.join(timeout=5.0)
         self._thread = None
         self._t_stop = self._clock()
@@ -143,8 +150,16 @@ class LiveView:
             h.setStream(stream)
         self._swapped.clear()
 
+    def push(self, status: dict) -> None:
+        """Draw `status` (push mode: the newest one pushed is drawn; the caller never waits for it)."""
+        self._pushed = status
+        self._wake.set()
+
     # -- the thread ------------------------------------------------------------------------------------
     def _run(self) -> None:
+        if self.status_fn is None:
+            self._run_pushed()
+            return
         next_t = self._clock()
         while True:
             delay = next_t - self._clock()
@@ -156,6 +171,19 @@ class LiveView:
             now = self._clock()
             if next_t < now:  # a late frame is not caught up with a burst
                 next_t = now + self.period_s
+
+    def _run_pushed(self) -> None:
+        while True:
+            self._wake.wait()
+            self._wake.clear()
+            status, self._pushed = self._pushed, None
+            if self._stop.is_set():
+                final = self._final_status if self._final_status is not None else status
+                if final is not None or self.frames == 0:
+                    self._frame(final if final is not None else {})
+                return
+            if status is not None:
+                self._frame(status)
 
     def _frame(self, status: dict | None) -> None:
         c0 = time.thread_time()
@@ -171,6 +199,8 @@ class LiveView:
                     status["faults"] = [*status["faults"], f"status unavailable: {type(exc).__name__}: {exc}"]
             try:
                 view = teleop_view(status)
+                if self.ui_fn is not None:
+                    view["ui"] = self.ui_fn()
                 self.last_view = view
                 if self.mode == "tui":
                     from glovity.view.dashboard import render
@@ -229,29 +259,73 @@ class LiveView:
         }
 
 
+KEYS_HELP = (("e", "re-engage the arm"), ("q", "quit (stop safe, summary)"))
+
+
 class TeleopView:
     """The runtime's `StatusView` seam (runtime/teleop.py: `start(runtime)`, `update(status)`, `stop()`)
     for the dashboard, the plain log and, with a `VizConfig`, the 3D view.
 
-    `start(runtime)` starts the views on their own threads, reading `runtime.status()` at `print_hz` (and
-    the newest world snapshot, `runtime.world_state()`, when the runtime has one: the twin; else the 3D
-    view draws the arm from FK of the measured joints). `update(status)` only keeps the newest status
-    for the last frame: the runtime's loop never waits for a render. `stop()` draws the last frame and
-    keeps `cost_lines()` (what the views cost in CPU) for the summary.
+    `update(status)` hands the status the runtime's loop took to the dashboard's thread (push: the loop
+    never waits for a render, and `Runtime.status()` is taken once per period, not twice); with
+    `pull=True` (a command that has only a status function and calls no update) the view's thread
+    calls `runtime.status()` itself. The 3D view reads `runtime.status()` and the newest world snapshot
+    (`runtime.world_state()`, the twin's; else it draws the arm from FK of the measured joints) at its
+    own rate. `stop()` draws the last frame and keeps `cost_lines()` (what the views cost) for the summary.
+
+    On a terminal (the dashboard) with a terminal on stdin, keys act at once: `e` re-engages the arm
+    (`runtime.engage_arm()`: the arm path resumes on the next fresh pose), `q` asks the run to end
+    (`quit_requested`: the caller's `stop_when`; every device is made safe as at the end of
+    --duration-s). Ctrl-C stops as always. `extra` views (e.g. the runtime's JsonView) get every call too.
     """
 
-    def __init__(self, print_hz: float = 4.0, mode: str = "auto", viz=None, out=None, console=None) -> None:
+    def __init__(
+        self,
+        print_hz: float = 4.0,
+        mode: str = "auto",
+        viz=None,
+        out=None,
+        console=None,
+        keys: bool = True,
+        stdin=None,
+        extra=(),
+        pull: bool = False,
+    ) -> None:
         self.print_hz = print_hz
         self.mode = mode
         self.viz_config = viz
-        self.out = out
+        self.out = out if out is not None else sys.stdout
         self.console = console
+        self.keys_wanted = keys
+        self.stdin = stdin
+        self.extra = list(extra)
+        self.pull = pull
         self.live: LiveView | None = None
         self.viz = None
+        self.keys = None
+        self.runtime = None
+        self.quit_requested = False
+        self.engage_requests = 0
+        self.notice: str | None = None
         self._last: dict | None = None
 
     def start(self, runtime) -> None:
-        self.live = LiveView(runtime.status, self.print_hz, self.mode, self.out, self.console).start()
+        self.runtime = runtime
+        for v in self.extra:
+            v.start(runtime)
+        mode = resolve_mode(self.mode, self.out)
+        if mode == "plain" and getattr(runtime, "config", None) is not None:
+            self._line(f"teleop: {runtime.config.summary()}; ports {getattr(runtime, 'ports', {})}")
+        ui_fn = None
+        if mode == "tui" and self.keys_wanted:
+            from glovity.view.keys import KeyReader
+
+            reader = KeyReader(self.stdin if self.stdin is not None else sys.stdin, self._on_key)
+            if reader.start():
+                self.keys = reader
+                ui_fn = self._ui
+        status_fn = runtime.status if self.pull else None
+        self.live = LiveView(status_fn, self.print_hz, mode, self.out, self.console, ui_fn=ui_fn).start()
         if self.viz_config is not None:
             from glovity.view.viz import VizView
 
@@ -261,17 +335,65 @@ class TeleopView:
                 self.viz.start()
             except BaseException:
                 self.viz = None
+                self._stop_keys()
                 self.live.stop()
                 raise
 
     def update(self, status: dict) -> None:
         self._last = status
+        if self.live is not None and not self.pull:
+            self.live.push(status)
+        for v in self.extra:
+            v.update(status)
 
     def stop(self) -> None:
+        self._stop_keys()
         if self.viz is not None:
             self.viz.stop()
         if self.live is not None:
             self.live.stop(self._last)
+        for v in self.extra:
+            v.stop()
+
+    def stop_when(self, runtime=None) -> bool:
+        """For `run_teleop(stop_when=...)`: true once the operator pressed the quit key."""
+        return self.quit_requested
+
+    # -- keys ------------------------------------------------------------------------------------------
+    def _ui(self) -> dict:
+        return {"keys": KEYS_HELP, "engage_key": "e", "notice": self.notice}
+
+    def _on_key(self, ch: str) -> None:
+        k = ch.lower()
+        if k == "e":
+            engage = getattr(self.runtime, "engage_arm", None)
+            if engage is None or getattr(self.runtime, "arm_teleop", True) is None:
+                self.notice = "e: this rig has no arm path to re-engage"
+                return
+            engage()
+            self.engage_requests += 1
+            self.notice = f"re-engage requested ({self.engage_requests}x): the arm follows from the next fresh pose"
+        elif k == "q":
+            self.quit_requested = True
+            self.notice = "quit: stopping, every device is made safe and read back"
+        elif ch in ("\n", "\r", " "):
+            pass
+        else:
+            self.notice = f"key {ch!r}: e re-engages the arm, q quits, Ctrl-C stops"
+        if self.live is not None and self._last is not None and not self.pull:
+            self.live.push(self._last)  # show the notice now, not at the next period
+
+    def _stop_keys(self) -> None:
+        if self.keys is not None:
+            self.keys.stop()
+            self.keys = None
+
+    def _line(self, text: str) -> None:
+        try:
+            self.out.write(text + "\n")
+            self.out.flush()
+        except (OSError, ValueError):
+            pass
 
     def cost_lines(self) -> list[str]:
         """One line per view: frames and the CPU it took (its thread's time), as a share of one core."""
@@ -289,6 +411,8 @@ class TeleopView:
                 f"  3D view  {s['frames']} frames to {where}, {s['cpu_s']:.2f} s CPU ({_pct(s['cpu_share_pct'])} "
                 "of one core)" + (f", {s['errors']} failed" if s["errors"] else "")
             )
+        if self.engage_requests:
+            lines.append(f"  keys     arm re-engaged {self.engage_requests}x from the dashboard")
         return lines
 
 

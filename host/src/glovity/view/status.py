@@ -1,34 +1,37 @@
-"""The status dict the operator-facing views render, and its adapter from today's `Rig.status()`.
+"""The status dict the operator-facing views render: `Runtime.status()` (runtime/README.md, "Status").
 
-The dashboard, the plain log and the 3D view read only a plain, JSON-serialisable dict (they never
-touch a device). Its schema, "glovity.teleop.status/1" (every key optional; a missing section is a
-device or path this rig does not have, shown as such):
+The dashboard, the plain log and the 3D view read only this plain, JSON-serialisable dict (they never
+touch a device). `teleop_view(status)` keeps what they show of it, every number finite or None and
+every section present (empty when the rig has no such device or path), so a renderer never has to
+guard a key. What is kept, schema "glovity.teleop.status/1":
 
-    schema    "glovity.teleop.status/1"
     t_s       seconds since the runtime started
-    rig       {"config": path, "name": str}
-    paths     {name: {"source", "sink", "rate_hz", "input_hz", "latency_p50_ms", "latency_p99_ms",
-               "outputs", "skipped", "errors", "safe": bool, "reason": str | None}}
+    rig       {"config": path, "name": str, "twin": "world" | "devices" | None}
+    paths     {name: {"rate_hz", "input_hz", "latency_p50_ms", "latency_p99_ms", "latency_max_ms",
+               "outputs", "skipped", "errors", "episodes", "safe": bool, "reason": str | None}}
               names: "hand" (glove -> RH56), "haptics" (RH56 forces -> glove ERMs),
               "wrench" (FT300 -> forearm servos), "arm" (tracker -> UR5e)
-    devices   {name: the device's health (devices.health.HealthSnapshot.as_dict(): "device", "port",
-               "state" ok|connecting|stale|lost|fault|closed, "message", "losses", "recoveries",
-               "faults", "stale_events", "last_problem")}
+    devices   {name: the device's health (HealthSnapshot.as_dict(): "device", "port", "state"
+               ok|connecting|stale|lost|fault|closed, "message", "losses", "recoveries", "faults",
+               "stale_events", "last_problem")}
     wrench    {"raw": [fx, fy, fz, tx, ty, tz] (N, N m, sensor frame, as read),
-               "compensated": [6] (bias and payload removed), "saturated": bool}
-    servos    {"command_deg": [4], "present_deg": [4] | None}
+               "compensated": [6] (bias and payload removed), "saturated": bool, "tare": str | None}
+    servos    {"command_deg": [4], "present_deg": [4] | None, "torque_on": bool | None}
     glove     {"bend_deg": {"index", "middle", "ring", "little"}, "thumb_bend_deg", "thumb_rot_deg",
                "pinch": 0..1, "erm_applied": [5] (duty the glove reports applying)}
-    hand      {"command": [6], "angles": [6], "forces_g": [6]} (RH56 units; DOF order little, ring,
-               middle, index, thumb bend, thumb rotation)
+    hand      {"command": [6], "angles": [6], "forces_g": [6], "holding": bool, "fault": str | None}
+              (RH56 units; DOF order little, ring, middle, index, thumb bend, thumb rotation)
     erm_duty  [5] duty commanded (thumb, index, middle, ring, little), 0..1
-    arm       {"clutch": "engaged" | "disengaged", "state": str, "q_rad": [6], "tcp_pose": [6],
-               "force_stop": bool}
-    task      {"name", "phase", "success": bool | None, "outcome": str | None}
+    arm       {"clutch": "engaged" | "disengaged", "state": str, "path_reason": str | None,
+               "engage_pending": bool, "driver_state": str | None, "q_rad": [6], "tcp_pose": [6],
+               "force_stop": bool, "force_stop_detail": str | None}
+    tracker   {"source", "valid": bool, "position_m": [3], "clutch": bool | None, "latency_ms"}
+    task      {"name", "phase", "success": bool | None, "outcome": str | None, "operator_phase",
+               "runs": int (the operator's finished runs), "last_run": str | None}
+    twin      {"kind", "alive": bool, "real_time_factor"}
+    record    {"state": "idle" | "recording" | "saving", "episode", "saved", "discarded", "elapsed_s",
+               "target_s", "streams": [str], "last_flags": [str], "out": str} (`glovity record`)
     faults    [str]: the problems now, one line each (naming the device, the port and the fix)
-
-`teleop_view(status)` returns a dict of this schema: a dict that already says `schema` passes
-through; today's `Rig.status()` (runtime/rig.py, the two feedback paths on twins) is converted.
 """
 
 from __future__ import annotations
@@ -74,64 +77,38 @@ def _vec(v: Any, n: int | None = None) -> list[float | None] | None:
     return out
 
 
-def _from_rig(st: dict) -> dict:
-    """Today's `Rig.status()` (runtime/rig.py) in the teleop schema."""
-    g = st.get("glove") or {}
-    h = st.get("hand") or {}
-    w = st.get("wrench") or {}
-    s = st.get("glove_state") or {}
-    paths: dict[str, dict] = {}
-    if h:
-        paths["hand"] = {
-            "rate_hz": h.get("write_hz"),
-            "input_hz": g.get("rate_hz"),
-            "outputs": h.get("writes"),
-            "safe": bool(h.get("hand_lost") or h.get("fault")),
-            "reason": h.get("fault") or ("hand lost" if h.get("hand_lost") else None),
-        }
-        paths["haptics"] = {"rate_hz": h.get("haptics_hz")}
-    if w:
-        paths["wrench"] = {
-            "rate_hz": w.get("rate_hz"),
-            "latency_p50_ms": w.get("latency_p50_ms"),
-            "latency_p99_ms": w.get("latency_p99_ms"),
-            "outputs": w.get("samples"),
-            "safe": bool(w.get("stale")),
-            "reason": w.get("fault") or ("stale FT300 stream" if w.get("stale") else None),
-        }
-    view: dict = {"schema": SCHEMA, "paths": paths, "devices": dict(st.get("health") or {})}
-    if w:
-        view["wrench"] = {"raw": None, "compensated": w.get("wrench")}
-        view["servos"] = {"command_deg": w.get("command_deg"), "present_deg": None}
-    if s:
-        view["glove"] = {
-            "bend_deg": s.get("bend_deg"),
-            "thumb_bend_deg": s.get("thumb_bend_deg"),
-            "thumb_rot_deg": s.get("thumb_rot_deg"),
-            "pinch": s.get("pinch"),
-            "erm_applied": list((s.get("erm_duty") or {}).values()) or None,
-        }
-    if h:
-        view["hand"] = {"command": h.get("command"), "angles": h.get("angles"), "forces_g": h.get("forces_g")}
-        view["erm_duty"] = h.get("erm_duty")
-    faults = [str(h["fault"])] if h.get("fault") else []
-    if w.get("fault"):
-        faults.append(str(w["fault"]))
-    for name, tw in (st.get("twins") or {}).items():
-        if not tw.get("alive", True):
-            faults.append(f"twin {name} (pid {tw.get('pid')}) is not running")
-    view["faults"] = faults
-    return view
+def _str(x: Any) -> str | None:
+    return None if x in (None, "") else str(x)
+
+
+def _int(x: Any) -> int | None:
+    v = _num(x)
+    return None if v is None else int(v)
+
+
+def _bool(x: Any) -> bool | None:
+    return x if isinstance(x, bool) else None
+
+
+def _detail(d: Any) -> str | None:
+    """The force stop's detail: the runtime gives the driver's dict (reason, times, the frozen joints)."""
+    if isinstance(d, dict):
+        return _str(d.get("reason"))
+    return _str(d)
+
+
+def _dict(st: dict, key: str) -> dict:
+    v = st.get(key)
+    return v if isinstance(v, dict) else {}
 
 
 def _clean_path(p: Any) -> dict:
     p = p if isinstance(p, dict) else {}
-    out = {k: _num(p.get(k)) for k in ("rate_hz", "input_hz", "latency_p50_ms", "latency_p99_ms")}
-    for k in ("outputs", "skipped", "errors"):
-        v = _num(p.get(k))
-        out[k] = None if v is None else int(v)
+    out = {k: _num(p.get(k)) for k in ("rate_hz", "input_hz", "latency_p50_ms", "latency_p99_ms", "latency_max_ms")}
+    for k in ("outputs", "skipped", "errors", "episodes"):
+        out[k] = _int(p.get(k))
     out["safe"] = bool(p.get("safe"))
-    out["reason"] = None if p.get("reason") in (None, "") else str(p.get("reason"))
+    out["reason"] = _str(p.get("reason"))
     return out
 
 
@@ -143,26 +120,60 @@ def _clean_device(name: str, d: Any) -> dict:
         "port": str(d.get("port") or ""),
         "state": state,
         "message": str(d.get("message") or ""),
-        "losses": int(_num(d.get("losses")) or 0),
-        "recoveries": int(_num(d.get("recoveries")) or 0),
-        "faults": int(_num(d.get("faults")) or 0),
+        "losses": _int(d.get("losses")) or 0,
+        "recoveries": _int(d.get("recoveries")) or 0,
+        "faults": _int(d.get("faults")) or 0,
+        "stale_events": _int(d.get("stale_events")) or 0,
         "last_problem": str(d.get("last_problem") or ""),
+    }
+
+
+def _clean_task(t: dict) -> dict:
+    if not t:
+        return {}
+    op = t.get("operator") if isinstance(t.get("operator"), dict) else {}
+    results = t.get("results") if isinstance(t.get("results"), list) else []
+    if not results and isinstance(op.get("results"), list):
+        results = op["results"]
+    last = None
+    if results and isinstance(results[-1], dict):
+        r = results[-1]
+        last = "success" if r.get("success") else f"failed ({r.get('failure') or '?'})"
+    return {
+        "name": _str(t.get("name")),
+        "phase": _str(t.get("phase")),
+        "success": _bool(t.get("success")),
+        "outcome": _str(t.get("outcome")),
+        "operator_phase": _str(op.get("phase")) if op.get("running", True) else "done",
+        "runs": len(results),
+        "last_run": last,
+    }
+
+
+def _clean_record(r: dict) -> dict:
+    if not r:
+        return {}
+    streams = r.get("streams")
+    flags = r.get("last_flags")
+    return {
+        "state": str(r.get("state") or "unknown"),
+        "episode": _int(r.get("episode")),
+        "saved": _int(r.get("saved")) or 0,
+        "discarded": _int(r.get("discarded")) or 0,
+        "elapsed_s": _num(r.get("elapsed_s")),
+        "target_s": _num(r.get("target_s")),
+        "streams": [str(x) for x in streams] if isinstance(streams, (list, tuple)) else [],
+        "last_flags": [str(x) for x in flags] if isinstance(flags, (list, tuple)) else [],
+        "out": _str(r.get("out")),
     }
 
 
 def teleop_view(status: dict | None) -> dict:
     """The status in the teleop schema, every number finite or None, every section present (maybe empty)."""
     st = status if isinstance(status, dict) else {}
-    if st.get("schema") != SCHEMA and ("glove" in st or "wrench" in st or "hand" in st) and "paths" not in st:
-        st = _from_rig(st)
-    paths = st.get("paths") if isinstance(st.get("paths"), dict) else {}
-    devices = st.get("devices") if isinstance(st.get("devices"), dict) else {}
-    w = st.get("wrench") if isinstance(st.get("wrench"), dict) else {}
-    sv = st.get("servos") if isinstance(st.get("servos"), dict) else {}
-    g = st.get("glove") if isinstance(st.get("glove"), dict) else {}
-    h = st.get("hand") if isinstance(st.get("hand"), dict) else {}
-    a = st.get("arm") if isinstance(st.get("arm"), dict) else {}
-    t = st.get("task") if isinstance(st.get("task"), dict) else {}
+    paths, devices = _dict(st, "paths"), _dict(st, "devices")
+    w, sv, g, h = _dict(st, "wrench"), _dict(st, "servos"), _dict(st, "glove"), _dict(st, "hand")
+    a, tr, tw = _dict(st, "arm"), _dict(st, "tracker"), _dict(st, "twin")
     bend = g.get("bend_deg")
     if isinstance(bend, dict):
         bend = {f: _num(bend.get(f)) for f in FINGERS}
@@ -170,20 +181,26 @@ def teleop_view(status: dict | None) -> dict:
         v = _vec(bend, 4)
         bend = None if v is None else dict(zip(FINGERS, v))
     faults = st.get("faults")
+    rig = _dict(st, "rig")
     view = {
         "schema": SCHEMA,
         "t_s": _num(st.get("t_s")),
-        "rig": st.get("rig") if isinstance(st.get("rig"), dict) else {},
+        "rig": {"config": _str(rig.get("config")), "name": _str(rig.get("name")), "twin": _str(rig.get("twin"))},
         "paths": {str(k): _clean_path(v) for k, v in paths.items()},
         "devices": {str(k): _clean_device(str(k), v) for k, v in devices.items()},
         "wrench": {
             "raw": _vec(w.get("raw"), 6),
             "compensated": _vec(w.get("compensated"), 6),
             "saturated": bool(w.get("saturated")),
+            "tare": _str(w.get("tare")),
         }
         if w
         else {},
-        "servos": {"command_deg": _vec(sv.get("command_deg")), "present_deg": _vec(sv.get("present_deg"))}
+        "servos": {
+            "command_deg": _vec(sv.get("command_deg")),
+            "present_deg": _vec(sv.get("present_deg")),
+            "torque_on": _bool(sv.get("torque_on")),
+        }
         if sv
         else {},
         "glove": {
@@ -195,25 +212,45 @@ def teleop_view(status: dict | None) -> dict:
         }
         if g
         else {},
-        "hand": {k: _vec(h.get(k), 6) for k in ("command", "angles", "forces_g")} if h else {},
+        "hand": {
+            **{k: _vec(h.get(k), 6) for k in ("command", "angles", "forces_g")},
+            "holding": bool(h.get("holding")),
+            "fault": _str(h.get("fault")),
+        }
+        if h
+        else {},
         "erm_duty": _vec(st.get("erm_duty"), 5),
         "arm": {
-            "clutch": None if a.get("clutch") is None else str(a.get("clutch")),
-            "state": None if a.get("state") is None else str(a.get("state")),
+            "clutch": _str(a.get("clutch")),
+            "state": _str(a.get("state")),
+            "path_reason": _str(a.get("path_reason")),
+            "engage_pending": bool(a.get("engage_pending")),
+            "driver_state": _str(a.get("driver_state")),
             "q_rad": _vec(a.get("q_rad"), 6),
             "tcp_pose": _vec(a.get("tcp_pose"), 6),
             "force_stop": bool(a.get("force_stop")),
+            "force_stop_detail": _detail(a.get("force_stop_detail")),
         }
         if a
         else {},
-        "task": {
-            "name": None if t.get("name") is None else str(t.get("name")),
-            "phase": None if t.get("phase") is None else str(t.get("phase")),
-            "success": t.get("success") if isinstance(t.get("success"), bool) else None,
-            "outcome": None if t.get("outcome") is None else str(t.get("outcome")),
+        "tracker": {
+            "source": _str(tr.get("source")),
+            "valid": bool(tr.get("valid")),
+            "position_m": _vec(tr.get("position_m"), 3),
+            "clutch": _bool(tr.get("clutch")),
+            "latency_ms": _num(tr.get("latency_ms")),
         }
-        if t
+        if tr
         else {},
+        "task": _clean_task(_dict(st, "task")),
+        "twin": {
+            "kind": _str(tw.get("kind")),
+            "alive": tw.get("alive") is not False,
+            "real_time_factor": _num(_dict(tw, "physics").get("real_time_factor")),
+        }
+        if tw
+        else {},
+        "record": _clean_record(_dict(st, "record")),
         "faults": [str(f) for f in faults] if isinstance(faults, (list, tuple)) else [],
     }
     return view
@@ -221,7 +258,7 @@ def teleop_view(status: dict | None) -> dict:
 
 def problems(view: dict) -> list[str]:
     """Everything an operator must not miss, one line each: devices stale/lost/faulted, paths in their safe
-    state, the runtime's faults. Empty when all is well."""
+    state, a force stop, a twin that died, the runtime's faults. Empty when all is well."""
     out = []
     said = set()  # the runtime's own fault line for a device already listed ("ft300: <message>")
     for name, d in view.get("devices", {}).items():
@@ -232,7 +269,12 @@ def problems(view: dict) -> list[str]:
     for name, p in view.get("paths", {}).items():
         if p["safe"]:
             out.append(f"{name} path in its SAFE state" + (f": {p['reason']}" if p["reason"] else ""))
-    if view.get("arm", {}).get("force_stop"):
-        out.append("arm FORCE STOP: re-engage the clutch after the contact is released")
+    arm = view.get("arm", {})
+    if arm.get("force_stop"):
+        detail = f" ({arm['force_stop_detail']})" if arm.get("force_stop_detail") else ""
+        out.append(f"arm FORCE STOP{detail}: re-engage after the contact is released")
+    tw = view.get("twin", {})
+    if tw and not tw.get("alive", True):
+        out.append(f"twin {tw.get('kind') or ''} process is not running".replace("  ", " "))
     out.extend(f for f in view.get("faults", []) if f not in said)
     return list(dict.fromkeys(out))
