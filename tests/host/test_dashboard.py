@@ -297,3 +297,47 @@ def test_the_runtimes_status_renders_with_its_own_fault_line_not_repeated():
     out = _text(st)
     assert "1 PROBLEM" in out and out.count("gone; replug it") == 2  # the banner once, the device row once
     assert "configs/ur5e-rh56-ft300.toml" in out and "task" not in out.split("── arm")[1]
+
+
+RECORD = {
+    "state": "recording",
+    "episode": 3,
+    "saved": 2,
+    "discarded": 1,
+    "elapsed_s": 4.25,
+    "target_s": 20.0,
+    "streams": ["glove", "hand_cmd", "ft", "cam_wrist"],
+    "last_flags": ["short", "force_spike"],
+    "out": "data/pageflip",
+}
+
+
+def test_the_recorder_section_shows_episode_time_streams_and_the_last_flags_in_both_views():
+    st = _with(record=dict(RECORD))
+    out = _text(st)
+    lines = out.splitlines()
+    head = next(i for i, ln in enumerate(lines) if ln.startswith("── record"))
+    assert "-> data/pageflip" in lines[head]
+    assert "RECORDING" in lines[head + 1] and "episode 3   saved 2   discarded 1   4.2 s / 20.0 s" in lines[head + 1]
+    assert lines[head + 2].split() == ["streams", "glove", "hand_cmd", "ft", "cam_wrist"]
+    assert lines[head + 3].split() == ["last", "episode", "flags", "short", "force_spike"]
+    line = plain_line(teleop_view(st))
+    assert "record RECORDING ep 3 saved 2 discarded 1 4.2s/20.0s [glove,hand_cmd,ft,cam_wrist]" in line
+    assert "last flags short,force_spike" in line
+
+
+def test_an_idle_recorder_after_a_clean_episode_says_no_flags_and_a_run_without_one_shows_no_section():
+    st = _with(record={**RECORD, "state": "idle", "elapsed_s": None, "target_s": None, "last_flags": []})
+    out = _text(st)
+    assert "IDLE" in out and "last episode flags  none" in out and " s / " not in out
+    assert "record IDLE ep 3 saved 2 discarded 1 [" in plain_line(teleop_view(st))
+    assert "record" not in _text(SAMPLE) and "record" not in plain_line(teleop_view(SAMPLE))
+
+
+def test_a_recorder_dict_with_bad_values_renders_without_inventing_numbers():
+    st = _with(record={"state": "saving", "episode": "x", "elapsed_s": float("nan"), "streams": "glove"})
+    view = teleop_view(st)
+    assert view["record"]["episode"] is None and view["record"]["elapsed_s"] is None
+    assert view["record"]["streams"] == []  # a string is not a list of streams
+    out = _text(st)
+    assert "SAVING" in out and "episode -" in out and "nan" not in out.lower()

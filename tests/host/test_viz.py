@@ -168,7 +168,7 @@ def _parser():
 
 def test_the_view_flags_parse_spawn_a_file_and_refuse_other_names(capsys):
     a = _parser().parse_args([])
-    assert a.viz is None and a.print_hz == 4.0 and not a.no_tui
+    assert a.viz is None and a.print_hz is None and not a.no_tui  # None: the dashboard 4 Hz, a log 1 Hz
     assert _parser().parse_args(["--viz"]).viz == "spawn"
     assert _parser().parse_args(["--viz", "run.rrd", "--no-tui", "--print-hz", "2"]).viz == "run.rrd"
     with pytest.raises(SystemExit) as e:

@@ -32,8 +32,18 @@ def _rrd_or_spawn(text: str) -> str:
 A._mark(_rrd_or_spawn, "text")
 
 
-def add_view_flags(p, print_hz: float = 4.0) -> None:
-    A.add_print_hz(p, print_hz, "dashboard / plain log rate")
+DASHBOARD_HZ, PLAIN_HZ = 4.0, 1.0  # the display rates without --print-hz
+
+
+def add_view_flags(p) -> None:
+    # One flag, two defaults: the dashboard redraws in place at 4 Hz, a log is read later (1 line/s).
+    p.add_argument(
+        "--print-hz",
+        type=A.rate_hz(0.1, 100.0),
+        default=None,
+        help=f"display rate, 0.1..100 Hz (default: the dashboard {DASHBOARD_HZ:g}, the plain log {PLAIN_HZ:g}, "
+        f"--json {DASHBOARD_HZ:g})",
+    )
     p.add_argument(
         "--no-tui", action="store_true", help="a plain log line per period instead of the dashboard (also when piped)"
     )
@@ -77,7 +87,7 @@ def teleop_view(args, out=None, console=None):
     if getattr(args, "json", False):
         from glovity.runtime.teleop import JsonView
 
-        return TeleopView(args.print_hz, "off", viz, out, console, extra=[JsonView(out)])
+        return TeleopView(args.print_hz or DASHBOARD_HZ, "off", viz, out, console, extra=[JsonView(out)])
     return TeleopView(args.print_hz, "plain" if args.no_tui else "auto", viz, out, console)
 
 

@@ -8,7 +8,7 @@ from __future__ import annotations
 import sys
 
 from glovity.cli import _args as A
-from glovity.cli._live import KEYS_HELP, add_view_flags
+from glovity.cli._live import DASHBOARD_HZ, KEYS_HELP, add_view_flags
 
 DESCRIPTION = """\
 Teleoperate the rig described by a rig config (TOML): the glove drives the RH56 hand (fingertip forces
@@ -37,7 +37,10 @@ def _teleop(args) -> int:
     from glovity.runtime.teleop import TeleopOptions, run_teleop
 
     opts = TeleopOptions(
-        config=args.config, duration_s=args.duration_s, json=args.json, status_period_s=1.0 / args.print_hz
+        config=args.config,
+        duration_s=args.duration_s,
+        json=args.json,
+        status_period_s=1.0 / (args.print_hz or DASHBOARD_HZ),  # the loop's period; a slower log skips
     )
     view = teleop_view(args)
     res = run_teleop(opts, view=view, out=sys.stdout, stop_when=view.stop_when)
@@ -57,6 +60,6 @@ def register(cli) -> None:
     )
     p.add_argument("--config", type=A.existing_file, default=None, help="rig config, TOML (default: configs/sim.toml)")
     A.add_duration(p)
-    add_view_flags(p, 4.0)
+    add_view_flags(p)
     p.add_argument("--json", action="store_true", help="one status object per line (JSON); the summary on stderr")
     p.set_defaults(func=_teleop)

@@ -32,7 +32,10 @@ WIDTH = 100  # the layout's width; wider terminals leave space on the right, nar
 
 
 def _f(x, fmt: str = "{:.1f}") -> str:
-    return NONE if x is None else fmt.format(x)
+    if x is None:
+        return NONE
+    s = fmt.format(x)
+    return s[1:] if s[0] == "-" and not s.strip("-0.") else s  # no "-0.00": a sign on a zero is noise
 
 
 def _cells(values, n: int, fmt: str, width: int) -> str:

@@ -21,6 +21,15 @@ from collections.abc import Callable
 log = logging.getLogger(__name__)
 
 
+def _foreground(fd: int) -> bool:
+    """A background job must not change its terminal (tcsetattr would stop it with SIGTTOU); a terminal
+    that is not this process's controlling one has no job control."""
+    try:
+        return os.tcgetpgrp(fd) == os.getpgrp()
+    except OSError:
+        return True
+
+
 class KeyReader:
     def __init__(self, stream, on_key: Callable[[str], None], poll_s: float = 0.1) -> None:
         self.stream = stream
@@ -39,8 +48,7 @@ class KeyReader:
             import tty
 
             fd = self.stream.fileno()
-            # A background job must not change the terminal (tcsetattr would stop it with SIGTTOU).
-            if not os.isatty(fd) or os.tcgetpgrp(fd) != os.getpgrp():
+            if not os.isatty(fd) or not _foreground(fd):
                 return False
             self._saved = termios.tcgetattr(fd)
             tty.setcbreak(fd, termios.TCSANOW)

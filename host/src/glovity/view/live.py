@@ -173,6 +173,7 @@ class LiveView:
                 next_t = now + self.period_s
 
     def _run_pushed(self) -> None:
+        last = None
         while True:
             self._wake.wait()
             self._wake.clear()
@@ -182,8 +183,28 @@ class LiveView:
                 if final is not None or self.frames == 0:
                     self._frame(final if final is not None else {})
                 return
-            if status is not None:
-                self._frame(status)
+            if status is None:
+                continue
+            t = self._clock()
+            if last is not None and t - last < 0.9 * self.period_s:
+                if self.mode == "plain":  # between log lines a new problem is still told at once
+                    self._problems_only(status)
+                continue
+            last = t
+            self._frame(status)
+
+    def _problems_only(self, status: dict) -> None:
+        c0 = time.thread_time()
+        try:
+            lines = self._problem_lines(teleop_view(status))
+            if lines:
+                self._write(lines)
+        except Exception:  # noqa: BLE001 - as in _frame: a render bug must not end the view
+            self.render_errors += 1
+            log.warning("live view: rendering the status failed", exc_info=True)
+        finally:
+            with self._lock:
+                self.cpu_s += time.thread_time() - c0
 
     def _frame(self, status: dict | None) -> None:
         c0 = time.thread_time()
@@ -221,6 +242,9 @@ class LiveView:
     def _write_plain(self, view: dict) -> None:
         from glovity.view.dashboard import plain_line
 
+        self._write([*self._problem_lines(view), plain_line(view)])
+
+    def _problem_lines(self, view: dict) -> list[str]:
         lines = []
         now = set(problems(view))
         for p in sorted(now - self._shown_problems):
@@ -228,7 +252,9 @@ class LiveView:
         for p in sorted(self._shown_problems - now):
             lines.append(f"cleared: {p}")
         self._shown_problems = now
-        lines.append(plain_line(view))
+        return lines
+
+    def _write(self, lines: list[str]) -> None:
         try:
             self.out.write("\n".join(lines) + "\n")
             self.out.flush()
@@ -281,7 +307,7 @@ class TeleopView:
 
     def __init__(
         self,
-        print_hz: float = 4.0,
+        print_hz: float | None = 4.0,
         mode: str = "auto",
         viz=None,
         out=None,
@@ -325,7 +351,8 @@ class TeleopView:
                 self.keys = reader
                 ui_fn = self._ui
         status_fn = runtime.status if self.pull else None
-        self.live = LiveView(status_fn, self.print_hz, mode, self.out, self.console, ui_fn=ui_fn).start()
+        hz = self.print_hz or (4.0 if mode == "tui" else 1.0)  # None: the dashboard 4 Hz, a log 1 line/s
+        self.live = LiveView(status_fn, hz, mode, self.out, self.console, ui_fn=ui_fn).start()
         if self.viz_config is not None:
             from glovity.view.viz import VizView
 

@@ -144,7 +144,9 @@ def _clean_task(t: dict) -> dict:
         "phase": _str(t.get("phase")),
         "success": _bool(t.get("success")),
         "outcome": _str(t.get("outcome")),
-        "operator_phase": _str(op.get("phase")) if op.get("running", True) else "done",
+        "operator_phase": (_str(op.get("phase")) if op.get("running") else ("done" if results else "waiting"))
+        if op
+        else None,
         "runs": len(results),
         "last_run": last,
     }
