@@ -100,27 +100,35 @@ def test_config_ports_by_usb_id_serial_number_and_twin(tmp_path, no_usb):
     )
     report = run_doctor(DoctorOptions(config=str(cfg)))
     found = {c.role: c for c in report.checks if c.kind == "found"}
-    assert not found["glove"].ok and "no port has USB id 303a:4001" in found["glove"].detail
-    assert not found["rh56"].ok and "no connected adapter has USB serial number A12B3C" in found["rh56"].detail
+    # the runtime's own resolution (runtime.resolve_port_spec), the fix naming the config's field
+    assert not found["glove"].ok and "no USB serial port with VID:PID 303a:4001" in found["glove"].detail
+    assert found["glove"].fix.endswith(f"or fix glove.port in {cfg}")
+    assert not found["rh56"].ok and "no RH56 hand with USB serial number A12B3C is connected" in found["rh56"].detail
+    assert found["rh56"].fix.endswith(f"or fix hand.port in {cfg}")
     assert found["forearm"].ok and "on the twin" in found["forearm"].detail
 
 
 @pytest.mark.parametrize(
-    "section, message",
+    "section, message, fix",
     [
-        ("[ft300]\nstale_after_s = 5.0\n", "ft300.stale_after_s: 5.0 is out of range (allowed: 0.015..0.5 s)"),
-        ('[forearm]\ncolour = "red"\n', "unknown config field forearm.colour"),
-        ('[hand]\nhand_id = "one"\n', "hand.hand_id"),
-        ("[glove\n", "is not valid TOML"),
+        (
+            "[ft300]\nstale_after_s = 5.0\n",
+            "ft300.stale_after_s: 5.0 is out of range (allowed: 0.015..0.5 s)",
+            "fix: edit ft300.stale_after_s in ",
+        ),
+        ('[forearm]\ncolour = "red"\n', "unknown config field forearm.colour", "fix: remove or rename forearm.colour"),
+        ('[hand]\nhand_id = "one"\n', "hand.hand_id", "fix: edit hand.hand_id in "),
+        ("[glove\n", "is not valid TOML", "fix: fix the TOML syntax of "),
+        ("[rig]\nname = 'x'\n", "the config names no device", "fix: edit "),
     ],
 )
-def test_an_invalid_rig_config_fails_naming_the_field(section, message, tmp_path, no_usb, capsys):
+def test_an_invalid_rig_config_fails_naming_the_field_and_exits_2(section, message, fix, tmp_path, no_usb, capsys):
     cfg = tmp_path / "rig.toml"
     cfg.write_text(section)
     rc, out, _ = _run(capsys, ["doctor", "--config", str(cfg), "--no-identify"])
-    assert rc == 1
+    assert rc == 2  # bad input, as `glovity teleop` would exit on it
     fail = next(line for line in out.splitlines() if line.lstrip().startswith("FAIL"))
-    assert message in fail and "fix:" in out
+    assert message in fail and fix in out and "no Glovity device found" not in out
 
 
 def test_no_device_is_a_failure_with_the_fix(no_usb, capsys):
@@ -259,3 +267,47 @@ def test_ports_probe_refuses_a_missing_port_and_assign_at_once(no_usb, capsys):
     assert rc == 2 and "--probe: /dev/ttyUSB98 does not exist" in err
     rc, _, err = _run(capsys, ["ports", "--probe", "--assign", "glove=X"])
     assert rc == 2 and "--probe and --assign" in err
+
+
+def test_the_shipped_twin_config_passes_with_the_runtimes_loader_and_every_device_on_the_twin(no_usb, capsys):
+    from glovity.runtime.rig_config import default_config_path
+
+    rc, out, _ = _run(capsys, ["doctor", "--json", "--config", str(default_config_path())])
+    report = json.loads(out)
+    assert rc == 0 and report["ok"] and report["exit_code"] == 0, report
+    assert {c["role"] for c in report["checks"] if c["kind"] == "found"} == {"glove", "forearm", "ft300", "rh56", "arm"}
+    assert all("on the twin" in c["detail"] for c in report["checks"] if c["kind"] == "found")
+    assert {c["name"] for c in report["checks"] if c["kind"] == "software"} == {
+        "software mujoco",
+        "software rtde_control",
+    }
+
+
+def test_the_papers_rig_config_without_hardware_names_each_missing_adapter_and_the_config_field_to_fix(no_usb, capsys):
+    from glovity.runtime.rig_config import shipped_configs
+
+    cfg = next(str(p) for p in shipped_configs() if p.name == "ur5e-rh56-ft300.toml")
+    rc, out, _ = _run(capsys, ["doctor", "--config", cfg, "--no-identify"])
+    assert rc == 1, out
+    lines = out.splitlines()
+    for role, section in (("glove", "glove"), ("forearm", "forearm"), ("ft300", "ft300"), ("rh56", "hand")):
+        i = next(i for i, ln in enumerate(lines) if ln.startswith(f"  FAIL  {role}: found: no "))
+        assert "no USB serial port with VID:PID" in lines[i]
+        assert lines[i + 1].strip().startswith("fix: plug ") and lines[i + 1].endswith(
+            f"or fix {section}.port in {cfg}"
+        )
+    assert "arm 192.168.1.10" not in out  # --no-identify: not even the UR's dashboard is asked
+    assert lines[-1] == "4 problems found (each with its fix above)"
+
+
+def test_a_missing_optional_package_is_named_with_the_pip_line_that_installs_it(no_usb, monkeypatch, capsys):
+    import importlib.util
+
+    from glovity.runtime.rig_config import default_config_path
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "mujoco" else real(name, *a))
+    rc, out, _ = _run(capsys, ["doctor", "--config", str(default_config_path())])
+    assert rc == 1
+    assert "FAIL  software mujoco: not installed: the world twin (`glovity twin world`) needs it" in out
+    assert "fix: pip install -e 'host[sim]'" in out

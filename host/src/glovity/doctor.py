@@ -12,7 +12,11 @@ For every device it is asked about (explicit ports, a rig config, or, with neith
 4. USB latency timer of an FTDI adapter against the driver's limit (`usb.check_latency_timer`);
 5. identity, read-only (`devices.identify`): the glove's PING/VERSION against this host's protocol,
    the FT300's register 500, each XL330's ping, the RH56's ERROR register, the UR dashboard;
-6. the rig config's validity, every section through its driver's config dataclass.
+6. the rig config's validity, with the runtime's own loader (`runtime.rig_config.load_rig_config`):
+   valid here exactly when `glovity teleop` accepts it; its ports are resolved with the runtime's
+   `resolve_port_spec` (a path, "usb:VID:PID", a USB serial number, "twin", or left out).
+
+Exit codes (`DoctorReport.exit_code`): 0 every check passed, 1 a problem, 2 a refused rig config.
 
 `run_doctor(DoctorOptions(...)) -> DoctorReport`: `.checks` (name, ok, detail, fix), `.ok`, `.as_dict()`.
 Nothing is written to any device (see devices/identify.py for the requests each probe sends).
@@ -90,10 +94,16 @@ class DoctorOptions:
 class DoctorReport:
     checks: list[Check]
     inventory: list[dict]
+    config_ok: bool = True  # False: the rig config was refused (`glovity doctor` exits 2, as teleop would)
 
     @property
     def ok(self) -> bool:
         return all(c.ok for c in self.checks)
+
+    @property
+    def exit_code(self) -> int:
+        """0 when every check passed, 2 when the rig config was refused (bad input), else 1."""
+        return 0 if self.ok else (2 if not self.config_ok else 1)
 
     @property
     def problems(self) -> list[Check]:
@@ -102,6 +112,7 @@ class DoctorReport:
     def as_dict(self) -> dict:
         return {
             "ok": self.ok,
+            "exit_code": self.exit_code,
             "problems": len(self.problems),
             "checks": [c.as_dict() for c in self.checks],
             "ports": self.inventory,
@@ -191,23 +202,8 @@ def check_permissions(port: str, user: User, st: os.stat_result | None = None, r
 
 
 # Rig config sections -> doctor's roles (the runtime's config calls the RH56 "hand").
-SECTION_ROLE = {"glove": "glove", "hand": "rh56", "rh56": "rh56", "ft300": "ft300", "forearm": "forearm", "arm": "arm"}
-
-
-def _config_classes() -> dict[str, type]:
-    from glovity.devices.arm.driver import URDriverConfig
-    from glovity.devices.forearm.bus import ForearmConfig
-    from glovity.devices.ft300.driver import FT300Config
-    from glovity.devices.glove.link import GloveLinkConfig
-    from glovity.devices.rh56.driver import RH56Config
-
-    return {
-        "glove": GloveLinkConfig,
-        "forearm": ForearmConfig,
-        "ft300": FT300Config,
-        "rh56": RH56Config,
-        "arm": URDriverConfig,
-    }
+SECTION_ROLE = {"glove": "glove", "hand": "rh56", "ft300": "ft300", "forearm": "forearm", "arm": "arm"}
+ROLE_SECTION = {role: section for section, role in SECTION_ROLE.items()}
 
 
 def _settings_of(obj) -> dict:
@@ -215,98 +211,78 @@ def _settings_of(obj) -> dict:
     return {k: getattr(obj, k) for k in keys if getattr(obj, k, None) is not None}
 
 
-def _with_runtime_loader(path: str) -> tuple[list[Check], dict[str, dict]] | None:
-    """The runtime's own rig config loader (runtime/rig_config.py), when this checkout has it: the config is
-    valid for doctor exactly when it is valid for `glovity teleop`."""
-    try:
-        from glovity.runtime.rig_config import load_rig_config
-    except ImportError:
-        return None
+def config_fix(path: str, message: str) -> str:
+    """The exact edit for a refused rig config, from the runtime's one-line message (which names the field)."""
+    import re
+
+    msg = message[len(path) + 2 :] if message.startswith(f"{path}: ") else message
+    m = re.match(r"unknown config (field|section) (\S+)", msg)
+    if m:
+        return f"remove or rename {m.group(2)} in {path} (the valid {m.group(1)}s are listed above)"
+    if "is not valid TOML" in msg:
+        return f"fix the TOML syntax of {path} at the line and column named"
+    m = re.match(r"([a-z_][a-z0-9_.]*|\[[a-z_]+\]): ", msg)
+    if m:
+        return f"edit {m.group(1)} in {path}: use one of the allowed values named above"
+    return f"edit {path} as the message says"
+
+
+def check_config(path: str) -> tuple[list[Check], dict[str, dict]]:
+    """The rig config's validity, with the runtime's own loader (`rig_config.load_rig_config`: valid for
+    doctor exactly when it is valid for `glovity teleop`), and, per device present, its settings (the port
+    spec, hand_id, baud, host, ...). A refused config is one check of kind "config" (exit 2)."""
     from glovity.errors import ConfigError
+    from glovity.runtime.rig_config import load_rig_config
 
     try:
         cfg = load_rig_config(path)
     except ConfigError as exc:
-        return [Check(f"config {path}", False, str(exc), f"edit {path} at the field named", None, "config")], {}
+        return [Check(f"config {path}", False, str(exc), config_fix(path, str(exc)), None, "config")], {}
     devices: dict[str, dict] = {}
     for section, role in SECTION_ROLE.items():
         sec = getattr(cfg, section, None)
-        if sec is None or role in devices:
+        if sec is None:
             continue
         settings = _settings_of(getattr(sec, "config", None))
-        spec = getattr(sec, "port", None)
-        settings["port"] = (
-            None if spec is None or spec.kind == "auto" else ("twin" if spec.kind == "twin" else spec.value)
-        )
-        if role == "arm" and settings["port"] == "twin":
-            settings["host"] = "twin"
+        settings["section"], settings["config"] = section, path
+        settings["spec"] = sec.port  # rig_config.PortSpec: path, usb, serial, twin or auto
+        if role == "arm":
+            settings["host"] = "twin" if sec.port.kind == "twin" else sec.port.value
         devices[role] = settings
-    summary = cfg.summary() if hasattr(cfg, "summary") else "valid"
-    return [Check(f"config {path}", True, f"valid ({summary})", None, None, "config")], devices
+    return [Check(f"config {path}", True, f"valid ({cfg.summary()})", None, None, "config")] + check_software(
+        cfg
+    ), devices
 
 
-def check_config(path: str) -> tuple[list[Check], dict[str, dict]]:
-    """The rig config's validity and, per device present, its settings (port, hand_id, baud, host, ...).
+def check_software(cfg) -> list[Check]:
+    """The optional packages this rig config needs (the extras of host/pyproject.toml), found without
+    importing them: MuJoCo for the world twin, ur_rtde for the UR5e (twin or real), openvr for a Vive."""
+    import importlib.util
 
-    With the runtime's loader (runtime/rig_config.py) the whole file is checked as `glovity teleop` reads
-    it; without it each device section goes through its driver's config dataclass (unknown keys, types,
-    ranges: the error names the dotted field and the allowed values)."""
-    from glovity import config as cfg
-    from glovity.errors import ConfigError
-
-    got = _with_runtime_loader(path)
-    if got is not None:
-        return got
-    checks: list[Check] = []
-    try:
-        data = cfg.load_file(path)
-    except ConfigError as exc:
-        return [Check(f"config {path}", False, str(exc), "fix the file (TOML)", None, "config")], {}
-    classes = _config_classes()
-    devices: dict[str, dict] = {}
-    for section, role in SECTION_ROLE.items():
-        sec = data.get(section)
-        if sec is None or role in devices:
-            continue
-        if not isinstance(sec, dict):
-            checks.append(
-                Check(
-                    f"config [{section}]",
-                    False,
-                    f"expected a table, got {sec!r}",
-                    f"write [{section}] as a table",
-                    role,
-                    "config",
-                )
-            )
-            continue
-        settings = {k: v for k, v in sec.items() if not isinstance(v, dict)}  # sub-tables are the paths' settings
-        port = settings.pop("port", None)
-        try:
-            obj = cfg.from_mapping(classes[role], settings, section)
-            if port is not None and (not isinstance(port, str) or not port.strip()):
-                raise ConfigError(
-                    f'{section}.port: {port!r} is not a port (a path, "usb:VID:PID", a USB serial number, "twin")'
-                )
-        except ConfigError as exc:
-            checks.append(
-                Check(f"config [{section}]", False, str(exc), f"edit {path}: the field named", role, "config")
-            )
-            continue
-        devices[role] = {**_settings_of(obj), "port": port}
-        checks.append(Check(f"config [{section}]", True, "valid", None, role, "config"))
-    if not devices and not checks:
-        checks.append(
+    need = []
+    if cfg.twin is not None and cfg.twin.kind == "world":
+        need.append(("mujoco", "sim", "the world twin (`glovity twin world`)"))
+    if cfg.arm is not None:
+        need.append(("rtde_control", "ur", "the UR5e driver (ur_rtde)"))
+    tracker = getattr(cfg, "tracker", None)
+    if tracker is not None and getattr(tracker, "source", None) == "vive":
+        need.append(("openvr", "vive", "the Vive tracker (SteamVR's openvr)"))
+    out = []
+    for module, extra, what in need:
+        found = importlib.util.find_spec(module) is not None
+        out.append(
             Check(
-                f"config {path}",
-                False,
-                f"names no device (sections: {', '.join(sorted(data)) or 'none'})",
-                "add a section per device present: [glove], [forearm], [ft300], [hand], [arm]",
+                f"software {module}",
+                found,
+                f"installed, for {what}" if found else f"not installed: {what} needs it",
+                None
+                if found
+                else f"pip install -e 'host[{extra}]' (from the repository; or pip install 'glovity[{extra}]')",
                 None,
-                "config",
+                "software",
             )
         )
-    return checks, devices
+    return out
 
 
 # -- one serial device -------------------------------------------------------------------------------------------
@@ -323,59 +299,51 @@ def _latency_limit(role: str) -> int | None:
     }.get(role)
 
 
-def _from_spec(role: str, spec: str) -> tuple[str | None, str]:
-    """A config's port value -> a device path: "usb:VID:PID" (the one port with that id), a USB serial
-    number, or a path. Returns (path or None, how it was found or why not)."""
-    import re
-
-    from serial.tools import list_ports
-
-    ports = list(list_ports.comports())
-    m = re.match(r"^usb:([0-9a-fA-F]{4}):([0-9a-fA-F]{4})$", spec)
-    if m:
-        vid, pid = int(m.group(1), 16), int(m.group(2), 16)
-        found = [p.device for p in ports if p.vid == vid and p.pid == pid]
-        if len(found) == 1:
-            return found[0], f"by USB id {spec}"
-        why = "no port has" if not found else f"{len(found)} ports ({', '.join(found)}) have"
-        return None, f"{why} USB id {spec[4:]}"
-    if spec.startswith(("/", "./", "../")) or "://" in spec:
-        return spec, "given"
-    found = [p.device for p in ports if p.serial_number == spec]
-    if found:
-        return found[0], f"by USB serial number {spec}"
-    return None, f"no connected adapter has USB serial number {spec}"
-
-
-def _resolve(role: str, explicit: str | None) -> tuple[str | None, Check]:
+def _resolve(role: str, explicit: str | None, settings: dict | None = None) -> tuple[str | None, Check]:
+    """The port to check: a rig config's port spec through the runtime's own resolution
+    (`runtime.resolve_port_spec`: a path, "usb:VID:PID", a USB serial number, or left out: the saved role,
+    else the one VID:PID match; USB descriptors only, nothing written), or a port given on the command line."""
     from glovity.devices import usb
-    from glovity.errors import DeviceNotFound
+    from glovity.errors import ConfigError, DeviceNotFound
 
-    ids = usb.role_ids()[role]
-    if explicit is not None and not explicit.startswith(("/", "./", "../")):
-        path, how = _from_spec(role, explicit)
-        if path is None:
-            return None, Check(f"{role}: found", False, how, _not_found_fix(role), role, "found")
-        return path, Check(f"{role} {path}: found", True, f"port {how}", None, role, "found")
+    spec = (settings or {}).get("spec")
+    if explicit is None and spec is not None:
+        from glovity.runtime.runtime import resolve_port_spec
+
+        try:
+            port = resolve_port_spec(settings["section"], spec)
+        except (ConfigError, DeviceNotFound) as exc:
+            detail = str(exc).split(". ")[0]  # the runtime's own sentence; the fix below names the config's field
+            fix = _not_found_fix(role, f"{settings['section']}.port in {settings.get('config') or 'the config'}")
+            return None, Check(f"{role}: found", False, detail, fix, role, "found")
+        how = {"path": "given", "usb": f"by USB id {spec.value}", "serial": f"by USB serial number {spec.value}"}
+        return port, Check(
+            f"{role} {port}: found",
+            True,
+            f"port {how.get(spec.kind, 'by its saved role or USB id')}",
+            None,
+            role,
+            "found",
+        )
     try:
-        port = usb.resolve_port(role, explicit, ids, ROLE_DEVICE[role])
+        port = usb.resolve_port(role, explicit, usb.role_ids()[role], ROLE_DEVICE[role])
     except DeviceNotFound as exc:
         return None, Check(f"{role}: found", False, str(exc).split(". ")[0], _not_found_fix(role), role, "found")
     how = "given" if explicit else "by its saved role or USB id"
-    if not os.path.exists(port):
+    if "://" not in port and not os.path.exists(port):
         return None, Check(
             f"{role} {port}: found", False, f"{port} does not exist", _not_found_fix(role), role, "found"
         )
     return port, Check(f"{role} {port}: found", True, f"port {how}", None, role, "found")
 
 
-def _not_found_fix(role: str) -> str:
+def _not_found_fix(role: str, field: str | None = None) -> str:
     return {
         "glove": "plug the glove in (USB-C) and check `glovity ports`; a new board needs `make flash` and `make deploy`",
         "forearm": "plug the U2D2 in and check `glovity ports`; FTDI adapters look alike: `glovity ports --assign`",
         "ft300": "plug the FT300's USB-RS485 adapter in and check `glovity ports`; then `glovity ports --assign`",
         "rh56": "plug the RH56's USB-RS485 adapter in and check `glovity ports`; then `glovity ports --assign`",
-    }[role] + f", or pass --{role}-port PATH"
+    }[role] + (f", or fix {field}" if field else f", or pass --{role}-port PATH")
 
 
 def _probe_kwargs(role: str, settings: dict) -> dict:
@@ -392,7 +360,8 @@ def check_device(role: str, port: str | None, opts: DoctorOptions, settings: dic
     from glovity.devices.ports import lock_holders
 
     out: list[Check] = []
-    if port == "twin":
+    spec = (settings or {}).get("spec")
+    if port is None and spec is not None and spec.kind == "twin":
         return [
             Check(
                 f"{role}: found",
@@ -404,7 +373,7 @@ def check_device(role: str, port: str | None, opts: DoctorOptions, settings: dic
                 "found",
             )
         ]
-    port, found = _resolve(role, port)
+    port, found = _resolve(role, port, settings)
     out.append(found)
     if port is None:
         return out
@@ -488,13 +457,12 @@ def run_doctor(opts: DoctorOptions) -> DoctorReport:
     if opts.config:
         cchecks, settings = check_config(opts.config)
         checks += cchecks
-    roles: dict[str, str | None] = {}
+    roles: dict[str, str | None] = {}  # role -> a port given on the command line, or None (the config's, or found)
     for role in ("glove", "forearm", "ft300", "rh56"):
         if role in opts.ports:
             roles[role] = opts.ports[role]
         elif role in settings:
-            port = settings[role].get("port")
-            roles[role] = port if isinstance(port, str) and port else None
+            roles[role] = None
     arm_host = opts.arm_host or (settings.get("arm") or {}).get("host")
     if arm_host == "twin":
         checks.append(Check("arm: found", True, "on the twin (`glovity teleop` starts it)", None, "arm", "found"))
@@ -519,6 +487,6 @@ def run_doctor(opts: DoctorOptions) -> DoctorReport:
         )
     for role, port in roles.items():
         checks += check_device(role, port, opts, settings.get(role))
-    if arm_host:
+    if arm_host and opts.identify:  # --no-identify: nothing is sent, the UR's dashboard included
         checks.append(check_arm(str(arm_host)))
-    return DoctorReport(checks, inventory)
+    return DoctorReport(checks, inventory, config_ok=not any(c.kind == "config" and not c.ok for c in checks))

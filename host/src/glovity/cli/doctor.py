@@ -21,7 +21,8 @@ Which devices: those named (--glove-port, --forearm-port, --ft300-port, --rh56-p
 else those of --config, else every adapter with a Glovity USB id or a role saved by
 `glovity ports --assign`.
 
-Exit 0 when every check passed, 1 otherwise (2 for a bad argument)."""
+Exit 0 when every check passed, 1 otherwise, 2 for a bad argument or a rig config that `glovity teleop`
+would refuse (the field named, with the edit to make)."""
 
 
 def _doctor(args) -> int:
@@ -43,7 +44,7 @@ def _doctor(args) -> int:
         print()
         print("glovity doctor")
         print("\n".join(report.lines()))
-    return 0 if report.ok else 1
+    return report.exit_code
 
 
 def register(cli) -> None:
