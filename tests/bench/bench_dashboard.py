@@ -1,7 +1,7 @@
 """What the teleop dashboard costs: its own CPU, and what it does to a control path's wake-up latency.
 
 The dashboard (rich, updating in place) draws into a real terminal (a pseudo-terminal whose other end a
-thread drains) from a status dict like the runtime's, on its own thread. Beside it a stand-in control
+thread drains) from a status dict with every section the runtime's has (and the recorder's), on its own thread. Beside it a stand-in control
 path: a producer thread sets an event every 10 ms (a device frame arriving) and the path thread wakes,
 does ~0.2 ms of Python work (a path step) and notes how long the wake-up took. Phases alternate in one
 run (no view, dashboard at 4 Hz, no view, dashboard at 10 Hz, plain log at 4 Hz), so the comparison
@@ -44,7 +44,7 @@ STATUS = {
     },
     "devices": {
         n: {"device": n, "port": f"/dev/pts/{i}", "state": "ok", "message": "", "losses": 0, "recoveries": 0}
-        for i, n in enumerate(("glove", "rh56", "ft300", "forearm", "arm"))
+        for i, n in enumerate(("glove", "hand", "ft300", "forearm", "arm", "tracker"))
     },
     "wrench": {"raw": [1.0, 2.0, 3.0, 0.1, 0.2, 0.3], "compensated": [0.5, 1.0, 1.5, 0.0, 0.1, 0.1]},
     "servos": {"command_deg": [180.0, 181.0, 182.0, 183.0], "present_deg": [180.0, 181.0, 182.0, 183.0]},
@@ -57,8 +57,36 @@ STATUS = {
     },
     "hand": {"command": [900] * 6, "angles": [880] * 6, "forces_g": [0, 0, 0, 120, 90, 0]},
     "erm_duty": [0.0, 0.4, 0.2, 0.0, 0.0],
-    "arm": {"clutch": "engaged", "state": "following", "q_rad": [0.0, -1.57, 1.57, -1.57, -1.57, 0.0]},
-    "task": {"name": "page-flip", "phase": "press", "success": None},
+    "arm": {
+        "clutch": "engaged",
+        "state": "engaged",
+        "path_reason": None,
+        "driver_state": "servoing",
+        "q_rad": [0.0, -1.57, 1.57, -1.57, -1.57, 0.0],
+        "tcp_pose": [-0.5, -0.3, 0.3, 2.77, 0.0, 0.0],
+        "force_stop": False,
+    },
+    "tracker": {"source": "twin", "position_m": [0.9, 0.8, -0.2], "valid": True, "clutch": True, "latency_ms": 0.2},
+    "task": {
+        "name": "page-flip",
+        "phase": "press",
+        "success": None,
+        "operator": {"task": "page-flip", "running": True, "phase": "slide"},
+        "results": [],
+    },
+    "twin": {"kind": "world", "alive": True, "physics": {"real_time_factor": 1.0}},
+    # the recorder's section (branch recint), so a frame costs what it will with `glovity record`
+    "record": {
+        "state": "recording",
+        "episode": 4,
+        "saved": 3,
+        "discarded": 0,
+        "elapsed_s": 2.0,
+        "target_s": 20.0,
+        "streams": ["glove", "hand_cmd", "ft", "forearm_cmd", "arm", "cam0"],
+        "last_flags": ["short"],
+        "out": "data/run",
+    },
     "faults": [],
 }
 
@@ -75,6 +103,7 @@ class Status:
         st["t_s"] = t
         st["wrench"]["compensated"][2] = 3.0 * np.sin(t)
         st["glove"]["pinch"] = 0.5 + 0.5 * np.sin(t)
+        st["record"]["elapsed_s"] = t % 20.0
         return st
 
 
@@ -166,6 +195,16 @@ def main(argv=None) -> int:
     os.environ.setdefault("LINES", "50")
     stop = threading.Event()
     threading.Thread(target=_drain, args=(master, stop), daemon=True).start()
+    # One frame before the phases: the first frame of a run also imports the renderer (once per run,
+    # not per frame), which would be the p99 of a 20-frame phase.
+    import io
+
+    from rich.console import Console
+
+    from glovity.view.dashboard import render
+    from glovity.view.status import teleop_view
+
+    Console(file=io.StringIO(), force_terminal=True, width=120).print(render(teleop_view(Status()())))
     path = ControlPath()
     path.start()
     try:

@@ -15,7 +15,13 @@ Targets (exit 1 on a miss): the glove -> hand path and the FT300 -> forearm path
 (>= 97 % of the glove's loop rate and of the FT300's 100 Hz) with p99 < 2 ms; the host process under 30 %
 of one core.
 
+`--view tui` attaches the dashboard (glovity teleop's TeleopView, drawing into a pseudo-terminal that a
+thread drains, at 4 Hz, from the status this loop takes, as `run_teleop` hands it) and `--view plain` the
+plain log (1 line/s into the same terminal), so the host's CPU includes the view; the view thread's own
+share is printed beside it.
+
 Usage: .venv/bin/python tests/bench/bench_teleop.py [--duration-s 60] [--config configs/sim.toml]
+       [--view none|tui|plain]
 """
 
 from __future__ import annotations
@@ -48,6 +54,32 @@ def proc_cpu_s(pid: int) -> float | None:
         return None
 
 
+class _Terminal:
+    """A pseudo-terminal for the view to draw into, its other end drained by a thread (a terminal reading)."""
+
+    def __init__(self) -> None:
+        import pty
+        import threading
+
+        self.master, slave = pty.openpty()
+        self.tty = os.fdopen(slave, "w", buffering=1)
+        self._stop = threading.Event()
+        threading.Thread(target=self._drain, daemon=True).start()
+
+    def _drain(self) -> None:
+        while not self._stop.is_set():
+            try:
+                if not os.read(self.master, 65536):
+                    return
+            except OSError:
+                return
+
+    def close(self) -> None:
+        self._stop.set()
+        self.tty.close()
+        os.close(self.master)
+
+
 def ur_servo_pid(rt) -> int | None:
     child = getattr(rt.arm, "_child", None) if rt.arm is not None else None
     return None if child is None else child.proc.pid
@@ -57,7 +89,9 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--duration-s", type=float, default=60.0)
     ap.add_argument("--config", default=None, help="rig config (default: the packaged configs/sim.toml)")
+    ap.add_argument("--view", choices=("none", "tui", "plain"), default="none", help="attach the dashboard / log")
     args = ap.parse_args()
+    term = _Terminal() if args.view != "none" else None
 
     from glovity.runtime.rig_config import default_config_path, load_rig_config
     from glovity.runtime.runtime import Runtime
@@ -69,7 +103,16 @@ def main() -> int:
     glove_hz = float(cfg.twin.glove_loop_hz) if cfg.twin is not None else 100.0
     load0 = os.getloadavg()[0]
     rt = Runtime(cfg).start()
+    view = None
     try:
+        if term is not None:
+            from rich.console import Console
+
+            from glovity.view.live import TeleopView
+
+            console = Console(file=term.tty, force_terminal=True, width=120, height=50)
+            view = TeleopView(None, args.view, None, term.tty, console, keys=False)
+            view.start(rt)
         ctl = ControlClient(rt.twin_info["channels"]["control"]).connect() if rt.twin_info.get("channels") else None
         if rt.arm_teleop is not None:
             rt.engage_arm()
@@ -87,7 +130,9 @@ def main() -> int:
         engaged_again = False
         while time.monotonic() - t0 < args.duration_s:
             time.sleep(0.25)
-            st = rt.status()  # what the live view does, 4 times a second
+            st = rt.status()  # what run_teleop does, 4 times a second (and hands to the view)
+            if view is not None:
+                view.update(st)
             if not engaged_again and st.get("task") and st["task"]["results"] and rt.arm_teleop is not None:
                 rt.engage_arm()  # the operator's run is over: keep the arm path stepping
                 engaged_again = True
@@ -101,7 +146,11 @@ def main() -> int:
             "arm": rt.arm_teleop.meter.latencies_s() if rt.arm_teleop else None,
         }
     finally:
+        if view is not None:
+            view.stop()
         rep_stop = rt.stop()
+        if term is not None:
+            term.close()
     wall = t1 - t0
     rep = Report(f"teleop runtime on the world twin, {wall:.0f} s (load average at the start {load0:.1f})")
     device_hz = {"hand": glove_hz, "wrench": FT300_HZ}
@@ -123,7 +172,12 @@ def main() -> int:
         rep.figure(f"{name}: p50 arrival -> command bytes", p50, "ms")
         rep.figure(f"{name}: safe episodes", p["episodes"])
     host_pct = 100.0 * (cpu1 - cpu0) / wall
-    rep.check("host process CPU (all its threads)", host_pct, "<", 30.0, "% of one core")
+    what = {"none": "", "tui": ", the dashboard at 4 Hz included", "plain": ", the plain log included"}[args.view]
+    rep.check(f"host process CPU (all its threads{what})", host_pct, "<", 30.0, "% of one core")
+    if view is not None:
+        vs = view.live.stats()
+        rep.figure(f"view thread ({vs['mode']}, {vs['frames']} frames) CPU", vs["cpu_share_pct"], "% of one core")
+        rep.figure("view frame CPU p50", vs["frame_cpu_ms_p50"], "ms")
     if ur0 is not None and ur1 is not None:
         ur_pct = 100.0 * (ur1 - ur0) / wall
         rep.figure("UR driver's servo process CPU (ur_rtde, 500 Hz)", ur_pct, "% of one core")
