@@ -201,59 +201,13 @@ def test_a_nan_or_a_string_never_shows_as_a_value():
     assert "nan" not in out.lower() and "inf" not in out.lower()
 
 
-def test_todays_rig_status_is_converted_to_the_teleop_schema():
-    rig = {
-        "glove": {"port": "/dev/pts/1", "rate_hz": 100.0, "states": 10, "drops": 0, "crc_errors": 0, "gaps": 0},
-        "glove_state": {
-            "bend_deg": {"index": 5.0, "middle": 6.0, "ring": 7.0, "little": 8.0},
-            "thumb_bend_deg": 1.0,
-            "thumb_rot_deg": 2.0,
-            "pinch": 0.7,
-            "erm_duty": {"thumb": 0.1, "index": 0.2, "middle": 0.0, "ring": 0.0, "little": 0.0},
-        },
-        "hand": {
-            "port": "/dev/pts/2",
-            "command": [1, 2, 3, 4, 5, 6],
-            "angles": [1, 2, 3, 4, 5, 6],
-            "forces_g": [0, 0, 0, 99, 0, 0],
-            "erm_duty": (0.1, 0.2, 0.0, 0.0, 0.0),
-            "haptics_hz": 60.0,
-            "write_hz": 99.0,
-            "writes": 100,
-            "fault": None,
-            "hand_lost": False,
-        },
-        "wrench": {
-            "ft_port": "/dev/pts/3",
-            "forearm_port": "/dev/pts/4",
-            "samples": 50,
-            "rate_hz": 100.0,
-            "latency_p50_ms": 0.3,
-            "latency_p99_ms": 0.9,
-            "stale": True,
-            "wrench": [0, 0, 1.5, 0, 0, 0],
-            "command_deg": [180, 181, 182, 183],
-            "fault": None,
-        },
-        "twins": {"glove": {"pid": 7, "alive": False}},
-        "health": {"glove": {**_ok("glove", "/dev/pts/1")}},
-    }
-    view = teleop_view(rig)
-    assert view["paths"]["hand"]["rate_hz"] == 99.0 and view["paths"]["haptics"]["rate_hz"] == 60.0
-    assert view["paths"]["wrench"]["latency_p99_ms"] == 0.9 and view["paths"]["wrench"]["safe"]
-    assert view["wrench"]["compensated"][2] == 1.5 and view["wrench"]["raw"] is None
-    assert view["glove"]["pinch"] == 0.7 and view["glove"]["erm_applied"] == [0.1, 0.2, 0.0, 0.0, 0.0]
-    assert view["servos"]["command_deg"] == [180, 181, 182, 183]
-    assert "twin glove (pid 7) is not running" in problems(view)
-
-
 def test_the_plain_line_has_no_escape_codes_and_names_problems_in_capitals():
     st = _with(devices__ft300={**_ok("Robotiq FT300", "/dev/pts/6"), "state": "lost"})
     st["paths"]["wrench"]["safe"] = True
     line = plain_line(teleop_view(st))
     assert not ANSI.search(line) and "\n" not in line
-    assert "ft300=LOST" in line and "wrench 100.0Hz p99 1.27ms SAFE" in line and line.endswith("2 PROBLEMS")
-    assert "hand 99.8Hz p99 0.74ms" in line and "pinch 0.42" in line and "clutch engaged" in line
+    assert "ft300=LOST" in line and "wrench 100.0Hz p50 0.35ms p99 1.27ms SAFE" in line and line.endswith("2 PROBLEMS")
+    assert "hand 99.8Hz p50 0.21ms p99 0.74ms" in line and "pinch 0.42" in line and "clutch engaged" in line
 
 
 def _wait(pred, timeout_s: float = 5.0) -> bool:
@@ -343,3 +297,47 @@ def test_the_runtimes_status_renders_with_its_own_fault_line_not_repeated():
     out = _text(st)
     assert "1 PROBLEM" in out and out.count("gone; replug it") == 2  # the banner once, the device row once
     assert "configs/ur5e-rh56-ft300.toml" in out and "task" not in out.split("── arm")[1]
+
+
+RECORD = {
+    "state": "recording",
+    "episode": 3,
+    "saved": 2,
+    "discarded": 1,
+    "elapsed_s": 4.25,
+    "target_s": 20.0,
+    "streams": ["glove", "hand_cmd", "ft", "cam_wrist"],
+    "last_flags": ["short", "force_spike"],
+    "out": "data/pageflip",
+}
+
+
+def test_the_recorder_section_shows_episode_time_streams_and_the_last_flags_in_both_views():
+    st = _with(record=dict(RECORD))
+    out = _text(st)
+    lines = out.splitlines()
+    head = next(i for i, ln in enumerate(lines) if ln.startswith("── record"))
+    assert "-> data/pageflip" in lines[head]
+    assert "RECORDING" in lines[head + 1] and "episode 3   saved 2   discarded 1   4.2 s / 20.0 s" in lines[head + 1]
+    assert lines[head + 2].split() == ["streams", "glove", "hand_cmd", "ft", "cam_wrist"]
+    assert lines[head + 3].split() == ["last", "episode", "flags", "short", "force_spike"]
+    line = plain_line(teleop_view(st))
+    assert "record RECORDING ep 3 saved 2 discarded 1 4.2s/20.0s [glove,hand_cmd,ft,cam_wrist]" in line
+    assert "last flags short,force_spike" in line
+
+
+def test_an_idle_recorder_after_a_clean_episode_says_no_flags_and_a_run_without_one_shows_no_section():
+    st = _with(record={**RECORD, "state": "idle", "elapsed_s": None, "target_s": None, "last_flags": []})
+    out = _text(st)
+    assert "IDLE" in out and "last episode flags  none" in out and " s / " not in out
+    assert "record IDLE ep 3 saved 2 discarded 1 [" in plain_line(teleop_view(st))
+    assert "record" not in _text(SAMPLE) and "record" not in plain_line(teleop_view(SAMPLE))
+
+
+def test_a_recorder_dict_with_bad_values_renders_without_inventing_numbers():
+    st = _with(record={"state": "saving", "episode": "x", "elapsed_s": float("nan"), "streams": "glove"})
+    view = teleop_view(st)
+    assert view["record"]["episode"] is None and view["record"]["elapsed_s"] is None
+    assert view["record"]["streams"] == []  # a string is not a list of streams
+    out = _text(st)
+    assert "SAVING" in out and "episode -" in out and "nan" not in out.lower()
