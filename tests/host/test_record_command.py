@@ -142,3 +142,53 @@ def test_glovity_record_saves_an_episode_of_the_twin_that_reads_back_exactly_and
     assert ds.n_episodes == 1 and not ds.uncommitted()["partial_episodes"]
     for k, v in ds.table(0).items():
         np.testing.assert_array_equal(np.asarray(v), before[k], err_msg=k)
+
+
+@pytest.mark.slow
+def test_glovity_record_keys_on_a_terminal_start_and_save_and_sigterm_discards_the_open_episode_safely(tmp_path):
+    """On a terminal: r starts an episode, s saves it, r starts the next; SIGTERM then discards that one
+    (never visible, nothing left in staging), leaves every device safe (read back) and exits 130."""
+    import pty
+
+    out = tmp_path / "ds"
+    master, slave = pty.openpty()
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "glovity", "record", "--out", str(out), "--no-tui", "--print-hz", "1"],
+        stdin=slave,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.DEVNULL,
+        text=True,
+        env=dict(os.environ, PYTHONUNBUFFERED="1"),
+        start_new_session=True,  # the pty is its controlling terminal: the keys are read in the foreground
+    )
+    os.close(slave)
+    try:
+        lines = Lines(proc)
+        assert lines.wait(lambda ln: ln.startswith("keys: r start episode"), 90.0), "\n".join(lines.lines[-20:])
+        os.write(master, b"r")
+        assert lines.wait(lambda ln: ln.startswith("episode 0: recording"), 30.0), "\n".join(lines.lines[-20:])
+        assert lines.wait(lambda ln: ln.startswith("recording:") and "1 s" in ln, 30.0)
+        os.write(master, b"s")
+        assert lines.wait(lambda ln: ln.startswith("saved episode 0"), 30.0), "\n".join(lines.lines[-20:])
+        os.write(master, b"r")
+        assert lines.wait(lambda ln: ln.startswith("episode 1: recording"), 30.0), "\n".join(lines.lines[-20:])
+        proc.send_signal(signal.SIGTERM)
+        assert lines.wait(lambda ln: ln.startswith("  result"), 60.0), "\n".join(lines.lines[-20:])
+        proc.wait(30)
+    finally:
+        os.close(master)
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(10)
+    text = "\n".join(lines.lines)
+    # 130 after SIGTERM; 1 when the run itself had a device problem (on this loaded machine a late servo
+    # reply can fail a safe action's read-back during the run: the summary names it)
+    result = next(ln for ln in lines.lines if ln.startswith("  result"))
+    assert proc.returncode == (130 if result == "  result   ok" else 1), text[-3000:]
+    assert "recording: the open episode was discarded (not saved)" in text
+    assert "servos       Torque Enable 0 0 0 0" in text and "arm          left safe" in text, text[-3000:]
+    assert "applied duty 0.00 0.00 0.00 0.00 0.00" in text
+    assert "  record   1 saved" in text and "1 discarded" in text
+    ds = Dataset(out)
+    check_replay_buffer_contract(ds.path)
+    assert ds.n_episodes == 1 and not any(ds.uncommitted().values()), ds.uncommitted()

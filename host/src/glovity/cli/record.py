@@ -29,11 +29,11 @@ Then: glovity dataset info data/pageflip; glovity dataset replay data/pageflip 0
 
 
 def _record(args) -> int:
-    from glovity.cli._live import teleop_view
+    from glovity.cli._live import DASHBOARD_HZ, teleop_view
     from glovity.errors import ConfigError
     from glovity.record.session import Keys, RecordOptions, run_record
 
-    if (args.episodes is None) != (args.episode_s is None) and args.episodes is None:
+    if args.episodes is None and args.episode_s is not None:
         raise ConfigError("--episode-s: give it with --episodes N (non-interactive recording)")
     opts = RecordOptions(
         out_dir=args.out,
@@ -41,22 +41,25 @@ def _record(args) -> int:
         task=args.task,
         episodes=args.episodes,
         episode_s=args.episode_s,
-        status_period_s=1.0 / args.print_hz,
+        status_period_s=1.0 / (args.print_hz or DASHBOARD_HZ),
         recover_partial=args.recover,
     )
     keys = None
     if args.episodes is None:
-        if not sys.stdin.isatty():
+        keys = Keys(sys.stdin)
+        if not keys.start():
             raise ConfigError(
-                "--episodes: stdin is not a terminal, so there are no keys: give --episodes N --episode-s S"
+                "--episodes: stdin is not a terminal in the foreground, so there are no keys: give --episodes N "
+                "[--episode-s S]"
             )
-        keys = Keys(sys.stdin).start()
+    view = teleop_view(args)
+    view.keys_wanted = False  # the recording keys (Keys) read the terminal; e re-engages the arm there too
     try:
-        res = run_record(opts, view=teleop_view(args), keys=keys, out=sys.stdout)
+        res = run_record(opts, view=view, keys=keys, out=sys.stdout)
     finally:
         if keys is not None:
             keys.stop()
-    print("\n".join(res.summary), flush=True)
+    print("\n".join(res.summary + view.cost_lines()), flush=True)
     for p in res.problems:
         print(f"glovity: error: {p}", file=sys.stderr)
     return res.exit_code

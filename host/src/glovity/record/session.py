@@ -377,42 +377,29 @@ class RecordSession:
 
 
 class Keys:
-    """Single keys from a terminal (cbreak mode, restored at the end), read on a thread of their own:
-    r start an episode, s save, d discard, e re-engage the arm, q quit."""
+    """The recording keys from the operator's terminal (`view.keys.KeyReader`: cbreak mode, restored at the
+    end), queued for the main loop: r start an episode, s save, d discard, e re-engage the arm, q quit."""
 
-    HELP = "keys: r start episode, s save, d discard, e re-engage arm, q quit"
+    HELP = "keys: r start episode, s save, d discard, e re-engage arm, q quit (Ctrl-C stops too)"
 
     def __init__(self, stream=None) -> None:
         self.stream = stream or sys.stdin
         self.pending: list[str] = []
         self._lock = threading.Lock()
-        self._old = None
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
+        self._reader = None
 
-    def start(self) -> Keys:
-        import termios
-        import tty
+    def start(self) -> bool:
+        """False when the stream is not a terminal this process may own (then there are no keys)."""
+        from glovity.view.keys import KeyReader
 
-        fd = self.stream.fileno()
-        self._old = termios.tcgetattr(fd)
-        tty.setcbreak(fd)
-        self._thread = threading.Thread(target=self._run, name="record-keys", daemon=True)
-        self._thread.start()
-        return self
+        self._reader = KeyReader(self.stream, self._on_key)
+        return self._reader.start()
 
-    def _run(self) -> None:
-        import os
-        import select
-
-        fd = self.stream.fileno()
-        while not self._stop.is_set():
-            r, _, _ = select.select([fd], [], [], 0.1)
-            if r:
-                ch = os.read(fd, 1).decode("utf-8", "replace").lower()
-                if ch in "rsdeq" and ch:
-                    with self._lock:
-                        self.pending.append(ch)
+    def _on_key(self, ch: str) -> None:
+        ch = ch.lower()
+        if ch in ("r", "s", "d", "e", "q"):
+            with self._lock:
+                self.pending.append(ch)
 
     def take(self) -> list[str]:
         with self._lock:
@@ -420,14 +407,9 @@ class Keys:
         return out
 
     def stop(self) -> None:
-        import termios
-
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(1.0)
-        if self._old is not None:
-            termios.tcsetattr(self.stream.fileno(), termios.TCSADRAIN, self._old)
-            self._old = None
+        if self._reader is not None:
+            self._reader.stop()
+            self._reader = None
 
 
 def _say(out, text: str) -> None:
