@@ -446,6 +446,8 @@ def run_record(opts: RecordOptions, view=None, keys: Keys | None = None, out=Non
     counter = Progress("recording", unit="s", out=out, every_s=1.0)
     try:
         view.start(session)
+        # the dashboard shows the recorder's section itself; the counter is for a log or a plain terminal
+        tui = getattr(getattr(view, "live", None), "mode", None) == "tui"
         _say(out, f"recording to {opts.out_dir}: streams {', '.join(session.streams)}")
         if not session.cameras:
             _say(out, "recording without a camera: the rig config names no camera source")
@@ -463,7 +465,7 @@ def run_record(opts: RecordOptions, view=None, keys: Keys | None = None, out=Non
                 _say(out, f"episode {session.recorder.episodes_saved}: recording {session.target_s:g} s")
             if todo is not None and session.state == "recording" and session.elapsed_s() >= (session.target_s or 0.0):
                 _save_and_report(session, out)
-            if session.state == "recording":
+            if session.state == "recording" and not tui:
                 counter.update(int(session.elapsed_s() or 0), None, _counter_extra(session))
             quit_now = False
             for k in keys.take() if keys is not None else ():
