@@ -1,9 +1,11 @@
 """`glovity record` as a real process on the world twin (configs/sim.toml, the scripted operator): the saved
 episode reads back with the values the twin published and their timestamps, opens with zarr 2.x in the
-replay-buffer layout, and a SIGKILL during the next episode leaves it intact and valid."""
+replay-buffer layout, and a SIGKILL during the next episode (on a fresh world) leaves it intact and valid;
+on a terminal the keys record and SIGTERM discards the open episode and leaves the rig safe."""
 
 import json
 import os
+import re
 import select
 import signal
 import subprocess
@@ -48,7 +50,8 @@ class Lines:
 @pytest.mark.slow
 def test_glovity_record_saves_an_episode_of_the_twin_that_reads_back_exactly_and_survives_a_sigkill(tmp_path):
     out = tmp_path / "ds"
-    cmd = [sys.executable, "-m", "glovity", "record", "--out", str(out), "--episodes", "2", "--episode-s", "4"]
+    cmd = [sys.executable, "-m", "glovity", "record", "--out", str(out), "--episodes", "2", "--episode-s", "3"]
+    cmd += ["--fresh-scene"]  # episode 1 on a new world (seed 3): the twin has no reset
     proc = subprocess.Popen(
         [*cmd, "--no-tui"],
         stdout=subprocess.PIPE,
@@ -69,11 +72,12 @@ def test_glovity_record_saves_an_episode_of_the_twin_that_reads_back_exactly_and
         t_connected = time.monotonic()
         saved = lines.wait(lambda ln: ln.startswith("saved episode 0"), 60.0)
         assert saved, "\n".join(lines.lines[-30:])
-        # the next episode is being recorded: kill the process in the middle of it
+        # the next episode is being recorded on a fresh world: kill the process in the middle of it
+        assert lines.wait(lambda ln: ln == "new scene: the world twin restarted with seed 3", 10.0)
         assert lines.wait(lambda ln: ln.startswith("episode 1: recording"), 30.0), "\n".join(lines.lines[-30:])
         assert wait_for(lambda: any((out / ".staging").glob("*/*")), 10.0)
         staged_at = time.monotonic()
-        assert wait_for(lambda: time.monotonic() - staged_at > 1.0, 5.0)
+        assert wait_for(lambda: time.monotonic() - staged_at > 0.5, 5.0)
         proc.send_signal(signal.SIGKILL)
         proc.wait(10)
     finally:
@@ -90,8 +94,8 @@ def test_glovity_record_saves_an_episode_of_the_twin_that_reads_back_exactly_and
     check_replay_buffer_contract(ds.path)
     assert ds.uncommitted()["partial_episodes"], ds.uncommitted()
     rec = ds.episodes[0]
-    assert rec["task"] == "page-flip" and rec["duration_s"] == pytest.approx(4.0, abs=0.5)
-    assert rec["meta"]["scene"] == "fresh" and "world" in rec["meta"]
+    assert rec["task"] == "page-flip" and rec["duration_s"] == pytest.approx(3.0, abs=0.5)
+    assert rec["meta"]["scene"] == "fresh" and rec["meta"]["world_seed"] == 2 and "world" in rec["meta"]
     # the printed report is the stored one
     flags = {f["code"] + (f" {f['stream']}" if f["stream"] else "") for f in rec["quality"]["flags"]}
     assert ("[FLAGGED]" in saved) == bool(flags), (saved, flags)
@@ -167,7 +171,7 @@ def test_glovity_record_keys_on_a_terminal_start_and_save_and_sigterm_discards_t
         assert lines.wait(lambda ln: ln.startswith("keys: r start episode"), 90.0), "\n".join(lines.lines[-20:])
         os.write(master, b"r")
         assert lines.wait(lambda ln: ln.startswith("episode 0: recording"), 30.0), "\n".join(lines.lines[-20:])
-        assert lines.wait(lambda ln: ln.startswith("recording:") and "1 s" in ln, 30.0)
+        assert lines.wait(lambda ln: (m := re.match(r"recording episode 0: (\d+\.\d)", ln)) and float(m[1]) >= 1, 30)
         os.write(master, b"s")
         assert lines.wait(lambda ln: ln.startswith("saved episode 0"), 30.0), "\n".join(lines.lines[-20:])
         os.write(master, b"r")

@@ -106,7 +106,7 @@ def flat(st):
 def test_a_session_on_the_world_twin_records_every_stream_exactly_flags_stalls_and_saturation_and_replays(tmp_path):
     out = tmp_path / "ds"
     cfg = saturating_config()
-    s = RecordSession(RecordOptions(out_dir=str(out), episode_s=4.0), rig_config=cfg)
+    s = RecordSession(RecordOptions(out_dir=str(out), episode_s=3.0), rig_config=cfg)
     with s:
         st = s.status()["record"]
         assert set(st) == RECORD_KEYS and st["state"] == "idle" and st["saved"] == 0 and st["elapsed_s"] is None
@@ -117,12 +117,12 @@ def test_a_session_on_the_world_twin_records_every_stream_exactly_flags_stalls_a
         assert wait_for(lambda: all(len(v) > 5 for k, v in truth.s.items() if k != "erm_cmd"), 30.0)
         assert s.start_episode() == 0
         st = s.status()["record"]
-        assert st["state"] == "recording" and st["target_s"] == 4.0 and st["elapsed_s"] >= 0.0
+        assert st["state"] == "recording" and st["target_s"] == 3.0 and st["elapsed_s"] >= 0.0
         assert wait_for(lambda: s.elapsed_s() > 1.0, 10.0)  # the stalls in the middle of the episode
         with ControlClient(s.runtime.twin_info["channels"]["control"]) as ctl:
             assert ctl.inject("stall", "tracker", duration_s=0.4)["ok"]
             assert ctl.inject("stall", "ft300", duration_s=0.3)["ok"]
-        assert wait_for(lambda: s.elapsed_s() > 4.0, 15.0)
+        assert wait_for(lambda: s.elapsed_s() > 3.0, 15.0)
         rep = s.save()
         st = s.status()["record"]
         assert st["state"] == "idle" and st["saved"] == 1 and st["episode"] == 1 and st["last_flags"]

@@ -16,7 +16,9 @@ rate with its own monotonic timestamps, plus the table resampled to the rig conf
 episode starts a run of the scripted operator performing the task.
 
 Interactive (a terminal): r start an episode, s save it, d discard it, e re-engage the arm, q quit.
-Non-interactive: --episodes N --episode-s S records N episodes of S seconds each and exits.
+Non-interactive: --episodes N --episode-s S records N episodes of S seconds each and exits; on the
+world twin each is a scripted operator run on the scene as the last run left it (the world has no
+reset), or with --fresh-scene on a new world per episode (the twin restarted with seed + k).
 Each saved episode prints its quality gates (dropped or late frames, stale streams, saturation,
 cadence, no contact above the task's threshold, the world's success detector and failure type).
 Every exit path (the end, q, Ctrl-C, SIGTERM, a fault) discards the episode being recorded and leaves
@@ -43,6 +45,7 @@ def _record(args) -> int:
         episode_s=args.episode_s,
         status_period_s=1.0 / (args.print_hz or DASHBOARD_HZ),
         recover_partial=args.recover,
+        fresh_scene=args.fresh_scene,
     )
     keys = None
     if args.episodes is None:
@@ -85,6 +88,11 @@ def register(cli) -> None:
         type=A.number(0.5, 86400.0, "s"),
         default=None,
         help="length of each episode, 0.5..86400 s (default: the config's record.episode_s)",
+    )
+    p.add_argument(
+        "--fresh-scene",
+        action="store_true",
+        help="world twin, --episodes: restart the world for every episode (seed + k; it has no reset)",
     )
     p.add_argument("--recover", action="store_true", help="keep an episode cut off by an earlier crash (flagged)")
     add_view_flags(p)

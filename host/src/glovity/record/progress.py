@@ -24,6 +24,7 @@ class Progress:
         self._lock = threading.Lock()
         self._shown = False
         self.done = 0
+        self._text: str | None = None
 
     def line(self, done: int, total: int | None, extra: str = "") -> str:
         el = time.monotonic() - self._t0
@@ -38,23 +39,28 @@ class Progress:
             self.done = done
             if total is not None:
                 self.total = total
-            t = time.monotonic()
-            if self._tty:
-                if t - self._last < 0.1:
-                    return
-                self.out.write("\r" + self.line(done, self.total, extra) + "\033[K")
-            else:
-                if t - self._last < self.every_s:
-                    return
-                self.out.write(self.line(done, self.total, extra) + "\n")
-            self._last = t
-            self._shown = True
-            self.out.flush()
+            self._show(lambda: self.line(done, self.total, extra))
+
+    def note(self, text: str) -> None:
+        """A counter line of the caller's own (`recording episode 3: 4.0 of 13 s`), rate-limited the same way."""
+        with self._lock:
+            self._text = text
+            self._show(lambda: f"{self.desc}{text}")
+
+    def _show(self, make) -> None:
+        t = time.monotonic()
+        if t - self._last < (0.1 if self._tty else self.every_s):
+            return
+        text = make()
+        self.out.write(("\r" + text + "\033[K") if self._tty else text + "\n")
+        self._last = t
+        self._shown = True
+        self.out.flush()
 
     def close(self, extra: str = "") -> None:
         with self._lock:
             if not self._shown:
                 return
-            text = self.line(self.done, self.total, extra)
+            text = f"{self.desc}{self._text}" if self._text is not None else self.line(self.done, self.total, extra)
             self.out.write(("\r" + text + "\033[K\n") if self._tty else text + "\n")
             self.out.flush()

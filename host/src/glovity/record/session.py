@@ -47,6 +47,7 @@ class RecordOptions:
     status_period_s: float = 0.25
     recover_partial: bool = False  # an episode cut off by an earlier crash becomes a flagged episode
     seed: int | None = None  # the first operator run's seed (default: the twin's seed); +1 per episode
+    fresh_scene: bool = False  # --episodes on the world twin: a new world (seed + k) for episode k
 
     def validate(self) -> None:
         if not self.out_dir:
@@ -98,7 +99,10 @@ class RecordSession:
         self._ctl = threading.RLock()  # the keys' thread and the main loop
         self._run_seed: int | None = None
         self._results_before = 0
+        self._fresh = True  # the world's scene is as built (no run has touched it yet)
         self._report = None
+        self.earlier_reports: list = []  # StopReports of the rigs stopped for a fresh scene (new_scene)
+        self.world_seed: int | None = None
 
     # -- start ------------------------------------------------------------------------------------
     def start(self) -> RecordSession:
@@ -111,7 +115,13 @@ class RecordSession:
         if cfg.twin is not None and cfg.twin.kind == "world" and cfg.twin.operator != "none":
             # one scripted run per episode, started with the episode (not once at start-up)
             cfg = dataclasses.replace(cfg, twin=dataclasses.replace(cfg.twin, operator_start="manual"))
+        if self.opts.fresh_scene and (cfg.twin is None or cfg.twin.kind != "world"):
+            raise ConfigError(
+                f"--fresh-scene: {cfg.source or 'the rig config'} has no world twin ([twin] kind = 'world'); "
+                "a real scene is reset by hand"
+            )
         self.config = cfg
+        self.world_seed = self._first_seed = cfg.twin.seed if cfg.twin is not None else None
         rc = cfg.record
         self.target_s = self.opts.episode_s if self.opts.episode_s is not None else None
         self.task = self.opts.task or (cfg.twin.task if cfg.twin is not None else (cfg.rig.name or "demo"))
@@ -143,10 +153,11 @@ class RecordSession:
 
         rt = self.runtime
         self.tap = tap_rig(self.recorder, rt)
-        for i, cam in enumerate(self.cameras):
-            cam.connect()
-            st = self.recorder.stream(f"camera_{i}", S.camera(cam.height, cam.width, cam.fps))
-            self._streamers.append(CameraStreamer(cam, st).start())
+        if not self._streamers:
+            for i, cam in enumerate(self.cameras):
+                cam.connect()
+                st = self.recorder.stream(f"camera_{i}", S.camera(cam.height, cam.width, cam.fps))
+                self._streamers.append(CameraStreamer(cam, st).start())
         chans = (rt.twin_info or {}).get("channels") or {}
         if chans.get("control") and self.config.twin.operator != "none":
             from glovity.world.channels import ControlClient
@@ -168,7 +179,7 @@ class RecordSession:
             info: dict = {"rig": self.config.summary()}
             if self.control is not None:
                 self._stop_operator_run()
-                base = self.opts.seed if self.opts.seed is not None else self.config.twin.seed
+                base = self.opts.seed if self.opts.seed is not None else self._first_seed
                 self._run_seed = base + self.started
                 self._results_before = len(self.control.query("operator").get("results") or [])
                 reply = self.control.operator("start", seed=self._run_seed)
@@ -180,10 +191,11 @@ class RecordSession:
                     operator_seed=self._run_seed,
                     feedback=reply.get("feedback"),
                     world_seed=self.config.twin.seed,
-                    scene="fresh" if self.started == 0 else "as the previous run left it (the world has no reset)",
+                    scene="fresh" if self._fresh else "as the previous run left it (the world has no reset)",
                 )
             self.recorder.start_episode(self.task, {**info, **(meta or {})})
             self.started += 1
+            self._fresh = False
             self.t_episode_s = now()
             self.state = "recording"
             return self.recorder.episodes_saved
@@ -290,6 +302,33 @@ class RecordSession:
         self.t_episode_s = None
         self.discarded += 1
 
+    def new_scene(self, world_seed: int) -> None:
+        """A fresh world (the twin has no scene reset): stop the rig safe (read back, kept in
+        `earlier_reports`), start it again on `glovity twin world --seed world_seed`, tap it again. Idle only."""
+        from glovity.runtime.runtime import Runtime
+
+        with self._ctl:
+            if self.state != "idle":
+                raise RuntimeError(f"new_scene: an episode is {self.state}")
+            if self.config.twin is None or self.config.twin.kind != "world":
+                raise RuntimeError("new_scene: only the world twin has scenes")
+            self._detach()
+            self.earlier_reports.append(self.runtime.stop())
+            cfg = dataclasses.replace(self.config, twin=dataclasses.replace(self.config.twin, seed=int(world_seed)))
+            self.config, self.world_seed = cfg, int(world_seed)
+            self.runtime = Runtime(cfg)
+            self.runtime.start()
+            self._attach()
+            self._fresh = True
+
+    def _detach(self) -> None:
+        if self.tap is not None:
+            self.tap.remove()
+            self.tap = None
+        if self.control is not None:
+            self.control.close()
+            self.control = None
+
     def engage_arm(self) -> None:
         if self.runtime is not None:
             self.runtime.engage_arm()
@@ -344,12 +383,7 @@ class RecordSession:
                     s.stop()
                 except Exception:  # noqa: BLE001
                     log.exception("camera streamer stop failed")
-            if self.tap is not None:
-                self.tap.remove()
-                self.tap = None
-            if self.control is not None:
-                self.control.close()
-                self.control = None
+            self._detach()
             self._close_recorder()
             for cam in self.cameras:
                 try:
@@ -438,12 +472,13 @@ def run_record(opts: RecordOptions, view=None, keys: Keys | None = None, out=Non
     interrupted = False
     st = None
     session.start()  # on failure everything it opened is closed and safe again
+    first_seed = session.world_seed
     if opts.episode_s is None:
         session.target_s = session.config.record.episode_s if opts.episodes is not None else None
     wake = threading.Event()
     from glovity.record.progress import Progress
 
-    counter = Progress("recording", unit="s", out=out, every_s=1.0)
+    counter = Progress("recording", out=out, every_s=1.0)
     try:
         view.start(session)
         # the dashboard shows the recorder's section itself; the counter is for a log or a plain terminal
@@ -459,14 +494,20 @@ def run_record(opts: RecordOptions, view=None, keys: Keys | None = None, out=Non
         todo = opts.episodes
         while True:
             if todo is not None and session.state == "idle":
-                if session.saved + session.discarded >= todo:
+                done = session.saved + session.discarded
+                if done >= todo:
                     break
+                if opts.fresh_scene and done > 0:
+                    seed = first_seed + done
+                    _say(out, f"new scene: the world twin restarted with seed {seed}")
+                    session.new_scene(seed)
+                    view.update(session.status())
                 session.start_episode()
                 _say(out, f"episode {session.recorder.episodes_saved}: recording {session.target_s:g} s")
             if todo is not None and session.state == "recording" and session.elapsed_s() >= (session.target_s or 0.0):
                 _save_and_report(session, out)
             if session.state == "recording" and not tui:
-                counter.update(int(session.elapsed_s() or 0), None, _counter_extra(session))
+                counter.note(_counter_text(session))
             quit_now = False
             for k in keys.take() if keys is not None else ():
                 quit_now |= _on_key(session, k, out)
@@ -496,8 +537,9 @@ def run_record(opts: RecordOptions, view=None, keys: Keys | None = None, out=Non
             view.stop()
         except Exception:  # noqa: BLE001
             log.exception("the live view failed to stop")
-    problems += _unrecovered(report.devices)
-    problems += report.problems
+    for rep in [*session.earlier_reports, report]:
+        problems += _unrecovered(rep.devices)
+        problems += rep.problems
     problems += _path_problems(st)
     problems = list(dict.fromkeys(problems))
     flagged = [r for r in session.reports if not r.ok]
@@ -541,6 +583,10 @@ def _save_and_report(session: RecordSession, out) -> None:
         _say(out, ln)
 
 
-def _counter_extra(session: RecordSession) -> str:
+def _counter_text(session: RecordSession) -> str:
     tgt = session.target_s
-    return (f" of {tgt:g} s" if tgt else "") + f"; {session.saved} saved, {session.discarded} discarded"
+    return (
+        f" episode {session.recorder.episodes_saved}: {session.elapsed_s() or 0.0:.1f}"
+        + (f" of {tgt:g} s" if tgt else " s")
+        + f"; {session.saved} saved, {session.discarded} discarded"
+    )
