@@ -36,8 +36,12 @@ class Truth:
 
         def cycle(info):
             prev_cycle(info)
-            self._add("ft", info["t_s"], ft_values(wp.last_raw, wp.last_wrench))
             self._add("forearm_cmd", wp.forearm.last_write_t, tuple(float(x) for x in wp.last_command_deg))
+
+        # every FT300 sample, raw and compensated (the runtime's tare; none here), as the driver delivered it
+        rig.ft.add_listener(
+            lambda smp: self._add("ft", smp.t_s, ft_values(smp.wrench, rig.compensate_wrench(smp.wrench)))
+        )
 
         def command(t, a):
             prev_cmd(t, a)
@@ -94,6 +98,7 @@ def test_an_episode_recorded_on_the_twin_rig_reads_back_with_the_same_values_and
     np.testing.assert_array_equal(g["erm_applied"], [st.erm_duty for st in states])
     np.testing.assert_array_equal(g["t_device_s"], [st.t_device_s for st in states])
     np.testing.assert_array_equal(nat["ft"].values["wrench_raw"], [v[:6] for _, v in truth.window("ft", rec)])
+    np.testing.assert_array_equal(nat["ft"].values["wrench"], [v[6:] for _, v in truth.window("ft", rec)])
     for name in ("glove", "ft"):  # the rate in the report is the one the samples show
         t = [t for t, _ in truth.window(name, rec)]
         assert rep.quality["streams"][name]["rate_hz"] == pytest.approx((len(t) - 1) / (t[-1] - t[0]))

@@ -117,8 +117,34 @@ def _force_read_hz(bus) -> float:
     return 100.0 * pattern.count("forces") / len(pattern)
 
 
+def tap_ft(rec: Recorder, ft, compensate, rate_hz: float = 100.0) -> Tap:
+    """Every valid FT300 sample (its arrival), raw and compensated (`compensate(raw)`: the runtime's tare and
+    gravity), whether or not a path used it (a forearm that is not OK leaves the wrench path safe)."""
+    st = rec.stream("ft", S.ft(rate_hz, *_ft_limits(ft)))
+
+    def on_sample(sample):
+        st.append(sample.t_s, ft_values(sample.wrench, compensate(sample.wrench)))
+
+    ft.add_listener(on_sample)
+    return Tap({"ft": st}, [lambda: ft.remove_listener(on_sample)])
+
+
+def tap_forearm_cmd(rec: Recorder, path, rate_hz: float = 100.0) -> Tap:
+    """The forearm servo goals the wrench path wrote (after clamp, slew and ramp), stamped with the write."""
+    fa = path.forearm
+    fc = rec.stream("forearm_cmd", S.forearm_cmd(rate_hz, fa.min_deg, fa.max_deg))
+
+    def on_cycle(info):
+        cmd = path.last_command_deg
+        if cmd is not None:
+            fc.append(fa.last_write_t, tuple(float(x) for x in cmd))
+
+    return Tap({"forearm_cmd": fc}, [_chain(path, "on_cycle", on_cycle)])
+
+
 def tap_wrench_path(rec: Recorder, path, ft_rate_hz: float = 100.0) -> Tap:
-    """FT300 raw and compensated wrench of every processed sample, and the forearm servo goals written."""
+    """FT300 raw and compensated wrench of every processed sample, and the forearm servo goals written
+    (a wrench path on its own; `tap_rig` records the FT300 from the driver with `tap_ft` instead)."""
     fa = path.forearm
     ft = rec.stream("ft", S.ft(ft_rate_hz, *_ft_limits(path.ft)))
     fc = rec.stream("forearm_cmd", S.forearm_cmd(ft_rate_hz, fa.min_deg, fa.max_deg))
@@ -127,7 +153,7 @@ def tap_wrench_path(rec: Recorder, path, ft_rate_hz: float = 100.0) -> Tap:
         raw, w, cmd = path.last_raw, path.last_wrench, path.last_command_deg
         if raw is None or cmd is None:
             return
-        ft.append(info["t_s"], ft_values(raw, w))
+        ft.append(info["t_s"], ft_values(raw, getattr(path, "last_compensated", w)))
         fc.append(fa.last_write_t, tuple(float(x) for x in cmd))
 
     return Tap({"ft": ft, "forearm_cmd": fc}, [_chain(path, "on_cycle", on_cycle)])
@@ -179,16 +205,18 @@ def tap_arm(rec: Recorder, teleop, driver, rate_hz: float = 100.0, cmd_rate_hz: 
 
 def tap_rig(rec: Recorder, rig) -> Tap:
     """Every stream of the teleop runtime (`runtime.runtime.Runtime`) that the rig runs: the glove, the hand
-    path (hand_cmd, erm_cmd, hand), the wrench path (ft, forearm_cmd), the tracker and the arm (arm,
-    arm_cmd). Call it on a started runtime (the arm's command tap must come after the path's listener)."""
+    path (hand_cmd, erm_cmd, hand), the FT300 (ft: every sample, raw and compensated), the wrench path's
+    servo goals (forearm_cmd), the tracker and the arm (arm, arm_cmd). Call it on a started runtime (the arm's command tap must come after the path's listener)."""
     loop_hz = float(getattr(rig, "loop_hz", 100))
     tap = Tap()
     if getattr(rig, "glove", None) is not None:
         tap.merge(tap_glove(rec, rig.glove, loop_hz))
     if getattr(rig, "hand_path", None) is not None:
         tap.merge(tap_hand_path(rec, rig.hand_path, loop_hz))
+    if getattr(rig, "ft", None) is not None:
+        tap.merge(tap_ft(rec, rig.ft, rig.compensate_wrench))
     if getattr(rig, "wrench_path", None) is not None:
-        tap.merge(tap_wrench_path(rec, rig.wrench_path))
+        tap.merge(tap_forearm_cmd(rec, rig.wrench_path))
     tracker = getattr(rig, "tracker", None)
     if tracker is not None:
         tap.merge(tap_pose(rec, tracker, 100.0))

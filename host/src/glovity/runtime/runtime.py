@@ -388,6 +388,16 @@ class Runtime:
         if self.arm_teleop is not None:
             self.arm_teleop.start()
 
+    def compensate_wrench(self, raw) -> np.ndarray:
+        """A raw FT300 wrench with the tare's bias and payload gravity removed (the raw one without a tare):
+        what the force stop and the wrench path act on (the recorder's `ft.wrench`)."""
+        from glovity.paths.tare import compensate
+
+        if self.tare is None:
+            return np.asarray(raw, dtype=float).reshape(6)
+        g = getattr(self, "_gravity", None) or self._gravity_fn()
+        return compensate(raw, g(), self.tare)
+
     def _on_ft_force(self, sample) -> None:
         from glovity.paths.tare import compensate
 
