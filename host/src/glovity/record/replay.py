@@ -96,10 +96,14 @@ class ArmReplay:
 
         self.kin = kin
         self.cfg = path_cfg
-        self.q = np.asarray(q0, dtype=float)
-        self.t = kin.pose_to_matrix(kin.fk_pose(self.q, path_cfg.tcp_offset))
-        self.last_s: float | None = None
         self.limited = 0
+        self.reset(q0)
+
+    def reset(self, q0) -> None:
+        """Start again from joints q0 (where the arm is after it held)."""
+        self.q = np.asarray(q0, dtype=float)
+        self.t = self.kin.pose_to_matrix(self.kin.fk_pose(self.q, self.cfg.tcp_offset))
+        self.last_s: float | None = None
 
     def step(self, now_s: float, tcp_target) -> np.ndarray | None:
         """The next joint target toward tcp_target, or None (hold) when no step passes the checks."""
@@ -285,7 +289,7 @@ def _plan(rt, streams: dict, res: ReplayResult) -> dict:
 
             def restart():
                 # after the arm held (a fault, a stop): from where it is now, with the driver resumed
-                ar.__init__(path_cfg, rt.arm.status().q_rad)
+                ar.reset(rt.arm.status().q_rad)
                 rt.arm.resume()
 
             arm.restart = restart
