@@ -153,8 +153,13 @@ class RecordSession:
 
         rt = self.runtime
         self.tap = tap_rig(self.recorder, rt)
+        cam_cfg = getattr(self.config, "camera", None)  # [camera] (branch camera): the image path's own source
+        if cam_cfg is not None and cam_cfg.kind != "none" and "camera_0" not in self.recorder.streams:
+            self.recorder.stream(
+                "camera_0", S.camera(cam_cfg.height, cam_cfg.width, cam_cfg.fps), source=cam_cfg.spec(rt.twin_info)
+            )
         if not self._streamers:
-            for i, cam in enumerate(self.cameras):
+            for i, cam in enumerate(self.cameras, start=1 if cam_cfg is not None and cam_cfg.kind != "none" else 0):
                 cam.connect()
                 st = self.recorder.stream(f"camera_{i}", S.camera(cam.height, cam.width, cam.fps))
                 self._streamers.append(CameraStreamer(cam, st).start())
@@ -163,8 +168,12 @@ class RecordSession:
             from glovity.world.channels import ControlClient
 
             self.control = ControlClient(chans["control"]).connect()
-        if not self.cameras:
+        if not self.has_camera:
             log.info("recording without a camera: the rig config names no camera source")
+
+    @property
+    def has_camera(self) -> bool:
+        return any(n.startswith("camera_") for n in self.streams)
 
     @property
     def streams(self) -> list[str]:
@@ -484,7 +493,7 @@ def run_record(opts: RecordOptions, view=None, keys: Keys | None = None, out=Non
         # the dashboard shows the recorder's section itself; the counter is for a log or a plain terminal
         tui = getattr(getattr(view, "live", None), "mode", None) == "tui"
         _say(out, f"recording to {opts.out_dir}: streams {', '.join(session.streams)}")
-        if not session.cameras:
+        if not session.has_camera:
             _say(out, "recording without a camera: the rig config names no camera source")
         chans = (session.runtime.twin_info or {}).get("channels")
         if chans:
