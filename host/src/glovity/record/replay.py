@@ -65,7 +65,10 @@ class ReplayRuntime(Runtime):
         if self.hand is not None:
             from glovity.devices.rh56.bus import HandBus
 
-            self.hand_bus = HandBus(self.hand, self.config.hand.extras.bus)
+            pcfg = self.config.hand.extras
+            self.hand_bus = HandBus(self.hand, pcfg.bus)
+            # the hand path's settings (speed, force threshold), at start and after every reconnect, as in teleop
+            self.hand_bus.add_setup(lambda hand: _hand_settings(hand, pcfg))
             self._opened_add("hand_bus", self.hand_bus.stop)
             self.hand_bus.start()
         if self.ft is not None and self.arm is not None:
@@ -85,6 +88,13 @@ class ReplayRuntime(Runtime):
         if self.ft is not None and self.arm is not None:
             self.ft.remove_listener(self._force_stop)
         return super().stop()
+
+
+def _hand_settings(hand, pcfg) -> None:
+    if pcfg.speed is not None:
+        hand.set_speed(pcfg.speed)
+    if pcfg.force_threshold_g is not None:
+        hand.set_force_threshold(pcfg.force_threshold_g)
 
 
 class ArmReplay:
