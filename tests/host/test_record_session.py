@@ -33,6 +33,7 @@ def saturating_config():
     with open(default_config_path(), "rb") as f:
         data = tomllib.load(f)
     data["ft300"]["saturation_force_n"] = 1.0
+    data["hand"]["timeout_s"] = 0.25  # a loaded CI machine: the RH56's start-up reads must not time out
     return rig_config_from_mapping(data, "sim.toml (FT300 saturating at 1 N)")
 
 
