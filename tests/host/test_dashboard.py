@@ -341,3 +341,35 @@ def test_a_recorder_dict_with_bad_values_renders_without_inventing_numbers():
     assert view["record"]["streams"] == []  # a string is not a list of streams
     out = _text(st)
     assert "SAVING" in out and "episode -" in out and "nan" not in out.lower()
+
+
+def test_the_key_reader_takes_single_keys_without_echo_and_restores_the_terminal_mode():
+    import os
+    import pty
+    import termios
+
+    from glovity.view.keys import KeyReader
+
+    master, slave = pty.openpty()
+    stdin = os.fdopen(slave, "rb", buffering=0)
+    before = termios.tcgetattr(slave)
+    got: list[str] = []
+    reader = KeyReader(stdin, got.append, poll_s=0.02)
+    try:
+        assert reader.start()
+        lflag = termios.tcgetattr(slave)[3]
+        assert not lflag & termios.ICANON and not lflag & termios.ECHO  # a key acts at once, unechoed
+        os.write(master, b"eq")  # no Enter
+        assert _wait(lambda: got == ["e", "q"])
+    finally:
+        reader.stop()
+        after = termios.tcgetattr(slave)
+        stdin.close()
+        os.close(master)
+    assert after == before
+
+
+def test_the_key_reader_refuses_a_stream_that_is_not_a_terminal():
+    from glovity.view.keys import KeyReader
+
+    assert KeyReader(io.BytesIO(b"e"), lambda k: None).start() is False
