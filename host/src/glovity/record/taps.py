@@ -11,6 +11,7 @@ the twins today. Each returns a `Tap` whose `remove()` detaches it.
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -92,7 +93,8 @@ def tap_pose(rec: Recorder, source, rate_hz: float = 90.0) -> Tap:
 def tap_hand_path(rec: Recorder, path, glove_rate_hz: float = 100.0) -> Tap:
     """Hand commands (one per glove frame), ERM duty sent, and the RH56 angles and forces read."""
     cmd = rec.stream("hand_cmd", S.hand_cmd(glove_rate_hz))
-    erm = rec.stream("erm_cmd", S.erm_cmd(path.config.haptics_rate_hz))
+    # the haptics path sends once per FORCE_ACT read (its watchdog at haptics_rate_hz only turns them off)
+    erm = rec.stream("erm_cmd", S.erm_cmd(_force_read_hz(path.bus)))
     hand = rec.stream("hand", S.hand(_force_read_hz(path.bus)))
     undo = [
         _chain(path, "on_command", lambda t, a: cmd.append(t, a)),
@@ -115,8 +117,34 @@ def _force_read_hz(bus) -> float:
     return 100.0 * pattern.count("forces") / len(pattern)
 
 
+def tap_ft(rec: Recorder, ft, compensate, rate_hz: float = 100.0) -> Tap:
+    """Every valid FT300 sample (its arrival), raw and compensated (`compensate(raw)`: the runtime's tare and
+    gravity), whether or not a path used it (a forearm that is not OK leaves the wrench path safe)."""
+    st = rec.stream("ft", S.ft(rate_hz, *_ft_limits(ft)))
+
+    def on_sample(sample):
+        st.append(sample.t_s, ft_values(sample.wrench, compensate(sample.wrench)))
+
+    ft.add_listener(on_sample)
+    return Tap({"ft": st}, [lambda: ft.remove_listener(on_sample)])
+
+
+def tap_forearm_cmd(rec: Recorder, path, rate_hz: float = 100.0) -> Tap:
+    """The forearm servo goals the wrench path wrote (after clamp, slew and ramp), stamped with the write."""
+    fa = path.forearm
+    fc = rec.stream("forearm_cmd", S.forearm_cmd(rate_hz, fa.min_deg, fa.max_deg))
+
+    def on_cycle(info):
+        cmd = path.last_command_deg
+        if cmd is not None:
+            fc.append(fa.last_write_t, tuple(float(x) for x in cmd))
+
+    return Tap({"forearm_cmd": fc}, [_chain(path, "on_cycle", on_cycle)])
+
+
 def tap_wrench_path(rec: Recorder, path, ft_rate_hz: float = 100.0) -> Tap:
-    """FT300 raw and compensated wrench of every processed sample, and the forearm servo goals written."""
+    """FT300 raw and compensated wrench of every processed sample, and the forearm servo goals written
+    (a wrench path on its own; `tap_rig` records the FT300 from the driver with `tap_ft` instead)."""
     fa = path.forearm
     ft = rec.stream("ft", S.ft(ft_rate_hz, *_ft_limits(path.ft)))
     fc = rec.stream("forearm_cmd", S.forearm_cmd(ft_rate_hz, fa.min_deg, fa.max_deg))
@@ -125,7 +153,7 @@ def tap_wrench_path(rec: Recorder, path, ft_rate_hz: float = 100.0) -> Tap:
         raw, w, cmd = path.last_raw, path.last_wrench, path.last_command_deg
         if raw is None or cmd is None:
             return
-        ft.append(info["t_s"], ft_values(raw, w))
+        ft.append(info["t_s"], ft_values(raw, getattr(path, "last_compensated", w)))
         fc.append(fa.last_write_t, tuple(float(x) for x in cmd))
 
     return Tap({"ft": ft, "forearm_cmd": fc}, [_chain(path, "on_cycle", on_cycle)])
@@ -136,10 +164,62 @@ def _ft_limits(ft) -> tuple[float, float]:
     return (getattr(cfg, "saturation_force_n", 300.0), getattr(cfg, "saturation_torque_nm", 30.0))
 
 
+def arm_values(st) -> tuple | None:
+    """ArmStatus -> the arm stream's fields (None until the arm reports joints and the TCP)."""
+    if st.q_rad is None or st.tcp_pose is None:
+        return None
+    return (*np.asarray(st.q_rad, dtype=float), *np.asarray(st.tcp_pose, dtype=float))
+
+
+def arm_cmd_values(cmd) -> tuple:
+    """paths.arm.ArmCommand -> the arm_cmd stream's fields (TCP target, then the joint target)."""
+    return (*np.asarray(cmd.tcp_pose, dtype=float), *np.asarray(cmd.q_rad, dtype=float))
+
+
+def tap_arm(rec: Recorder, teleop, driver, rate_hz: float = 100.0, cmd_rate_hz: float = 100.0) -> Tap:
+    """The UR5e's measured joints and TCP pose (every status the servo process relays, stamped with its
+    own `t_s`), and the arm path's targets: after the path ran on a pose (a tracker listener added after
+    the path's own, so on the same thread right after `set_target_q`), the command it sent when moving."""
+    arm = rec.stream("arm", S.arm(rate_hz))
+    cmd = rec.stream("arm_cmd", S.arm_cmd(cmd_rate_hz))
+    last_t = [None]
+
+    def on_status(st):
+        v = arm_values(st)
+        if v is not None and st.t_s != last_t[0]:
+            last_t[0] = st.t_s
+            arm.append(float(st.t_s), v)
+
+    def on_pose(_sample):
+        c = teleop.last_command
+        if c is not None and c.moving and not teleop.safety.safe:
+            cmd.append(time.monotonic(), arm_cmd_values(c))
+
+    driver.add_status_listener(on_status)
+    teleop.tracker.add_listener(on_pose)
+    return Tap(
+        {"arm": arm, "arm_cmd": cmd},
+        [lambda: driver.remove_status_listener(on_status), lambda: teleop.tracker.remove_listener(on_pose)],
+    )
+
+
 def tap_rig(rec: Recorder, rig) -> Tap:
-    """Every stream of the teleop runtime's hand and wrench paths (`runtime.runtime.Runtime`: its `glove`,
-    `hand_path`, `wrench_path`, `loop_hz`): glove -> hand with haptics, FT300 -> forearm."""
-    tap = tap_glove(rec, rig.glove, float(getattr(rig, "loop_hz", 100)))
-    tap.merge(tap_hand_path(rec, rig.hand_path, float(getattr(rig, "loop_hz", 100))))
-    tap.merge(tap_wrench_path(rec, rig.wrench_path))
+    """Every stream of the teleop runtime (`runtime.runtime.Runtime`) that the rig runs: the glove, the hand
+    path (hand_cmd, erm_cmd, hand), the FT300 (ft: every sample, raw and compensated), the wrench path's
+    servo goals (forearm_cmd), the tracker and the arm (arm, arm_cmd). Call it on a started runtime (the arm's command tap must come after the path's listener)."""
+    loop_hz = float(getattr(rig, "loop_hz", 100))
+    tap = Tap()
+    if getattr(rig, "glove", None) is not None:
+        tap.merge(tap_glove(rec, rig.glove, loop_hz))
+    if getattr(rig, "hand_path", None) is not None:
+        tap.merge(tap_hand_path(rec, rig.hand_path, loop_hz))
+    if getattr(rig, "ft", None) is not None:
+        tap.merge(tap_ft(rec, rig.ft, rig.compensate_wrench))
+    if getattr(rig, "wrench_path", None) is not None:
+        tap.merge(tap_forearm_cmd(rec, rig.wrench_path))
+    tracker = getattr(rig, "tracker", None)
+    if tracker is not None:
+        tap.merge(tap_pose(rec, tracker, 100.0))
+    if getattr(rig, "arm_teleop", None) is not None:
+        tap.merge(tap_arm(rec, rig.arm_teleop, rig.arm))
     return tap
