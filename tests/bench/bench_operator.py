@@ -1,14 +1,19 @@
 """Benchmark: the scripted operator's tasks end to end through the real host stack, seeded trials.
 
-Each trial starts `glovity twin world --operator TASK --seed S --feedback on|off` (world, UR, FT300,
-RH56, glove and forearm twins, the operator, the channels in one process) and the host side in this
-process (tests/host/teleop_harness.py: GloveLink -> hand path -> RH56, FT300 -> wrench path -> forearm,
-RemoteTracker -> arm path -> URDriver), waits for the operator's result and stops both.
+Each trial is what `glovity teleop --config configs/sim.toml` runs, with the task, seed and feedback of
+the trial: the teleop runtime (`glovity.runtime.runtime.Runtime`) in this process (GloveLink -> hand path
+-> RH56, RH56 forces -> glove ERMs, FT300 -> wrench path -> forearm, RemoteTracker -> arm path -> URDriver
+with the FT300 force stop, every driver, watchdog and read-back) and `glovity twin world` in its own
+process (world, UR, FT300, RH56, glove and forearm twins, the scripted operator). The operator starts by
+itself once the arm program runs and the forearm holds torque (`operator_start = "auto"`); the trial
+waits for its result, then stops the runtime (every device read back safe) and the twin.
 
 Page flip: seeds 0..N-1 (the album's raised half, 0..5 cm, is drawn from the seed), with the feedback
 on and off in the same run. Handover and pinch: --other-trials seeds each, feedback on and off.
-Per trial it records success, the failure type, the peak FT300 wrench, the twin process's real-time
-factor (with everything hosted and this host running) and the glove's STATE rate at the host.
+Per trial it records success, the failure type (slipped, excessive force stop, dropped, ...), the peak
+FT300 wrench, the twin process's real-time factor (with everything hosted and this host running), the
+glove's STATE rate at the host, the safe episodes per path, whether every device was read back safe,
+and the machine's load average.
 
 Targets (exit 1 on a miss):
 - page flip with feedback: >= 75% of the N trials succeed. Why 75%: the lockstep stand-in
@@ -17,6 +22,7 @@ Targets (exit 1 on a miss):
   needs) is close to the buckling forces (25-35 N); the operator misjudges heights by 3 mm (sd), so a
   trial or two in eight may end in a force stop or a slip. Below 75% the feedback is not doing its job.
 - page flip: feedback on succeeds at least as often as feedback off (the comparison, same seeds);
+- every trial's devices read back safe after the stop;
 - twin process real-time factor >= 0.98 in every trial; glove STATE rate >= 97% of its 100 Hz.
 Handover and pinch outcomes are printed (counts and failure types), not gated: see world/README.md
 (the world's RH56 model flexes its fingers toward the back of the hand, so no grasp can close on an
@@ -29,6 +35,7 @@ from __future__ import annotations
 
 import argparse
 import collections
+import dataclasses
 import json
 import os
 import sys
@@ -37,11 +44,9 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(REPO / "host" / "src"))
-sys.path.insert(0, str(REPO / "tests" / "host"))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from targets import Report  # noqa: E402
-from teleop_harness import HostHarness, WorldTwinProcess  # noqa: E402
 
 PAGE_FLIP_SUCCESS_MIN = 0.75
 RTF_MIN = 0.98
@@ -49,20 +54,32 @@ GLOVE_RATE_MIN_HZ = 97.0
 
 
 def trial(task: str, seed: int, feedback: bool, timeout_s: float = 90.0) -> dict:
+    """One seeded run of `glovity teleop` on configs/sim.toml with this task, seed and feedback."""
+    from glovity.runtime.rig_config import default_config_path, load_rig_config
+    from glovity.runtime.runtime import Runtime
     from glovity.world import scenes
 
+    cfg = load_rig_config(default_config_path())
+    cfg.twin = dataclasses.replace(cfg.twin, task=task, operator=task, seed=seed, feedback=feedback)
     t0 = time.monotonic()
-    tw = WorldTwinProcess(
-        ["--task", task, "--operator", task, "--seed", str(seed), "--feedback", "on" if feedback else "off"]
-    )
-    glove_hz = None
+    rt = Runtime(cfg)
+    r = None
+    glove_hz = episodes = None
     try:
-        with HostHarness(tw.info) as h:
-            r = tw.wait_operator(timeout_s)
-            glove_hz = h.glove.stats["rate_hz"]
-            arm_state = h.arm_path.state
+        rt.start()
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline and r is None:
+            time.sleep(0.25)
+            st = rt.status()  # what the live view does, 4 times a second
+            res = rt.twin.operator_results()
+            r = res[-1] if res else None
+            if rt.twin.died() is not None:
+                break
+        glove_hz = rt.glove.stats["rate_hz"]
+        episodes = {n: p["episodes"] for n, p in st["paths"].items()}
     finally:
-        stopped = tw.stop()
+        rep = rt.stop()
+    stopped = rep.twin_stopped
     out = {
         "task": task,
         "seed": seed,
@@ -75,7 +92,9 @@ def trial(task: str, seed: int, feedback: bool, timeout_s: float = 90.0) -> dict
         "rtf": None if stopped is None else stopped["physics"]["real_time_factor"],
         "late_resets": None if stopped is None else stopped["physics"]["late_resets"],
         "glove_hz": glove_hz,
-        "arm_path_end": arm_state,
+        "safe_episodes": episodes,
+        "left_safe": rep.left_safe,
+        "problems": rep.problems,
         "wall_s": round(time.monotonic() - t0, 1),
         "attempts": (r or {}).get("attempts"),
         "load_avg_1min": round(os.getloadavg()[0], 2),
@@ -120,6 +139,7 @@ def main() -> int:
         raises = [r["raise_cm"] for r in rows if r["task"] == "page-flip"]
         rep.figure("page-flip album raise covered, min", min(raises), "cm")
         rep.figure("page-flip album raise covered, max", max(raises), "cm")
+    rep.check("trials with every device read back safe", sum(r["left_safe"] for r in rows), "==", len(rows))
     rtfs = [r["rtf"] for r in rows if r["rtf"] is not None]
     rep.check(
         "twin process real-time factor, worst trial", min(rtfs) if len(rtfs) == len(rows) else None, ">=", RTF_MIN
@@ -142,7 +162,8 @@ def _line(r: dict) -> str:
     return (
         f"{r['task']:9s} seed {r['seed']:2d} feedback {'on ' if r['feedback'] else 'off'}{extra}: {res}; "
         f"peak {r['peak_force_n']} N / {r['peak_torque_nm']} N*m; rtf {r['rtf']} ({r['late_resets']} resets); "
-        f"glove {r['glove_hz']} Hz; {r['attempts']} attempt(s); load {r['load_avg_1min']}; {r['wall_s']} s"
+        f"glove {r['glove_hz']} Hz; {r['attempts']} attempt(s); safe episodes {r['safe_episodes']}; "
+        f"left safe {r['left_safe']}; load {r['load_avg_1min']}; {r['wall_s']} s"
     )
 
 
