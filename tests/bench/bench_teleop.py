@@ -81,6 +81,7 @@ def main() -> int:
                 p.meter.clear()
         out0 = {n: p["outputs"] for n, p in rt.status()["paths"].items()}
         in0 = {n: p["inputs"] for n, p in rt.status()["paths"].items()}
+        bus0 = dict(rt.hand_path.bus.stats) if rt.hand_path else {}
         ur_pid = ur_servo_pid(rt)
         ur0 = proc_cpu_s(ur_pid) if ur_pid else None
         cpu0, t0 = time.process_time(), time.monotonic()
@@ -94,6 +95,7 @@ def main() -> int:
         cpu1, t1 = time.process_time(), time.monotonic()
         ur1 = proc_cpu_s(ur_pid) if ur_pid else None
         st = rt.status()
+        bus1 = dict(rt.hand_path.bus.stats) if rt.hand_path else {}
         lat = {
             "hand": rt.hand_path.hand.meter.latencies_s() if rt.hand_path else None,
             "haptics": rt.hand_path.haptics.meter.latencies_s() if rt.hand_path else None,
@@ -122,6 +124,14 @@ def main() -> int:
             rep.figure(f"{name}: p99 arrival -> command bytes", p99, "ms")
         rep.figure(f"{name}: p50 arrival -> command bytes", p50, "ms")
         rep.figure(f"{name}: safe episodes", p["episodes"])
+    if bus1:
+        # where the hand path's commands go: one ANGLE_SET per glove frame unless the bus is busy (a frame
+        # that comes during a transaction waits for it; a second one replaces it) or the hand did not answer
+        def d(k: str) -> int:
+            return int(bus1.get(k, 0)) - int(bus0.get(k, 0))
+
+        rep.figure("hand: frames that came while the RH56 bus was busy", d("commands_during_transaction") / wall, "Hz")
+        rep.figure("hand: RH56 transactions without a reply in time", d("RH56Timeout"), "")
     host_pct = 100.0 * (cpu1 - cpu0) / wall
     rep.check("host process CPU (all its threads)", host_pct, "<", 30.0, "% of one core")
     if ur0 is not None and ur1 is not None:
