@@ -57,6 +57,9 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--duration-s", type=float, default=60.0)
     ap.add_argument("--config", default=None, help="rig config (default: the packaged configs/sim.toml)")
+    ap.add_argument(
+        "--twin-priority", choices=("realtime", "high", "normal"), default=None, help="override [twin] priority"
+    )
     args = ap.parse_args()
 
     from glovity.runtime.rig_config import default_config_path, load_rig_config
@@ -66,6 +69,8 @@ def main() -> int:
     cfg = load_rig_config(args.config or default_config_path())
     if cfg.twin is not None and cfg.twin.kind == "world":
         cfg.twin = dataclasses.replace(cfg.twin, operator_start="manual")
+        if args.twin_priority is not None:
+            cfg.twin = dataclasses.replace(cfg.twin, priority=args.twin_priority)
     glove_hz = float(cfg.twin.glove_loop_hz) if cfg.twin is not None else 100.0
     load0 = os.getloadavg()[0]
     rt = Runtime(cfg).start()
@@ -140,6 +145,7 @@ def main() -> int:
         rep.figure("host incl. the UR servo process", host_pct + ur_pct, "% of one core")
     phys = (st.get("twin") or {}).get("physics") or {}
     rep.figure("twin world real-time factor", phys.get("real_time_factor"))
+    rep.figure(f"twin process priority: {(rt.twin_info or {}).get('priority')}", None)
     res = (st.get("task") or {}).get("results") or []
     rep.figure("page flip (scripted operator)", None if not res else float(bool(res[-1].get("success"))))
     rep.figure("left safe (every device read back)", float(rep_stop.left_safe))

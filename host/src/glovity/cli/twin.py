@@ -105,6 +105,7 @@ def _twin_world(args) -> int:
         operator_start=args.operator_start,
         arm_start=args.arm_start,
         channels_dir=args.channels_dir,
+        priority=args.priority,
     )
     cfg.validate()  # a ConfigError names the field; cli.main prints it and exits 2
     return serve_world(cfg, status_period_s=1.0 / args.print_hz, duration_s=args.duration_s)
@@ -293,6 +294,13 @@ def register(cli) -> None:
         help="auto: start when the host is up (arm program running, forearm torque on); manual: on a control request",
     )
     p.add_argument("--arm-start", choices=("ready", "home"), default="ready", help="the arm's pose at start")
+    p.add_argument(
+        "--priority",
+        choices=("realtime", "high", "normal"),
+        default="normal",
+        help="CPU priority of the twin process: realtime (SCHED_RR), high (nice -10), normal (default); "
+        "the first two need CAP_SYS_NICE or the rlimits, else it runs as it can and says so",
+    )
     p.add_argument(
         "--channels-dir",
         type=A.text(200),

@@ -106,6 +106,10 @@ class TwinSection:
     address: str = "auto"  # the UR twin's loopback address; auto: a free 127.0.0.x
     glove_loop_hz: int = bounded(100, 10, 200, "Hz")
     start_timeout_s: float = bounded(60.0, 1.0, 600.0, "s")
+    # kind = "world": the twin process's CPU priority (realtime: SCHED_RR, high: nice -10, normal). The twins
+    # stand for devices with their own processors: so they keep their device rates while other jobs load
+    # the machine (world/README.md, "priority")
+    priority: Literal["realtime", "high", "normal"] = "realtime"
     # kind = "devices" only
     glove_motion: str = "demo"  # the glove twin's scripted hand
     hand_object: Literal["none", "cylinder", "card"] = "card"  # what the RH56 twin's fingers close on

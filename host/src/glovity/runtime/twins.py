@@ -163,6 +163,8 @@ class WorldTwinProcess:
             c.arm_start,
             "--print-hz",
             "1",
+            "--priority",
+            c.priority,
         ]
         if c.operator != "none":
             out += ["--operator", c.operator, "--feedback", "on" if c.feedback else "off"]

@@ -42,6 +42,11 @@ FAULTS = {
 }
 
 
+PRIORITIES = ("realtime", "high", "normal")
+RT_PRIORITY = 10  # SCHED_RR priority of the twin process ("realtime"): low among RT tasks, above all others
+HIGH_NICE = -10
+
+
 @dataclass
 class WorldTwinConfig:
     task: str = "page-flip"
@@ -65,8 +70,16 @@ class WorldTwinConfig:
     # The physics thread catches up a backlog up to this long (a busy 2-core machine pauses it for tens of
     # ms) instead of dropping it; beyond it the backlog is dropped (a late reset) and real time is lost.
     max_lag_s: float = 0.25
+    # The twins stand for devices with their own processors: on a machine that other jobs load, the twin
+    # process asks for CPU priority so its streams keep their device rates ("realtime": SCHED_RR, else
+    # "high": nice -10; "normal": as started). Measured at load 7-10 on 2 cores (other jobs): 20-50 stale
+    # episodes per path in 30 s at normal, 1-3 with SCHED_RR. Needs CAP_SYS_NICE or the rlimits; without
+    # them the twin runs as it can and says so in its start-up line ("priority").
+    priority: str = "normal"
 
     def validate(self) -> None:
+        if self.priority not in PRIORITIES:
+            raise ConfigError(f"priority: must be one of {', '.join(PRIORITIES)}, got {self.priority!r}")
         if self.task not in TASKS:
             raise ConfigError(f"task: must be one of {', '.join(TASKS)}, got {self.task!r}")
         try:
@@ -623,6 +636,36 @@ class _Person(threading.Thread):
             log.exception("world twin: the operator's thread failed")
 
 
+def set_priority(priority: str) -> dict:
+    """Ask for CPU priority for this thread and the threads it starts from now on (Linux: the policy and
+    nice are per thread and inherited). "realtime": SCHED_RR at RT_PRIORITY (above every ordinary process,
+    the kernel's RT throttling keeps 5 % for them), falling back to "high" when refused; "high": nice
+    HIGH_NICE; "normal": unchanged. Returns what was asked, what this thread got, and why not when the
+    system refused (no CAP_SYS_NICE / RLIMIT_RTPRIO / RLIMIT_NICE): then the twin runs at its priority."""
+    import os
+
+    asked, notes = priority, []
+    if priority == "realtime":
+        try:
+            os.sched_setscheduler(0, os.SCHED_RR, os.sched_param(RT_PRIORITY))
+        except (OSError, AttributeError) as exc:
+            notes.append(f"SCHED_RR {RT_PRIORITY} refused ({getattr(exc, 'strerror', None) or exc})")
+            priority = "high"
+    if priority == "high" and os.getpriority(os.PRIO_PROCESS, 0) > HIGH_NICE:
+        try:
+            os.setpriority(os.PRIO_PROCESS, 0, HIGH_NICE)
+        except OSError as exc:
+            notes.append(f"nice {HIGH_NICE} refused ({exc.strerror})")
+    got = "realtime" if os.sched_getscheduler(0) in (os.SCHED_RR, os.SCHED_FIFO) else "normal"
+    nice = os.getpriority(os.PRIO_PROCESS, 0)
+    if got == "normal" and nice < 0:
+        got = "high"
+    note = "; ".join(notes)
+    if note:
+        log.info("world twin: %s; running %s (nice %d): its streams may lag on a loaded machine", note, got, nice)
+    return {"asked": asked, "got": got, "nice": nice, "note": note}
+
+
 def serve_world(
     config: WorldTwinConfig, out=None, status_period_s: float = 5.0, duration_s: float | None = None, inp=None
 ) -> int:
@@ -644,6 +687,7 @@ def serve_world(
     # switch interval (CPython's default is 5 ms) keeps a twin that has a frame due from waiting behind
     # the busy ones (measured: the FT300 twin's 100 Hz stream went stale for > 50 ms with 5 ms).
     sys.setswitchinterval(0.001)
+    priority = set_priority(config.priority)  # before any thread starts: every thread inherits it
     host = WorldTwinHost(config)
     done = threading.Event()
 
@@ -656,7 +700,7 @@ def serve_world(
     stdin_ok = inp is not None and not getattr(inp, "closed", True) and _is_pipe(inp)
     try:
         host.start()
-        out.write(json.dumps(host.info()) + "\n")
+        out.write(json.dumps({**host.info(), "priority": priority}) + "\n")
         out.flush()
         t_end = None if duration_s is None else time.monotonic() + duration_s
         next_status = time.monotonic() + status_period_s

@@ -24,6 +24,8 @@ early, no contact, timeout.
 
 from __future__ import annotations
 
+import collections
+
 import logging
 import math
 from dataclasses import dataclass
@@ -173,6 +175,9 @@ class Operator:
         self._tip = "index_tip"
         self._released_by = ""
         self.attempts = 1
+        self.reclutches = 0
+        self._follow: collections.deque = collections.deque()  # (t, wrist, seen fingertip) over FOLLOW_WINDOW_S
+        self._reclutch_t: float | None = None  # the clutch was opened to re-engage the arm, at this time
         self._plan = {"page-flip": self._page_flip, "handover": self._handover, "pinch": self._pinch}[config.task]
 
     # -- perception ---------------------------------------------------------------------------
@@ -250,10 +255,54 @@ class Operator:
             self.max_erm = max(self.max_erm, self._erm_any())
         if t - self._t0 > self.cfg.timeout_s:
             self._finish(t, timeout=True)
+        elif self._reclutching(t):
+            pass  # the clutch is open a moment: the hand waits
         else:
             self._plan(t, dt)
             self._move_wrist(dt)
         self.body.wrist(self.wrist_p, self.wrist_q, self.clutch)
+
+    def _reclutching(self, t: float) -> bool:
+        """A person whose robot stops following the hand presses the clutch again.
+
+        The host holds the arm when its input goes stale (the arm resumes only after a re-engage: the
+        clutch pressed again); the operator sees the fingertip stand still while its wrist moves on, opens
+        the clutch for RECLUTCH_OPEN_S, closes it again and goes on from where the fingertip is. Not after
+        a force stop (that ends the run as "excessive force stop"), and at most RECLUTCH_MAX times a run.
+        True while the clutch is open."""
+        if self._reclutch_t is not None:
+            if t - self._reclutch_t < RECLUTCH_OPEN_S:
+                return True
+            self._reclutch_t = None
+            self.clutch = True
+            self._sp = self.see(self._tip, biased=False)  # on from where the fingertip is, as at the start
+            self._follow.clear()
+            self.log.append((round(t - (self._t0 or t), 3), f"{self.phase}: clutch again"))
+            return False
+        if not self.clutch or self.phase in ("wait", "clutch", "done") or self.reclutches >= RECLUTCH_MAX:
+            self._follow.clear()
+            return False
+        self._follow.append((t, self.wrist_p.copy(), self.see(self._tip, biased=False)))
+        while self._follow and t - self._follow[0][0] > FOLLOW_WINDOW_S:
+            self._follow.popleft()
+        t0, w0, s0 = self._follow[0]
+        if t - t0 < 0.9 * FOLLOW_WINDOW_S:
+            return False
+        hand_moved = float(np.linalg.norm(self.wrist_p - w0))
+        tip_moved = float(np.linalg.norm(self._follow[-1][2] - s0))
+        force_stopped = self.peak_force_n >= self.cfg.force_stop_n or self.peak_torque_nm >= self.cfg.torque_stop_nm
+        if hand_moved > FOLLOW_HAND_MOVED_M and tip_moved < FOLLOW_TIP_STILL_M and not force_stopped:
+            self.reclutches += 1
+            self.clutch = False
+            self._reclutch_t = t
+            self.log.append((round(t - (self._t0 or t), 3), f"{self.phase}: the arm stopped following; clutch out"))
+            log.info(
+                "operator: the arm stopped following (hand %.3f m, fingertip %.4f m): clutch again",
+                hand_moved,
+                tip_moved,
+            )
+            return True
+        return False
 
     # -- shared phases ------------------------------------------------------------------------
     def _start(self, t: float, hand: dict, then: str) -> bool:
@@ -304,6 +353,7 @@ class Operator:
             "contact_felt": self.contact_felt,
             "released_by": self._released_by,
             "attempts": self.attempts,
+            "reclutches": self.reclutches,
             "slid_m": getattr(self, "slid_m", None),
             "detector": st,
             "log": self.log,
@@ -569,6 +619,13 @@ PRESS_RATE_M_S = 0.005  # how fast the press deepens by feel (slow: what is felt
 SLIDE_MIN_M = 0.06  # the paper's slide: 6 to 8 cm back toward the spine
 SLIDE_MAX_M = 0.08
 HUMP_SEEN_M = 0.05  # the page seen standing this high: enough to sweep over
+# Re-engaging an arm that stopped following (the host holds it after a stale input): the wrist moved this
+# much within the window while the seen fingertip stood still; the clutch open this long; this often a run.
+FOLLOW_WINDOW_S = 0.5
+FOLLOW_HAND_MOVED_M = 0.03
+FOLLOW_TIP_STILL_M = 0.003
+RECLUTCH_OPEN_S = 0.25
+RECLUTCH_MAX = 4
 PAGE_FLIP_ATTEMPTS = 2  # a person who sees the page still lying there tries once more
 SWEEP_CLEARANCE_M = 0.0015  # the pad this far above the page while it sweeps the hump over the spine
 GRASP_ABOVE_TOY_M = 0.14  # palm centre above the toy's centre when the fingers close around its top (fingers 0.12 m)
