@@ -97,6 +97,7 @@ def trial(task: str, seed: int, feedback: bool, timeout_s: float = 90.0) -> dict
         "problems": rep.problems,
         "wall_s": round(time.monotonic() - t0, 1),
         "attempts": (r or {}).get("attempts"),
+        "reclutches": (r or {}).get("reclutches"),
         "load_avg_1min": round(os.getloadavg()[0], 2),
     }
     if task == "page-flip":
@@ -162,7 +163,7 @@ def _line(r: dict) -> str:
     return (
         f"{r['task']:9s} seed {r['seed']:2d} feedback {'on ' if r['feedback'] else 'off'}{extra}: {res}; "
         f"peak {r['peak_force_n']} N / {r['peak_torque_nm']} N*m; rtf {r['rtf']} ({r['late_resets']} resets); "
-        f"glove {r['glove_hz']} Hz; {r['attempts']} attempt(s); safe episodes {r['safe_episodes']}; "
+        f"glove {r['glove_hz']} Hz; {r['attempts']} attempt(s), {r['reclutches']} re-clutch(es); safe episodes {r['safe_episodes']}; "
         f"left safe {r['left_safe']}; load {r['load_avg_1min']}; {r['wall_s']} s"
     )
 

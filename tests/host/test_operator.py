@@ -72,3 +72,42 @@ def test_operator_config_names_the_bad_field():
         op.OperatorConfig(task="juggle").validate()
     with pytest.raises(ConfigError, match="gain_per_s"):
         op.OperatorConfig(gain_per_s=0.0).validate()
+
+
+def test_operator_re_clutches_when_the_host_holds_the_arm_after_a_stale_input_and_still_flips():
+    """The host holds the arm after a stale input and resumes it only on a re-engage (a false -> true clutch):
+    the operator sees its fingertip stand still while its wrist moves on, presses the clutch again, and
+    goes on from there (regression: the demo's page flip stalled for good after one tracker stall)."""
+    rig = LockstepRig("page-flip", seed=4, feedback=True)
+    step = rig.operator.step
+    held = []
+
+    def step_with_a_hold(t):
+        step(t)
+        if rig.operator.phase == "descend" and not held:
+            rig.path.disengage()  # what the host's arm path does on a stale tracker: hold, wait for a re-engage
+            held.append(t)
+
+    rig.operator.step = step_with_a_hold
+    r = rig.run()
+    assert held
+    assert r["reclutches"] >= 1, r["log"]
+    assert any("clutch again" in p for _, p in r["log"]), r["log"]
+    assert r["success"], r
+
+
+def test_operator_does_not_re_clutch_after_a_force_stop():
+    rig = LockstepRig("page-flip", seed=4, feedback=True)
+    o = rig.operator
+    step = o.step
+
+    def step_after_a_force_stop(t):
+        if o.phase == "descend":
+            o.peak_force_n = max(o.peak_force_n, op.FORCE_STOP_N)  # the host's force stop acted
+            rig.path.disengage()
+        step(t)
+
+    o.step = step_after_a_force_stop
+    r = rig.run()
+    assert r["reclutches"] == 0
+    assert not r["success"] and r["failure"] == "excessive force stop", r

@@ -60,6 +60,12 @@ CASES = [
         2,
         ["twin.kind", "must be one of 'world', 'devices'", "'cloud'"],
     ),
+    (
+        "a twin priority not among the allowed",
+        '[twin]\npriority = "urgent"\n' + WRENCH,
+        2,
+        ["twin.priority", "'realtime'", "'urgent'"],
+    ),
     ("a port that is not a port", HAND.replace('"{a}"', '"usb:12:34"'), 2, ["glove.port", "'usb:12:34'", "VID:PID"]),
     ("a twin port without [twin]", HAND.replace('"{a}"', '"twin"'), 2, ['glove.port: "twin" needs a [twin]']),
     (

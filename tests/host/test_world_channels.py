@@ -183,6 +183,18 @@ def test_bad_twin_world_settings_name_the_field():
         ({"operator": "juggle"}, "operator"),
         ({"task": "handover", "operator": "page-flip"}, "operator"),
         ({"glove_loop_hz": 5}, "glove_loop_hz"),
+        ({"priority": "urgent"}, "priority"),
     ):
         with pytest.raises(ConfigError, match=field):
             WorldTwinConfig(**kw).validate()
+
+
+def test_twin_priority_normal_changes_nothing_and_says_what_it_got():
+    import os
+
+    from glovity.world.host import set_priority
+
+    before = (os.sched_getscheduler(0), os.getpriority(os.PRIO_PROCESS, 0))
+    got = set_priority("normal")
+    assert (os.sched_getscheduler(0), os.getpriority(os.PRIO_PROCESS, 0)) == before
+    assert got["asked"] == "normal" and got["note"] == "" and got["nice"] == before[1]

@@ -155,8 +155,9 @@ class LockstepRig:
             if clutch and self.path.state in ("disengaged", "force_stop") and not engaged_once:
                 ok, why = self.path.engage(t, fb, sample)
                 engaged_once = ok
-            elif not clutch and self.path.state != "disengaged":
-                self.path.disengage()
+            elif not clutch:  # the clutch released: the next press (false -> true) engages again, as on the host
+                if self.path.state != "disengaged":
+                    self.path.disengage()
                 engaged_once = False
             cmd = self.path.step(t, sample, fb)
             self._arm_q.append((t, cmd))
