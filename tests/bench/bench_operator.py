@@ -164,7 +164,7 @@ def _line(r: dict) -> str:
         f"{r['task']:9s} seed {r['seed']:2d} feedback {'on ' if r['feedback'] else 'off'}{extra}: {res}; "
         f"peak {r['peak_force_n']} N / {r['peak_torque_nm']} N*m; rtf {r['rtf']} ({r['late_resets']} resets); "
         f"glove {r['glove_hz']} Hz; {r['attempts']} attempt(s), {r['reclutches']} re-clutch(es); safe episodes {r['safe_episodes']}; "
-        f"left safe {r['left_safe']}; load {r['load_avg_1min']}; {r['wall_s']} s"
+        f"left safe {r['left_safe']}{'' if r['left_safe'] else ' ' + repr(r['problems'])}; load {r['load_avg_1min']}; {r['wall_s']} s"
     )
 
 

@@ -60,6 +60,9 @@ def main() -> int:
     ap.add_argument(
         "--twin-priority", choices=("realtime", "high", "normal"), default=None, help="override [twin] priority"
     )
+    ap.add_argument(
+        "--host-priority", choices=("realtime", "high", "normal"), default=None, help="override [rig] priority"
+    )
     args = ap.parse_args()
 
     from glovity.runtime.rig_config import default_config_path, load_rig_config
@@ -71,6 +74,8 @@ def main() -> int:
         cfg.twin = dataclasses.replace(cfg.twin, operator_start="manual")
         if args.twin_priority is not None:
             cfg.twin = dataclasses.replace(cfg.twin, priority=args.twin_priority)
+    if args.host_priority is not None:
+        cfg.rig = dataclasses.replace(cfg.rig, priority=args.host_priority)
     glove_hz = float(cfg.twin.glove_loop_hz) if cfg.twin is not None else 100.0
     load0 = os.getloadavg()[0]
     rt = Runtime(cfg).start()
@@ -146,6 +151,7 @@ def main() -> int:
     phys = (st.get("twin") or {}).get("physics") or {}
     rep.figure("twin world real-time factor", phys.get("real_time_factor"))
     rep.figure(f"twin process priority: {(rt.twin_info or {}).get('priority')}", None)
+    rep.figure(f"host process priority: {st.get('priority')}", None)
     res = (st.get("task") or {}).get("results") or []
     rep.figure("page flip (scripted operator)", None if not res else float(bool(res[-1].get("success"))))
     rep.figure("left safe (every device read back)", float(rep_stop.left_safe))

@@ -192,7 +192,7 @@ def test_bad_twin_world_settings_name_the_field():
 def test_twin_priority_normal_changes_nothing_and_says_what_it_got():
     import os
 
-    from glovity.world.host import set_priority
+    from glovity.priority import set_priority
 
     before = (os.sched_getscheduler(0), os.getpriority(os.PRIO_PROCESS, 0))
     got = set_priority("normal")

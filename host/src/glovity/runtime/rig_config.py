@@ -88,6 +88,9 @@ class RigSection:
     name: str = ""
     # paths to run; empty: every path whose devices are in the config
     paths: list[str] = field(default_factory=list)
+    # the host's CPU priority while the rig runs (realtime: SCHED_RR, high: nice -10, normal: as started;
+    # glovity.priority): every thread of the rig inherits it; refused without CAP_SYS_NICE or the rlimits
+    priority: Literal["realtime", "high", "normal"] = "normal"
 
 
 @dataclass

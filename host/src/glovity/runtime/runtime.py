@@ -38,6 +38,7 @@ from pathlib import Path
 import numpy as np
 
 from glovity.errors import ConfigError, DeviceError, DeviceNotFound
+from glovity.priority import restore, set_priority
 from glovity.runtime.clock import now
 from glovity.runtime.rig_config import RigConfig
 
@@ -106,6 +107,7 @@ class Runtime:
     def __init__(self, config: RigConfig) -> None:
         self.config = config
         self.paths = config.paths
+        self.priority: dict | None = None  # what set_priority got at start (status()["priority"])
         self.twin = None  # WorldTwinProcess or DeviceTwins
         self.twin_info: dict = {}
         self.ports: dict[str, str] = {}
@@ -137,6 +139,9 @@ class Runtime:
     def start(self) -> Runtime:
         self._switch_interval = sys.getswitchinterval()
         sys.setswitchinterval(min(self._switch_interval, self.SWITCH_INTERVAL_S))
+        # [rig] priority, asked before the first thread starts: every thread of the rig (and the UR driver's
+        # servo process) inherits it; the calling thread gets its own back at stop()
+        self.priority = set_priority(self.config.rig.priority, "teleop runtime")
         try:
             self._start_twins()
             self._resolve_ports()
@@ -483,6 +488,7 @@ class Runtime:
         t = now()
         st: dict = {
             "schema": STATUS_SCHEMA,
+            "priority": {k: v for k, v in (getattr(self, "priority", None) or {}).items() if k != "before"} or None,
             "t_s": round(t - self.t_start_s, 3) if self.t_start_s else 0.0,
             "t_monotonic_s": round(t, 6),
             "rig": {
@@ -705,6 +711,7 @@ class Runtime:
         if getattr(self, "_switch_interval", None) is not None:
             sys.setswitchinterval(self._switch_interval)
             self._switch_interval = None
+        restore(getattr(self, "priority", None))
         if self.twin is not None:
             why = self.twin.died()
             if why:

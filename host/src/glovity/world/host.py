@@ -23,6 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from glovity.errors import ConfigError
+from glovity.priority import PRIORITIES, set_priority
 from glovity.world.channels import RequestServer, TrackerPublisher, make_channel_dir
 from glovity.world.devices import MujocoArmBackend, world_ft300_twin, world_rh56_twin
 from glovity.world.model import TASKS, WorldConfig
@@ -40,11 +41,6 @@ FAULTS = {
     "ur": ("drop", "stall", "protective_stop", "emergency_stop", "release_emergency_stop"),
     "tracker": ("stall", "resume", "invalid", "valid"),
 }
-
-
-PRIORITIES = ("realtime", "high", "normal")
-RT_PRIORITY = 10  # SCHED_RR priority of the twin process ("realtime"): low among RT tasks, above all others
-HIGH_NICE = -10
 
 
 @dataclass
@@ -636,36 +632,6 @@ class _Person(threading.Thread):
             log.exception("world twin: the operator's thread failed")
 
 
-def set_priority(priority: str) -> dict:
-    """Ask for CPU priority for this thread and the threads it starts from now on (Linux: the policy and
-    nice are per thread and inherited). "realtime": SCHED_RR at RT_PRIORITY (above every ordinary process,
-    the kernel's RT throttling keeps 5 % for them), falling back to "high" when refused; "high": nice
-    HIGH_NICE; "normal": unchanged. Returns what was asked, what this thread got, and why not when the
-    system refused (no CAP_SYS_NICE / RLIMIT_RTPRIO / RLIMIT_NICE): then the twin runs at its priority."""
-    import os
-
-    asked, notes = priority, []
-    if priority == "realtime":
-        try:
-            os.sched_setscheduler(0, os.SCHED_RR, os.sched_param(RT_PRIORITY))
-        except (OSError, AttributeError) as exc:
-            notes.append(f"SCHED_RR {RT_PRIORITY} refused ({getattr(exc, 'strerror', None) or exc})")
-            priority = "high"
-    if priority == "high" and os.getpriority(os.PRIO_PROCESS, 0) > HIGH_NICE:
-        try:
-            os.setpriority(os.PRIO_PROCESS, 0, HIGH_NICE)
-        except OSError as exc:
-            notes.append(f"nice {HIGH_NICE} refused ({exc.strerror})")
-    got = "realtime" if os.sched_getscheduler(0) in (os.SCHED_RR, os.SCHED_FIFO) else "normal"
-    nice = os.getpriority(os.PRIO_PROCESS, 0)
-    if got == "normal" and nice < 0:
-        got = "high"
-    note = "; ".join(notes)
-    if note:
-        log.info("world twin: %s; running %s (nice %d): its streams may lag on a loaded machine", note, got, nice)
-    return {"asked": asked, "got": got, "nice": nice, "note": note}
-
-
 def serve_world(
     config: WorldTwinConfig, out=None, status_period_s: float = 5.0, duration_s: float | None = None, inp=None
 ) -> int:
@@ -687,7 +653,9 @@ def serve_world(
     # switch interval (CPython's default is 5 ms) keeps a twin that has a frame due from waiting behind
     # the busy ones (measured: the FT300 twin's 100 Hz stream went stale for > 50 ms with 5 ms).
     sys.setswitchinterval(0.001)
-    priority = set_priority(config.priority)  # before any thread starts: every thread inherits it
+    # before any thread starts: every thread inherits it
+    priority = set_priority(config.priority, "world twin")
+    priority.pop("before")
     host = WorldTwinHost(config)
     done = threading.Event()
 

@@ -1,0 +1,56 @@
+"""CPU priority for a process's threads (Linux): what the runtime and the world twin ask for on a loaded
+machine. Policy and nice are per thread and inherited by the threads (and processes) a thread starts, so
+ask before starting them; `restore()` puts the calling thread back."""
+
+from __future__ import annotations
+
+import logging
+import os
+
+log = logging.getLogger(__name__)
+
+PRIORITIES = ("realtime", "high", "normal")
+RT_PRIORITY = 10  # SCHED_RR priority ("realtime"): low among real-time tasks, above every ordinary one
+HIGH_NICE = -10
+
+
+def set_priority(priority: str, who: str = "this process") -> dict:
+    """ "realtime": SCHED_RR at RT_PRIORITY (above every ordinary process; the kernel's RT throttling keeps
+    5 % for them), falling back to "high" when refused; "high": nice HIGH_NICE; "normal": unchanged.
+
+    Returns {"asked", "got", "nice", "note", "before"}: what was asked, what the calling thread now has,
+    why not when the system refused (no CAP_SYS_NICE / RLIMIT_RTPRIO / RLIMIT_NICE: it then runs as it
+    was), and what it had before (for `restore`)."""
+    if priority not in PRIORITIES:
+        raise ValueError(f"priority: must be one of {', '.join(PRIORITIES)}, got {priority!r}")
+    before = (os.sched_getscheduler(0), os.sched_getparam(0).sched_priority, os.getpriority(os.PRIO_PROCESS, 0))
+    asked, notes = priority, []
+    if priority == "realtime":
+        try:
+            os.sched_setscheduler(0, os.SCHED_RR, os.sched_param(RT_PRIORITY))
+        except (OSError, AttributeError) as exc:
+            notes.append(f"SCHED_RR {RT_PRIORITY} refused ({getattr(exc, 'strerror', None) or exc})")
+            priority = "high"
+    if priority == "high" and os.getpriority(os.PRIO_PROCESS, 0) > HIGH_NICE:
+        try:
+            os.setpriority(os.PRIO_PROCESS, 0, HIGH_NICE)
+        except OSError as exc:
+            notes.append(f"nice {HIGH_NICE} refused ({exc.strerror})")
+    nice = os.getpriority(os.PRIO_PROCESS, 0)
+    got = "realtime" if os.sched_getscheduler(0) in (os.SCHED_RR, os.SCHED_FIFO) else "high" if nice < 0 else "normal"
+    note = "; ".join(notes)
+    if note:
+        log.info("%s: %s; running %s (nice %d): its streams may lag on a loaded machine", who, note, got, nice)
+    return {"asked": asked, "got": got, "nice": nice, "note": note, "before": list(before)}
+
+
+def restore(got: dict | None) -> None:
+    """Put the calling thread back to what `set_priority` found (lowering a priority is always allowed)."""
+    if not got or got.get("asked") == "normal":
+        return
+    policy, rt, nice = got["before"]
+    try:
+        os.sched_setscheduler(0, policy, os.sched_param(rt))
+        os.setpriority(os.PRIO_PROCESS, 0, max(nice, os.getpriority(os.PRIO_PROCESS, 0)))
+    except OSError as exc:  # raising nice back may be refused without CAP_SYS_NICE: harmless
+        log.debug("priority restore: %s", exc)
