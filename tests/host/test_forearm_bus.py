@@ -446,3 +446,37 @@ def test_a_late_reply_of_another_read_never_passes_for_the_hardware_error_read()
     claims = p2.build_fast_sync_read_status([(0, sid, bytes([0, 5 if sid == 2 else 0])) for sid in IDS])
     ph.replies = [claims, p2.build_status(2, 0, bytes([0]))]
     assert fa.read_status() is None and fa.hardware_fault is None
+
+
+def test_stop_confirms_neutral_from_each_servos_registers_when_the_group_status_read_gets_no_reply(twin):
+    """Regression (e2e on a loaded machine): the one group status read after neutral got no reply in time and
+    the forearm was reported "not left safe" although every servo then read back torque off at neutral.
+    The register read-back of each servo now decides; a servo that cannot confirm still fails."""
+    clock = FakeClock()
+    fa = make(twin, clock)
+    fa.connect()
+    prime(fa, clock)
+    fa.set_angles_deg([200.0, 160.0, 200.0, 160.0])
+    real = fa._read_status_once
+    fa._read_status_once = lambda check: None  # every group status read goes unanswered
+    fa.close()
+    fa._read_status_once = real
+    assert fa.safe_error is None, fa.safe_error
+    rb = fa.last_readback
+    assert rb.torque_off and rb.at_neutral, rb.summary()
+    assert torque(twin) == [0] * 4
+
+
+def test_stop_without_any_reply_is_not_confirmed_safe(twin):
+    clock = FakeClock()
+    fa = make(twin, clock)
+    fa.connect()
+    prime(fa, clock)
+    fa._read_status_once = lambda check: None
+
+    def no_reply(*a, **k):
+        raise fa._link_error("read", "no reply")
+
+    fa._read_once = no_reply  # and no register read-back is answered either
+    fa.close()
+    assert fa.safe_error is not None and "not left safe" in str(fa.safe_error)

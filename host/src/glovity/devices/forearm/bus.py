@@ -67,6 +67,11 @@ def _transport_errors() -> tuple[type[BaseException], ...]:
     return (OSError, termios.error, serial.SerialException)
 
 
+# Stopping: tries of each confirming read (the group status read, each register read-back). A reply missed
+# on a loaded host is asked again; the confirmation itself is never skipped.
+STOP_CONFIRM_TRIES = 3
+
+
 class ForearmHardwareError(DeviceError):
     """A servo reported a hardware error (its torque is off; only a reboot or power cycle clears it)."""
 
@@ -1265,9 +1270,10 @@ class Forearm:
             except Exception:  # best effort on a failed connect
                 log.debug("torque off after a failed connect", exc_info=True)
 
-    def read_back_safe(self) -> SafeReadback:
-        """Torque Enable, Present Position, Goal Position and Bus Watchdog of every servo, read one by one.
-        Never raises: a servo that does not answer has None values and `error` says why."""
+    def read_back_safe(self, retries: int = 1) -> SafeReadback:
+        """Torque Enable, Present Position, Goal Position and Bus Watchdog of every servo, read one by one
+        (each read tried `retries` more times when no valid reply came). Never raises: a servo that does
+        not answer has None values and `error` says why."""
         out = []
         tol = self.config.neutral_tolerance_deg
         for k, sid in enumerate(self.config.servo_ids):
@@ -1281,7 +1287,7 @@ class Forearm:
                 ("bus_watchdog", xl330.ADDR_BUS_WATCHDOG, 1, True),
             ):
                 try:
-                    raw = self._read(sid, addr, size, check_alert=False)
+                    raw = self._read(sid, addr, size, check_alert=False, retries=retries)
                 except DeviceError as exc:
                     error = error or str(exc)
                     continue
@@ -1303,7 +1309,7 @@ class Forearm:
                 list(self.config.servo_ids),
             )
         problems: list[str] = []
-        not_neutral: list[int] = []
+        not_neutral: list[int] | None = []
         if self.torque_on and self.hardware_fault is None:
             try:
                 self.go_neutral()
@@ -1316,10 +1322,15 @@ class Forearm:
                     ):
                         break
                     time.sleep(0.01)
-                st = self._read_status_once(check=False)
+                st = None
+                for _ in range(STOP_CONFIRM_TRIES):  # a loaded host may miss one reply: nothing is urgent now
+                    st = self._read_status_once(check=False)
+                    if st is not None:
+                        break
                 if st is None:
+                    # decided below from each servo's own Present Position register (read_back_safe)
                     problems.append("no status reply to confirm neutral")
-                    not_neutral = list(self.config.servo_ids)
+                    not_neutral = None
                 else:
                     off = np.abs(st.position_deg - self.neutral_deg) > self.config.neutral_tolerance_deg
                     not_neutral = [sid for sid, o in zip(self.config.servo_ids, off) if o]
@@ -1339,7 +1350,12 @@ class Forearm:
                     self._write(sid, xl330.ADDR_BUS_WATCHDOG, 1, 0, check_alert=False)
                 except DeviceError:
                     pass  # torque is off: the watchdog no longer acts
-        rb = self.read_back_safe()
+        rb = self.read_back_safe(retries=STOP_CONFIRM_TRIES)
+        if not_neutral is None:
+            # the group read got no reply: each servo's register read-back confirms neutral, or it is not
+            not_neutral = [s.servo_id for s in rb.servos if s.at_neutral is not True]
+            if not not_neutral:
+                problems.remove("no status reply to confirm neutral")
         bad = rb.problems()
         if bad or failed or not_neutral:
             ids = sorted({s.servo_id for s in bad} | {sid for sid, _ in failed} | set(not_neutral))
