@@ -74,10 +74,15 @@ def test_pinch_closes_the_hand_then_pressing_the_page_moves_the_servos_as_mapped
             def pressed():
                 return [s for s in samples if s["phase"] in PRESSING and s["index_pad_n"] > 3.0]
 
+            def enough() -> bool:
+                # what the checks below compare: free-air and pressed samples while the wrench path commands
+                # (a loaded machine puts it in its safe state now and then: wait for the samples, not a count
+                # of all the pressed ones)
+                free = [s for s in samples if s["phase"] == "reach" and s["servo_cmd"] is not None]
+                return len(free) >= 3 and len([s for s in pressed() if s["servo_cmd"] is not None]) >= 10
+
             try:
-                assert wait_for(lambda: len(pressed()) >= 20, 60.0), [
-                    (s["phase"], round(s["index_pad_n"], 1)) for s in samples
-                ]
+                assert wait_for(enough, 60.0), [(s["phase"], round(s["index_pad_n"], 1)) for s in samples]
             finally:
                 stop.set()
                 th.join(2.0)
