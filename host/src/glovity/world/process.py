@@ -29,7 +29,10 @@ class WorldTwinProcess:
     """`glovity twin world ARGS` in its own process; its stdout lines are drained on a thread."""
 
     def __init__(self, args: list[str], timeout_s: float = 60.0) -> None:
-        cmd = [sys.executable, "-m", "glovity", "twin", "world", "--address", "auto", "--print-hz", "1", *args]
+        # the twins stand for devices with their own processors: realtime priority unless ARGS say otherwise
+        # (host.WorldTwinConfig.priority; refused without the privilege: it runs as it can)
+        prio = [] if "--priority" in args else ["--priority", "realtime"]
+        cmd = [sys.executable, "-m", "glovity", "twin", "world", "--address", "auto", "--print-hz", "1", *prio, *args]
         self.proc = subprocess.Popen(
             cmd,
             stdin=subprocess.PIPE,  # the twin exits when this process goes away (the pipe closes)
