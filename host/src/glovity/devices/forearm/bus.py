@@ -67,8 +67,9 @@ def _transport_errors() -> tuple[type[BaseException], ...]:
     return (OSError, termios.error, serial.SerialException)
 
 
-# Stopping: tries of each confirming read (the group status read, each register read-back). A reply missed
-# on a loaded host is asked again; the confirmation itself is never skipped.
+# Tries of each confirming read of a safe state (the neutral goals' read-back; at stop the group status read
+# and each register read-back). A reply missed on a loaded host is asked again; the confirmation is never
+# skipped.
 STOP_CONFIRM_TRIES = 3
 
 
@@ -973,12 +974,18 @@ class Forearm:
 
     def _verify_goals(self, expected_deg: np.ndarray) -> None:
         ids = self.config.servo_ids
-        try:
-            if not self._group_read(self._gsr_goal, 4):
-                raise self._link_error("read-back of the goal positions", "no valid reply")
-        except ForearmLinkError as exc:
-            self._note_failure(exc)
-            raise
+        # the read-back is asked again when a reply is missed (a loaded host): the neutral goal is written
+        # once; only an answer confirms it, and no answer after STOP_CONFIRM_TRIES is a failure
+        for attempt in range(STOP_CONFIRM_TRIES):
+            try:
+                if self._group_read(self._gsr_goal, 4):
+                    break
+                if attempt == STOP_CONFIRM_TRIES - 1:
+                    raise self._link_error("read-back of the goal positions", "no valid reply")
+            except ForearmLinkError as exc:
+                if exc.lost or attempt == STOP_CONFIRM_TRIES - 1:
+                    self._note_failure(exc)
+                    raise
         self._note_ok()
         goals = [
             xl330.to_signed(self._gsr_goal.getData(i, xl330.ADDR_GOAL_POSITION, 4), 4) * xl330.DEG_PER_PULSE
