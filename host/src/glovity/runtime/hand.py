@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import logging
 import threading
+import time
 from collections.abc import Callable
 
 from glovity.devices.health import HealthSnapshot, LinkState
@@ -49,6 +50,9 @@ from glovity.runtime.safety import POLICIES, PathSafety, Watchdog
 log = logging.getLogger(__name__)
 
 WATCHDOG_PERIOD_S = 0.01  # the hand path's staleness check (its budget is glove_stale_s)
+# How long a failed ERM all-off waits for the glove link to say whether its port is gone (then the glove's
+# own 200 ms ERM watchdog is the backstop: "unreachable") before it is reported as a failed safe action.
+LOST_VERDICT_S = 0.2
 
 
 def _health_of(dev):
@@ -320,6 +324,11 @@ class HapticsPath:
             t_out = self._send(OFF, None)
             if t_out is None:
                 g = _health_of(self.glove)
+                # a write that failed because the port vanished (unplugged) is seen by the glove's reader
+                # a moment later: wait for its verdict (bounded) before calling the all-off failed
+                deadline = now() + LOST_VERDICT_S
+                while g is not None and g.state is not LinkState.LOST and now() < deadline:
+                    time.sleep(0.005)
                 if g is not None and g.state is LinkState.LOST:
                     # the glove is gone: nothing can be sent; its firmware turns the ERMs off by itself
                     # 200 ms after the last HAPTICS command (the backstop)
