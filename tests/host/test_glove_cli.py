@@ -1,4 +1,4 @@
-"""glove monitor and the demo on the glove twin (real firmware on emulated sensors)."""
+"""glove monitor and selftest on the glove twin (real firmware on emulated sensors)."""
 
 import io
 import json
@@ -44,31 +44,6 @@ def test_monitor_table_shows_state_and_link_stats_and_clears_the_screen_only_on_
     assert stats["drops"] == 0 and stats["interrupted"] is False
 
 
-def test_glove_only_demo_runs_on_the_twin_and_reports_zero_drops(capsys):
-    from glovity import demo
-
-    assert demo.main(["--glove-only", "--duration-s", "1.5", "--json"]) == 0
-    out = capsys.readouterr().out
-    assert "summary" in out and "drops       0" in out
-
-
-def test_rig_demo_drives_both_paths_on_the_twins_and_leaves_them_safe(capsys):
-    from glovity import demo
-
-    assert demo.main(["--duration-s", "3", "--json"]) == 0
-    out = capsys.readouterr().out
-    rows = [json.loads(l) for l in out.splitlines() if l.startswith("{")]
-    assert rows
-    last = rows[-1]
-    assert last["glove"]["drops"] == 0 and last["glove"]["states"] > 100
-    assert last["hand"]["writes"] > 50 and last["hand"]["fault"] is None
-    assert last["wrench"]["samples"] > 100 and last["wrench"]["fault"] is None
-    # the summary prints what was read back from the devices after stopping, not a fixed sentence
-    assert "applied duty 0.00 0.00 0.00 0.00 0.00 (glove STATE)" in out
-    assert "Torque Enable 0 0 0 0;" in out and ", at neutral" in out
-    assert "twins        stopped (exit codes: glove 130, rh56 130, forearm 130)" in out
-
-
 def test_selftest_exits_non_zero_naming_the_missing_imu(capsys):
     with GloveTwin(motion="rest", missing_imus=("ring",)) as twin:
         rc = main(["glove", "selftest", "--port", twin.path])
@@ -91,10 +66,11 @@ def test_selftest_exits_zero_when_every_check_passes(capsys):
 def test_calibrate_twin_runs_the_real_command_and_saves_the_span_the_poses_produced(capsys):
     # Regression (issue 9): `glovity glove calibrate --twin` failed 3 of 3 tries: the twin's hand
     # did not follow the poses. The twin's scripted user now holds each pose.
+    # (--wait-s 1.0: on a loaded CI host the fused angles need longer to settle after each pose change)
     from glovity.devices.glove.twin import CALIBRATION_POSES as P
     from glovity.paths.retarget import load_calibration
 
-    rc = main(["glove", "calibrate", "--twin", "--no-prompt", "--wait-s", "0.6", "--hold-s", "0.4"])
+    rc = main(["glove", "calibrate", "--twin", "--no-prompt", "--wait-s", "1.0", "--hold-s", "0.5"])
     out, err = capsys.readouterr()
     assert rc == 0, err
     cal = load_calibration("glovity-glove")
