@@ -123,6 +123,16 @@ def test_safety_episodes_one_event_each_with_its_fault_to_safe_time(episodes):
     assert snap["fault_to_safe_ms_max"] == pytest.approx(max(1000 * (a + b) for a, b, _ in episodes), abs=1e-3)
 
 
+def test_a_device_that_fails_during_an_episode_is_named_in_it():
+    """Regression (fault test at load 5-11): the hand path, already safe for a stale glove, was not on record
+    as safe for the RH56 that failed meanwhile; one episode, every device it was safe for."""
+    s = PathSafety(POLICIES["hand"])
+    ev = s.enter([("glove", "glove stale")], 1.0, 1.01)
+    assert s.enter([("glove", "glove stale"), ("rh56", "RH56 lost")], 1.05, 1.05) is None
+    assert ev["devices"] == ["glove", "rh56"] and "RH56 lost" in ev["reason"]
+    assert ev["t_safe_s"] == 1.01 and s.snapshot()["episodes"] == 1
+
+
 def test_a_failed_safe_action_is_counted_and_named_never_marked_done():
     s = PathSafety(POLICIES["haptics"])
     ev = s.enter([("glove", "stale")], 1.0, 1.01)

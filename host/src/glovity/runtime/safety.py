@@ -125,9 +125,16 @@ class PathSafety:
         return self._event if self.safe else None
 
     def enter(self, reasons: list[tuple[str, str]], t_fault_s: float, t_now_s: float | None = None) -> dict | None:
-        """Begin an episode (returns its event) unless one is on (returns None)."""
+        """Begin an episode (returns its event) unless one is on (returns None; a device that becomes a reason
+        during it is added to its `devices` and `reason`: the record names every device the path was safe for)."""
         with self._lock:
             if self.safe:
+                ev = self._event
+                if ev is not None:
+                    new = [(d, m) for d, m in reasons if d not in ev["devices"]]
+                    if new:
+                        ev["devices"] = sorted(set(ev["devices"]) | {d for d, _ in new})
+                        ev["reason"] = "; ".join([ev["reason"], *(m for _, m in new)])
                 return None
             t = now() if t_now_s is None else t_now_s
             self.safe = True
