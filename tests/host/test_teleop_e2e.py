@@ -76,10 +76,11 @@ def test_pinch_closes_the_hand_then_pressing_the_page_moves_the_servos_as_mapped
 
             def enough() -> bool:
                 # what the checks below compare: free-air and pressed samples while the wrench path commands
-                # (a loaded machine puts it in its safe state now and then: wait for the samples, not a count
-                # of all the pressed ones)
+                # (a loaded machine puts it in its safe state now and then: wait for those too, besides 20
+                # pressed samples of any kind, a press well under way)
                 free = [s for s in samples if s["phase"] == "reach" and s["servo_cmd"] is not None]
-                return len(free) >= 3 and len([s for s in pressed() if s["servo_cmd"] is not None]) >= 10
+                usable = [s for s in pressed() if s["servo_cmd"] is not None]
+                return len(free) >= 3 and len(pressed()) >= 20 and len(usable) >= 10
 
             try:
                 assert wait_for(enough, 60.0), [(s["phase"], round(s["index_pad_n"], 1)) for s in samples]

@@ -178,6 +178,7 @@ class Operator:
         self.reclutches = 0
         self._follow: collections.deque = collections.deque()  # (t, wrist, seen fingertip) over FOLLOW_WINDOW_S
         self._reclutch_t: float | None = None  # the clutch was opened to re-engage the arm, at this time
+        self._clutched_t: float | None = None  # the clutch closed at this time (judging waits FOLLOW_GRACE_S)
         self._plan = {"page-flip": self._page_flip, "handover": self._handover, "pinch": self._pinch}[config.task]
 
     # -- perception ---------------------------------------------------------------------------
@@ -277,10 +278,16 @@ class Operator:
             self.clutch = True
             self._sp = self.see(self._tip, biased=False)  # on from where the fingertip is, as at the start
             self._follow.clear()
+            self._clutched_t = t
             self.log.append((round(t - (self._t0 or t), 3), f"{self.phase}: clutch again"))
             return False
         if not self.clutch or self.phase in ("wait", "clutch", "done") or self.reclutches >= RECLUTCH_MAX:
             self._follow.clear()
+            self._clutched_t = None
+            return False
+        if self._clutched_t is None:
+            self._clutched_t = t
+        if t - self._clutched_t < FOLLOW_GRACE_S:
             return False
         self._follow.append((t, self.wrist_p.copy(), self.see(self._tip, biased=False)))
         while self._follow and t - self._follow[0][0] > FOLLOW_WINDOW_S:
@@ -621,11 +628,13 @@ SLIDE_MAX_M = 0.08
 HUMP_SEEN_M = 0.05  # the page seen standing this high: enough to sweep over
 # Re-engaging an arm that stopped following (the host holds it after a stale input): the wrist moved this
 # much within the window while the seen fingertip stood still; the clutch open this long; this often a run.
-FOLLOW_WINDOW_S = 0.5
-FOLLOW_HAND_MOVED_M = 0.03
+# Judged only FOLLOW_GRACE_S after the clutch closed (the host takes a moment to engage the arm).
+FOLLOW_WINDOW_S = 0.8
+FOLLOW_HAND_MOVED_M = 0.04
 FOLLOW_TIP_STILL_M = 0.003
+FOLLOW_GRACE_S = 1.0
 RECLUTCH_OPEN_S = 0.25
-RECLUTCH_MAX = 4
+RECLUTCH_MAX = 6
 PAGE_FLIP_ATTEMPTS = 2  # a person who sees the page still lying there tries once more
 SWEEP_CLEARANCE_M = 0.0015  # the pad this far above the page while it sweeps the hump over the spine
 GRASP_ABOVE_TOY_M = 0.14  # palm centre above the toy's centre when the fingers close around its top (fingers 0.12 m)
