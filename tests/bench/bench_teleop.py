@@ -89,6 +89,12 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--duration-s", type=float, default=60.0)
     ap.add_argument("--config", default=None, help="rig config (default: the packaged configs/sim.toml)")
+    ap.add_argument(
+        "--twin-priority", choices=("realtime", "high", "normal"), default=None, help="override [twin] priority"
+    )
+    ap.add_argument(
+        "--host-priority", choices=("realtime", "high", "normal"), default=None, help="override [rig] priority"
+    )
     ap.add_argument("--view", choices=("none", "tui", "plain"), default="none", help="attach the dashboard / log")
     args = ap.parse_args()
     term = _Terminal() if args.view != "none" else None
@@ -100,6 +106,10 @@ def main() -> int:
     cfg = load_rig_config(args.config or default_config_path())
     if cfg.twin is not None and cfg.twin.kind == "world":
         cfg.twin = dataclasses.replace(cfg.twin, operator_start="manual")
+        if args.twin_priority is not None:
+            cfg.twin = dataclasses.replace(cfg.twin, priority=args.twin_priority)
+    if args.host_priority is not None:
+        cfg.rig = dataclasses.replace(cfg.rig, priority=args.host_priority)
     glove_hz = float(cfg.twin.glove_loop_hz) if cfg.twin is not None else 100.0
     load0 = os.getloadavg()[0]
     rt = Runtime(cfg).start()
@@ -124,6 +134,7 @@ def main() -> int:
                 p.meter.clear()
         out0 = {n: p["outputs"] for n, p in rt.status()["paths"].items()}
         in0 = {n: p["inputs"] for n, p in rt.status()["paths"].items()}
+        bus0 = dict(rt.hand_path.bus.stats) if rt.hand_path else {}
         ur_pid = ur_servo_pid(rt)
         ur0 = proc_cpu_s(ur_pid) if ur_pid else None
         cpu0, t0 = time.process_time(), time.monotonic()
@@ -139,6 +150,7 @@ def main() -> int:
         cpu1, t1 = time.process_time(), time.monotonic()
         ur1 = proc_cpu_s(ur_pid) if ur_pid else None
         st = rt.status()
+        bus1 = dict(rt.hand_path.bus.stats) if rt.hand_path else {}
         lat = {
             "hand": rt.hand_path.hand.meter.latencies_s() if rt.hand_path else None,
             "haptics": rt.hand_path.haptics.meter.latencies_s() if rt.hand_path else None,
@@ -171,6 +183,12 @@ def main() -> int:
             rep.figure(f"{name}: p99 arrival -> command bytes", p99, "ms")
         rep.figure(f"{name}: p50 arrival -> command bytes", p50, "ms")
         rep.figure(f"{name}: safe episodes", p["episodes"])
+    if bus1:
+        # where the hand path's commands go: one ANGLE_SET per glove frame unless the bus is busy (a frame
+        # that comes during a transaction waits for it; a second one replaces it) or the hand did not answer
+        d = {k: int(bus1.get(k, 0)) - int(bus0.get(k, 0)) for k in ("commands_during_transaction", "RH56Timeout")}
+        rep.figure("hand: frames that came while the RH56 bus was busy", d["commands_during_transaction"] / wall, "Hz")
+        rep.figure("hand: RH56 transactions without a reply in time", d["RH56Timeout"], "")
     host_pct = 100.0 * (cpu1 - cpu0) / wall
     what = {"none": "", "tui": ", the dashboard at 4 Hz included", "plain": ", the plain log included"}[args.view]
     rep.check(f"host process CPU (all its threads{what})", host_pct, "<", 30.0, "% of one core")
@@ -184,6 +202,8 @@ def main() -> int:
         rep.figure("host incl. the UR servo process", host_pct + ur_pct, "% of one core")
     phys = (st.get("twin") or {}).get("physics") or {}
     rep.figure("twin world real-time factor", phys.get("real_time_factor"))
+    rep.figure(f"twin process priority: {(rt.twin_info or {}).get('priority')}", None)
+    rep.figure(f"host process priority: {st.get('priority')}", None)
     res = (st.get("task") or {}).get("results") or []
     rep.figure("page flip (scripted operator)", None if not res else float(bool(res[-1].get("success"))))
     rep.figure("left safe (every device read back)", float(rep_stop.left_safe))

@@ -23,6 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from glovity.errors import ConfigError
+from glovity.priority import PRIORITIES, set_priority
 from glovity.world.channels import RequestServer, TrackerPublisher, make_channel_dir
 from glovity.world.devices import MujocoArmBackend, world_ft300_twin, world_rh56_twin
 from glovity.world.model import TASKS, WorldConfig
@@ -71,8 +72,16 @@ class WorldTwinConfig:
     camera_fps: float = 30.0
     camera_width: int = 640
     camera_height: int = 480
+    # The twins stand for devices with their own processors: on a machine that other jobs load, the twin
+    # process asks for CPU priority so its streams keep their device rates ("realtime": SCHED_RR, else
+    # "high": nice -10; "normal": as started). Measured at load 7-10 on 2 cores (other jobs): 20-50 stale
+    # episodes per path in 30 s at normal, 1-3 with SCHED_RR. Needs CAP_SYS_NICE or the rlimits; without
+    # them the twin runs as it can and says so in its start-up line ("priority").
+    priority: str = "normal"
 
     def validate(self) -> None:
+        if self.priority not in PRIORITIES:
+            raise ConfigError(f"priority: must be one of {', '.join(PRIORITIES)}, got {self.priority!r}")
         if self.task not in TASKS:
             raise ConfigError(f"task: must be one of {', '.join(TASKS)}, got {self.task!r}")
         try:
@@ -735,6 +744,9 @@ def serve_world(
     # switch interval (CPython's default is 5 ms) keeps a twin that has a frame due from waiting behind
     # the busy ones (measured: the FT300 twin's 100 Hz stream went stale for > 50 ms with 5 ms).
     sys.setswitchinterval(0.001)
+    # before any thread starts: every thread inherits it
+    priority = set_priority(config.priority, "world twin")
+    priority.pop("before")
     host = WorldTwinHost(config)
     done = threading.Event()
 
@@ -747,7 +759,7 @@ def serve_world(
     stdin_ok = inp is not None and not getattr(inp, "closed", True) and _is_pipe(inp)
     try:
         host.start()
-        out.write(json.dumps(host.info()) + "\n")
+        out.write(json.dumps({**host.info(), "priority": priority}) + "\n")
         out.flush()
         t_end = None if duration_s is None else time.monotonic() + duration_s
         next_status = time.monotonic() + status_period_s
