@@ -242,7 +242,8 @@ def test_forearm_garbage_between_replies_is_dropped_and_counted_and_garbled_repl
     rig.fat.garble_replies(2)  # the next replies arrive as noise
     assert wait_for(lambda: rig.fa.health.snapshot().stale_events >= 1, 2.0)
     assert rig.fa_path in rig.fa.health.snapshot().last_problem
-    assert wait_for(lambda: any("forearm" in e["devices"] for e in rig.path.safe_events), 1.0)
+    ok = wait_for(lambda: any("forearm" in e["devices"] for e in rig.path.safe_events), 1.0)
+    assert ok, (list(rig.path.safe_events), rig.fa.health.snapshot(), rig.path.stats())
     assert wait_for(lambda: rig.fa.health.state is LinkState.OK, 3.0)
     assert wait_for(rig.at_target)
     assert rig.fat.garbled_replies == 2

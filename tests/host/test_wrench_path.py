@@ -304,3 +304,29 @@ def test_run_config_file_splits_mapping_forearm_and_path_sections_and_errors_nam
         load_run_config(str(bad))
     with pytest.raises(ConfigError, match=r"forearm\.baud"):
         from_mapping(ForearmConfig, {"baud": 250000}, "forearm")
+
+
+def test_frames_that_piled_up_behind_a_slow_cycle_are_marked_and_only_the_newest_is_commanded(rig):
+    # Regression: one slow forearm status read on the FT reader thread left several FT frames in the next
+    # read; commanding each in turn (with its status read) delayed the newest by whole cycles, and make demo
+    # showed the wrench path 69 times at neutral in 30 s with a p99 of 500 ms.
+    seen, stalled = [], threading.Event()
+
+    def slow_once(sample):
+        seen.append(sample)
+        if len(seen) == 20 and not stalled.is_set():
+            stalled.set()
+            time.sleep(0.035)  # the reader is busy: 3-4 frames wait in the port (stale only after 50 ms)
+
+    rig.path.start()
+    rig.ft.add_listener(slow_once)
+    deadline = time.monotonic() + 5.0
+    while time.monotonic() < deadline and not any(s.superseded for s in seen):
+        time.sleep(0.01)
+    rig.ft.remove_listener(slow_once)
+    piled = [s for s in seen if s.superseded]
+    assert piled, "no frames piled up behind the slow listener"
+    for s in piled:  # each superseded frame has a newer one from the same read, which is not superseded
+        newer = [n for n in seen if n.seq > s.seq and n.t_s == s.t_s]
+        assert newer and not newer[-1].superseded
+    assert 1 <= rig.path.superseded <= len(piled) + 5  # counted, not commanded (a few more may pile later)

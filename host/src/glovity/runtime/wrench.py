@@ -99,6 +99,7 @@ class WrenchPath:
         self.errors = 0
         self.saturated = 0
         self.missed_frames = 0
+        self.superseded = 0  # valid frames not commanded: a newer one came in the same read
         self.neutral_failures = 0
         self.last_neutral_error: str = ""
         self._last_seq: int | None = None
@@ -183,8 +184,13 @@ class WrenchPath:
         ast, am = _state(self.forearm)
         return safe_reasons(now, self._last_sample_t, self.config.stale_after_s, fs, fm, ast, am)
 
-    def process(self, wrench_raw, t_arrival_s: float) -> np.ndarray | None:
-        """One cycle for a valid sample; returns the commanded angles (None if the path is faulted or safe)."""
+    def process(self, wrench_raw, t_arrival_s: float, superseded: bool = False) -> np.ndarray | None:
+        """One cycle for a valid sample; returns the commanded angles (None if the path is faulted or safe).
+
+        A superseded sample (a newer one came in the same read, after this thread was busy) counts as fresh
+        input and goes through the safety checks, but is not commanded: commanding it would delay the newer
+        one by a whole cycle and its status read, which is how one slow forearm reply used to snowball into
+        a backlog, a stale stream and the servos at neutral (make demo: 69 safe episodes in 30 s)."""
         self.meter.note_input(t_arrival_s)
         with self._lock:
             if self.fault is not None or not self._running:
@@ -199,6 +205,10 @@ class WrenchPath:
                     self.meter.note_skipped()
                     return None
                 self._leave_safe(t_arrival_s)
+            if superseded:
+                self.superseded += 1
+                self.meter.note_skipped()
+                return None
             raw = np.asarray(wrench_raw, dtype=float).reshape(6)
             comp, w, target = self.pipeline.step(raw, t_arrival_s, self._gravity_fn())
             try:
@@ -238,7 +248,7 @@ class WrenchPath:
         if getattr(sample, "saturated", False):
             self.saturated += 1  # still used: the mapping clamps, and full scale is the truth we have
         try:
-            self.process(sample.wrench, sample.t_s)
+            self.process(sample.wrench, sample.t_s, superseded=getattr(sample, "superseded", False))
         except Exception as exc:  # never let the FT reader thread die with the servos pressing
             self.errors += 1
             self.meter.note_error()
@@ -260,6 +270,7 @@ class WrenchPath:
     # -- safe state -----------------------------------------------------------------
     def _enter_safe(self, reasons: list[tuple[str, str]], now: float) -> None:
         if self.safe:
+            self.safety.enter(reasons, now, now)  # a device that becomes a reason meanwhile joins the record
             return
         devices = sorted({d for d, _ in reasons})
         # When the fault began: for the FT stream, right after its last valid frame (a conservative
@@ -407,6 +418,7 @@ class WrenchPath:
             "errors": self.errors,
             "saturated": self.saturated,
             "missed_frames": self.missed_frames,
+            "superseded": self.superseded,
             "fault": None if self.fault is None else str(self.fault),
             "ft_health": health(self.ft),
             "forearm_health": health(self.forearm),
@@ -426,6 +438,7 @@ class WrenchPath:
             "fault": st["fault"],
             "neutral_failures": self.neutral_failures,
             "missed_frames": self.missed_frames,
+            "superseded": self.superseded,
             "saturated": self.saturated,
             "late_cycles": self.late_cycles,
         }

@@ -93,6 +93,8 @@ class WrenchSample:
     t_s: float  # time.monotonic() when the frame's last byte was parsed
     seq: int  # count of valid frames since connect
     saturated: bool = False  # some axis at or beyond the rated range
+    # a newer valid frame came in the same read: a controller can skip this one (a recorder keeps it)
+    superseded: bool = False
 
 
 class FT300:
@@ -453,8 +455,9 @@ class FT300:
         if chunk:
             with self._stats_lock:
                 frames = self._parser.feed(chunk)
-            for frame in frames:
-                self._publish(frame, now)
+            last = len(frames) - 1
+            for i, frame in enumerate(frames):
+                self._publish(frame, now, superseded=i < last)
         silent_s = now - self._last_valid_s
         if silent_s > cfg.stale_after_s and self.health.state is LinkState.OK:
             self.health.stale(self._stale_message(silent_s))
@@ -531,14 +534,14 @@ class FT300:
             self._last_reconnect_error = why
             log.warning("%s", why)
 
-    def _publish(self, frame: codec.StreamFrame, now: float) -> None:
+    def _publish(self, frame: codec.StreamFrame, now: float, superseded: bool = False) -> None:
         cfg = self.config
         w = np.array(frame.wrench, dtype=float)
         sat = bool(np.any(np.abs(w[:3]) >= cfg.saturation_force_n) or np.any(np.abs(w[3:]) >= cfg.saturation_torque_nm))
         if sat:
             self._saturated += 1
         self._seq += 1
-        sample = WrenchSample(w, now, self._seq, sat)
+        sample = WrenchSample(w, now, self._seq, sat, superseded)
         self._last_valid_s = now
         with self._stats_lock:
             self._times.append(now)
