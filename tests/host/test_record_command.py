@@ -126,7 +126,9 @@ def test_glovity_record_saves_an_episode_of_the_twin_that_reads_back_exactly_and
     # the tracker stream: every pose after our client connected is one the twin published, unchanged, in
     # its order, stamped on arrival on the one monotonic clock (after the twin's own stamp)
     tr = nat["tracker"]
-    published = {(p, q): t for p, q, t in seen}
+    published: dict = {}  # a pose held still is published several times: every time it was seen
+    for p, q, t in seen:
+        published.setdefault((p, q), []).append(t)
     rows = [
         (tuple(tr.values["position_m"][i]), tuple(tr.values["quat_wxyz"][i]), tr.t_s[i])
         for i in range(tr.n)
@@ -136,7 +138,8 @@ def test_glovity_record_saves_an_episode_of_the_twin_that_reads_back_exactly_and
     matched = [(p, q, t) for p, q, t in rows if (p, q) in published]
     assert len(matched) >= 0.95 * len(rows), (len(matched), len(rows))
     for p, q, t in matched:
-        assert abs(t - published[(p, q)]) < 0.5  # both stamped on arrival here, from the same line
+        # both stamped on arrival here, from the same line (regression: a held pose matched only its last copy)
+        assert min(abs(t - tp) for tp in published[(p, q)]) < 0.5
     assert np.all(tr.values["valid"][: tr.n])
 
     # the table is the native streams resampled on the fixed grid (the library's own rule)
