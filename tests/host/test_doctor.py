@@ -246,9 +246,26 @@ def test_an_arm_in_protective_stop_names_the_unlock(ur, no_usb):
     arm = next(c for c in report.checks if c.role == "arm")
     assert not arm.ok and "protective stop" in arm.detail
     assert arm.fix == f"clear the cause, then `glovity arm unlock --host {ur.address}`"
-    report = run_doctor(DoctorOptions(arm_host="127.0.0.254"))
+    # an address with nothing on it (regression: the fixed 127.0.0.254 was, once in 253 runs, the twin's own
+    # randomly chosen address, in protective stop)
+    silent = _silent_loopback(exclude=ur.address)
+    report = run_doctor(DoctorOptions(arm_host=silent))
     arm = next(c for c in report.checks if c.role == "arm")
-    assert not arm.ok and "no dashboard server at 127.0.0.254:29999" in arm.detail
+    assert not arm.ok and f"no dashboard server at {silent}:29999" in arm.detail
+
+
+def _silent_loopback(exclude: str) -> str:
+    import socket
+
+    for i in range(254, 1, -1):
+        host = f"127.0.0.{i}"
+        if host == exclude:
+            continue
+        with socket.socket() as s:
+            s.settimeout(0.2)
+            if s.connect_ex((host, 29999)) != 0:
+                return host
+    raise AssertionError("every 127.0.0.x answers on 29999")
 
 
 def test_ports_probe_says_what_answers_on_each_twin(twins, no_usb, capsys):
