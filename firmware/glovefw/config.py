@@ -521,8 +521,8 @@ class Config:
             try:
                 c, i = _walk(self.data, key)
                 self._set_checked(data, key, c[i])
-            except Exception:
-                pass
+            except ConfigError:
+                pass  # a kept key that DEFAULTS refuses is dropped (documented); any other error is a bug: raised
         self.data = data
         self.from_file = False
 

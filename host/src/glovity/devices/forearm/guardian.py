@@ -200,8 +200,11 @@ class _Run:
             path.parent.mkdir(parents=True, exist_ok=True)
             with open(path, "a") as fh:
                 fh.write(json.dumps(row) + "\n")
-        except OSError:
-            pass
+        except OSError as exc:  # the event itself is on stderr above; say that its record is missing
+            try:
+                print(f"glovity forearm guardian: could not write {log_path()}: {exc}", file=sys.stderr, flush=True)
+            except OSError:
+                pass
 
     def port_handler(self):
         import dynamixel_sdk as sdk
