@@ -168,6 +168,66 @@ def place_writer(rec, split) -> None:
         pass
 
 
+class Probe:
+    """What the recorder does in the control paths' process, per phase: gc collections (generation, pause) and the
+    recorder writer thread's wakes (wall time and its own CPU time, i.e. about how long it holds the GIL)."""
+
+    def __init__(self, phase: dict):
+        import gc
+
+        self.phase = phase
+        self.gc: dict[str, list[tuple[int, float]]] = {}
+        self.wakes: dict[str, list[tuple[float, float]]] = {}
+        self._t0 = 0.0
+        self._gc = gc
+
+        def cb(what, info):
+            if what == "start":
+                self._t0 = time.perf_counter()
+            else:
+                self.gc.setdefault(phase["name"], []).append((info["generation"], time.perf_counter() - self._t0))
+
+        self._cb = cb
+        gc.callbacks.append(cb)
+
+    def wrap_writer(self, rec) -> None:
+        drain = rec._drain
+
+        def timed(ep):
+            w0, c0 = time.perf_counter(), time.thread_time()
+            try:
+                return drain(ep)
+            finally:
+                self.wakes.setdefault(self.phase["name"], []).append(
+                    (time.perf_counter() - w0, time.thread_time() - c0)
+                )
+
+        rec._drain = timed
+
+    def close(self) -> None:
+        if self._cb in self._gc.callbacks:
+            self._gc.callbacks.remove(self._cb)
+
+    def summary(self, seconds: float) -> list[str]:
+        out = []
+        for ph in ("off", "on"):
+            g = self.gc.get(ph, [])
+            by = {k: [d for gen, d in g if gen == k] for k in (0, 1, 2)}
+            gtxt = "  ".join(
+                f"gen{k} {len(v) / seconds:.1f}/s max {1000 * max(v, default=0):.2f} ms" for k, v in by.items()
+            )
+            w = np.array(self.wakes.get(ph, [(0.0, 0.0)])) * 1000
+            out.append(
+                f"   {ph:>3}: gc {gtxt}; writer wakes {len(self.wakes.get(ph, [])) / seconds:.0f}/s, "
+                f"wall p99 {np.percentile(w[:, 0], 99):.3f} max {w[:, 0].max():.3f} ms, "
+                f"cpu p99 {np.percentile(w[:, 1], 99):.3f} max {w[:, 1].max():.3f} ms"
+            )
+        return out
+
+
+LOADS = {"ft", "fc", "glove", "camera"}  # what a "with" phase records; --without removes some (ablation)
+
+
 def frame_numbers(frames) -> np.ndarray:
     return np.array([int(np.frombuffer(bytes(f[0, 0:8, 0]), np.uint64)[0]) for f in frames])
 
@@ -272,25 +332,28 @@ def control_path(phase_s: float, phases: int, root: Path, camera: str = "process
         st_ft = rec.stream("ft", S.ft(100.0))
         st_fc = rec.stream("forearm_cmd", S.forearm_cmd(100.0))
         st_glove = rec.stream("glove", S.glove(100.0))
-        st_cam, ring_prod = camera_stream(rec, camera, twin_cpus)
+        st_cam, ring_prod = camera_stream(rec, camera if "camera" in LOADS else "none", twin_cpus)
         direct: list[float] = []
+        phase = {"name": "settle"}
+        probe = Probe(phase)
+        probe.wrap_writer(rec)
 
         def tap(s):  # before the path's own listener: the append is inside the arrival -> bytes window
             t0 = time.perf_counter()
             if st_ft.append(s.t_s, ft_values(s.wrench, s.wrench)):
                 direct.append(time.perf_counter() - t0)
 
-        ft.add_listener(tap)
+        if "ft" in LOADS:
+            ft.add_listener(tap)
         samples: list[tuple[float, float, str]] = []
-        phase = {"name": "settle"}
 
         def on_cycle(info):
             samples.append((info["t_s"], info["latency_s"], phase["name"]))
-            if path.last_command_deg is not None:
+            if "fc" in LOADS and path.last_command_deg is not None:
                 st_fc.append(fa.last_write_t, tuple(float(x) for x in path.last_command_deg))
 
         path.on_cycle = on_cycle
-        prod = Producer(st_cam, st_glove)
+        prod = Producer(st_cam, st_glove if "glove" in LOADS else None)
         prod.start()
         path.start()
         time.sleep(2.0)  # ramp and filter settle; not measured
@@ -313,6 +376,8 @@ def control_path(phase_s: float, phases: int, root: Path, camera: str = "process
         fa.close()
         ft.close()
     finally:
+        if "probe" in locals():
+            probe.close()
         rec.close()
         stop_twin(ft_proc)
         stop_twin(fa_proc)
@@ -341,6 +406,7 @@ def control_path(phase_s: float, phases: int, root: Path, camera: str = "process
         "pinned": bool(split),
         "direct_p99_us": float(np.percentile(np.array(direct) * 1e6, 99)) if direct else float("nan"),
         "direct_max_us": float(np.max(direct) * 1e6) if direct else float("nan"),
+        "probe": probe.summary(phases * phase_s),
     }
 
 
@@ -576,6 +642,7 @@ def report_path(c: dict, args, rep) -> bool:
     print(f"   p99  {c['p99_off_ms']:.3f} ms / {c['p99_on_ms']:.3f} ms   ratio {c['p99_on_ms'] / c['p99_off_ms']:.2f}")
     print(f"   max  {c['max_off_ms']:.3f} ms / {c['max_on_ms']:.3f} ms")
     print(f"   inside append on the control thread: p99 {c['direct_p99_us']:.1f} us, max {c['direct_max_us']:.1f} us")
+    print("\n".join(c["probe"]))
     print(
         f"   while recording: ft + forearm_cmd 100 Hz, glove 100 Hz, camera {W}x{H} at {FPS:g} fps "
         f"({c['camera_frames_stored_during_path_phases']} frames stored, "
@@ -614,13 +681,26 @@ def main(argv=None) -> int:
         action="store_true",
         help="the old image path: frames appended in this process and written by the recorder's thread",
     )
+    ap.add_argument(
+        "--without",
+        default="",
+        help="ablation: loads the 'with' phases leave out, comma-separated (ft, fc, glove, camera)",
+    )
+    ap.add_argument("--skip-loop", action="store_true", help="no in-process loop run")
+    ap.add_argument("--skip-camera-storage", action="store_true", help="no camera storage run")
     ap.add_argument("--skip-twin-camera", action="store_true", help="no run of the world twin's renderer")
     ap.add_argument("--twin-fps", default="30,15", help="the world twin camera's configured rates, comma-separated")
     args = ap.parse_args(argv)
+    gone = {x.strip() for x in args.without.split(",") if x.strip()}
+    if gone - LOADS:
+        ap.error(f"--without: unknown loads {sorted(gone - LOADS)} (known: {sorted(LOADS)})")
+    LOADS.difference_update(gone)
     root = Path(tempfile.mkdtemp(prefix="bench_record_", dir=os.environ.get("BENCH_DIR")))
     ok = True
     rep = Report("recording: control-path latency and camera storage")
     print(f"load average at the start: {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs")
+    if gone:
+        print(f"ablation: the 'with' phases record without {sorted(gone)}")
     mode = "none" if args.no_camera else ("inproc" if args.camera_in_process else "process")
     WRITER_CPUS["value"] = "apart" if args.writer_apart else ("path" if args.writer_with_path else "all")
     print(
@@ -637,50 +717,58 @@ def main(argv=None) -> int:
         if c is not None:
             ok &= report_path(c, args, rep)
 
-        lp = inproc_loop(
-            args.phase_s,
-            args.phases,
-            root,
-            camera=mode,
-            source_only=args.camera_source_only,
-            writer_apart=args.writer_apart,
-        )
-        added_l = lp["pair_p99_diff_median_ms"]
-        print(f"== control loop in process: {lp['rate_hz']:g} Hz thread, Eq. 1-2 mapper, same recorder load")
-        print(f"   cycles without / with the recorder: {lp['cycles_off']} / {lp['cycles_on']}")
-        print(f"   tick -> command p50 {lp['p50_off_ms']:.3f} ms / {lp['p50_on_ms']:.3f} ms")
-        print(
-            f"   tick -> command p99 {lp['p99_off_ms']:.3f} ms / {lp['p99_on_ms']:.3f} ms   "
-            f"ratio {lp['p99_on_ms'] / max(lp['p99_off_ms'], 1e-9):.2f}"
-        )
-        print(f"   pooled p99 difference {lp['p99_on_ms'] - lp['p99_off_ms']:+.3f} ms")
-        print(f"   p99 difference per adjacent pair of phases: {lp['pair_p99_diffs_ms']}")
-        rep.figure("500 Hz loop p99 without the recorder (pooled)", lp["p99_off_ms"], "ms")
-        rep.figure("500 Hz loop p99 with the recorder (pooled)", lp["p99_on_ms"], "ms")
-        verdict = rep.check("500 Hz loop: added p99, median over pairs", added_l, "<", TARGET_ADDED_P99_MS, "ms")
-        ok &= verdict
-        print(
-            f"   added p99, median over the pairs (the machine's load drifts less within a pair): {added_l:+.3f} ms "
-            f"(target < {TARGET_ADDED_P99_MS} ms): {'met' if verdict else 'MISSED'}"
-        )
+        if not args.skip_loop:
+            lp = inproc_loop(
+                args.phase_s,
+                args.phases,
+                root,
+                camera=mode,
+                source_only=args.camera_source_only,
+                writer_apart=args.writer_apart,
+            )
+            added_l = lp["pair_p99_diff_median_ms"]
+            print(f"== control loop in process: {lp['rate_hz']:g} Hz thread, Eq. 1-2 mapper, same recorder load")
+            print(f"   cycles without / with the recorder: {lp['cycles_off']} / {lp['cycles_on']}")
+            print(f"   tick -> command p50 {lp['p50_off_ms']:.3f} ms / {lp['p50_on_ms']:.3f} ms")
+            print(
+                f"   tick -> command p99 {lp['p99_off_ms']:.3f} ms / {lp['p99_on_ms']:.3f} ms   "
+                f"ratio {lp['p99_on_ms'] / max(lp['p99_off_ms'], 1e-9):.2f}"
+            )
+            print(f"   pooled p99 difference {lp['p99_on_ms'] - lp['p99_off_ms']:+.3f} ms")
+            print(f"   p99 difference per adjacent pair of phases: {lp['pair_p99_diffs_ms']}")
+            rep.figure("500 Hz loop p99 without the recorder (pooled)", lp["p99_off_ms"], "ms")
+            rep.figure("500 Hz loop p99 with the recorder (pooled)", lp["p99_on_ms"], "ms")
+            verdict = rep.check("500 Hz loop: added p99, median over pairs", added_l, "<", TARGET_ADDED_P99_MS, "ms")
+            ok &= verdict
+            print(
+                f"   added p99, median over the pairs (the machine's load drifts less within a pair): {added_l:+.3f} ms "
+                f"(target < {TARGET_ADDED_P99_MS} ms): {'met' if verdict else 'MISSED'}"
+            )
 
-        s = camera_storage(args.camera_s, root, "inproc" if mode == "inproc" else "process")
-        src = "synthetic ring producer -> image writer process" if s["mode"] == "process" else "in process"
-        print(f"== camera storage: {W}x{H} RGB at {FPS:g} fps for {s['seconds']:g} s ({src})")
-        print(
-            f"   produced in the window {s['appended']}  stored {s['stored']}  dropped {s['dropped']}  "
-            f"refused {s['refused']}  rate {s['rate_hz']:.2f} Hz  late intervals {s['late_intervals']}"
-            + (f"  gaps in the frame numbers {s['gaps']}" if "gaps" in s else f"  peak queue {s['peak_queue_frames']}")
-        )
-        print(f"   save {s['save_s']} s  disk {s['disk_mb']} MB (uncompressed {s['raw_mb']} MB)")
-        verdict = rep.check(
-            "camera 640x480 at 30 fps: frames dropped or refused", s["dropped"] + s["refused"], "==", 0, ""
-        )
-        if "gaps" in s:
-            verdict &= rep.check("camera: gaps in the stored frame numbers", s["gaps"], "==", 0, "")
-        verdict &= rep.check("camera: frames stored - produced in the window", s["stored"] - s["appended"], "==", 0, "")
-        ok &= verdict
-        print(f"   every frame stored (target: 0 dropped): {'met' if verdict else 'MISSED'}")
+        if not args.skip_camera_storage:
+            s = camera_storage(args.camera_s, root, "inproc" if mode == "inproc" else "process")
+            src = "synthetic ring producer -> image writer process" if s["mode"] == "process" else "in process"
+            print(f"== camera storage: {W}x{H} RGB at {FPS:g} fps for {s['seconds']:g} s ({src})")
+            print(
+                f"   produced in the window {s['appended']}  stored {s['stored']}  dropped {s['dropped']}  "
+                f"refused {s['refused']}  rate {s['rate_hz']:.2f} Hz  late intervals {s['late_intervals']}"
+                + (
+                    f"  gaps in the frame numbers {s['gaps']}"
+                    if "gaps" in s
+                    else f"  peak queue {s['peak_queue_frames']}"
+                )
+            )
+            print(f"   save {s['save_s']} s  disk {s['disk_mb']} MB (uncompressed {s['raw_mb']} MB)")
+            verdict = rep.check(
+                "camera 640x480 at 30 fps: frames dropped or refused", s["dropped"] + s["refused"], "==", 0, ""
+            )
+            if "gaps" in s:
+                verdict &= rep.check("camera: gaps in the stored frame numbers", s["gaps"], "==", 0, "")
+            verdict &= rep.check(
+                "camera: frames stored - produced in the window", s["stored"] - s["appended"], "==", 0, ""
+            )
+            ok &= verdict
+            print(f"   every frame stored (target: 0 dropped): {'met' if verdict else 'MISSED'}")
 
         for fps in [] if args.skip_twin_camera else [float(x) for x in args.twin_fps.split(",") if x.strip()]:
             t = twin_camera_storage(args.camera_s, root, fps)
