@@ -178,14 +178,17 @@ class Probe:
         self.phase = phase
         self.gc: dict[str, list[tuple[int, float]]] = {}
         self.wakes: dict[str, list[tuple[float, float]]] = {}
+        self.busy: dict[str, list[tuple[float, float]]] = {}  # activity -> (monotonic start, end): attribution
         self._t0 = 0.0
         self._gc = gc
 
         def cb(what, info):
             if what == "start":
                 self._t0 = time.perf_counter()
+                self._m0 = time.monotonic()
             else:
                 self.gc.setdefault(phase["name"], []).append((info["generation"], time.perf_counter() - self._t0))
+                self.busy.setdefault(f"gc{info['generation']}", []).append((self._m0, time.monotonic()))
 
         self._cb = cb
         gc.callbacks.append(cb)
@@ -194,15 +197,53 @@ class Probe:
         drain = rec._drain
 
         def timed(ep):
-            w0, c0 = time.perf_counter(), time.thread_time()
+            w0, c0, m0 = time.perf_counter(), time.thread_time(), time.monotonic()
             try:
                 return drain(ep)
             finally:
                 self.wakes.setdefault(self.phase["name"], []).append(
                     (time.perf_counter() - w0, time.thread_time() - c0)
                 )
+                self.busy.setdefault("writer", []).append((m0, time.monotonic()))
 
         rec._drain = timed
+        for src in getattr(rec, "_sources", {}).values():
+            self.wrap_callback(src, "on_frame", "image_index")
+
+    def wrap_callback(self, obj, attr: str, name: str) -> None:
+        fn = getattr(obj, attr)
+
+        def timed(*a):
+            m0 = time.monotonic()
+            try:
+                return fn(*a)
+            finally:
+                self.busy.setdefault(name, []).append((m0, time.monotonic()))
+
+        setattr(obj, attr, timed)
+
+    def attribute(self, windows: list[tuple[float, float, str]], threshold_s: float) -> list[str]:
+        """Of the "with" phases' windows slower than threshold_s (the p99 without), the share that overlaps each
+        activity (widened by 0.2 ms, the thread's wake-up), against the share of every "with" window: a ratio
+        well above 1 names a cause."""
+        on = [(a, b) for a, b, ph in windows if ph == "on"]
+        slow = [(a, b) for a, b in on if b - a > threshold_s]
+        out = [f"   attribution: {len(slow)} of {len(on)} 'with' windows slower than {1000 * threshold_s:.3f} ms"]
+        for name, iv in sorted(self.busy.items()):
+            iv = np.array(sorted(iv))
+            if not iv.size or not on:
+                continue
+
+            def hit(w, iv=iv):
+                k = np.searchsorted(iv[:, 0], w[1] + 2e-4)  # intervals starting before the window's end
+                return bool(k) and bool(np.any(iv[max(0, k - 64) : k, 1] >= w[0] - 2e-4))
+
+            share_all = np.mean([hit(w) for w in on])
+            share_slow = np.mean([hit(w) for w in slow]) if slow else float("nan")
+            out.append(
+                f"     {name:>12}: overlaps {100 * share_slow:5.1f} % of the slow windows, {100 * share_all:5.1f} % of all"
+            )
+        return out
 
     def close(self) -> None:
         if self._cb in self._gc.callbacks:
@@ -243,6 +284,7 @@ class Producer(threading.Thread):
         self.frames_sent = []  # t_s of every frame appended and accepted
         self.refused = 0
         self.pool = frame_pool()
+        self.busy: list[tuple[float, float]] = []  # (start, end) of each wake that appended (the probe's attribution)
 
     def run(self):
         k = 0
@@ -252,6 +294,7 @@ class Producer(threading.Thread):
         while not self.quit.is_set():
             now = time.monotonic()
             if self.on.is_set():
+                self.busy.append((now, now))
                 if self.cam is not None and now >= nxt:
                     t = time.monotonic()
                     if self.cam.append(t, self.pool[k % len(self.pool)].copy()):
@@ -265,6 +308,7 @@ class Producer(threading.Thread):
                 if self.glove is not None and now >= g_next:
                     self.glove.append(now, (1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 0.5, 1500000, 0, 0, 0, 0, 0, now))
                     g_next += 0.01
+                self.busy[-1] = (now, time.monotonic())
             else:
                 nxt = g_next = now
             wake = min(nxt if self.cam is not None else g_next, g_next) if self.glove is not None else nxt
@@ -384,6 +428,8 @@ def control_path(phase_s: float, phases: int, root: Path, camera: str = "process
         if "ring_prod" in locals() and ring_prod is not None:
             ring_prod.stop()
     lat = {p: np.array([ms * 1000 for _, ms, ph in samples if ph == p]) for p in ("off", "on")}
+    lat_off = lat["off"] / 1000
+    probe.busy["feeder"] = prod.busy
 
     def pct(a, q):
         return float(np.percentile(a, q)) if a.size else float("nan")
@@ -406,7 +452,10 @@ def control_path(phase_s: float, phases: int, root: Path, camera: str = "process
         "pinned": bool(split),
         "direct_p99_us": float(np.percentile(np.array(direct) * 1e6, 99)) if direct else float("nan"),
         "direct_max_us": float(np.max(direct) * 1e6) if direct else float("nan"),
-        "probe": probe.summary(phases * phase_s),
+        "probe": probe.summary(phases * phase_s)
+        + probe.attribute(
+            [(t, t + lat, ph) for t, lat, ph in samples], float(np.percentile(lat_off, 99)) if lat_off.size else 1.0
+        ),
     }
 
 

@@ -59,7 +59,9 @@ class RecorderConfig:
     aliases: dict[str, tuple[str, ...]] = field(default_factory=lambda: dict(PAPER_ALIASES))
     queue_samples: int = 8192  # per low-dim stream: about 16 s at 500 Hz before a sample is dropped
     queue_frames: int = 60  # per image stream: 2 s of 30 fps frames
-    writer_period_s: float = 0.02  # the writer wakes this often (and on every command)
+    # the writer wakes this often (and on every command): fewer, larger batches hold the GIL the control
+    # threads need less often (bench_record.py); a SIGKILL loses at most this much of the open episode
+    writer_period_s: float = 0.1
     end_grace_s: float = 0.05  # after save: samples stamped before the end may still arrive this long
     compressor: str = "default"  # low-dim arrays: "default" (Blosc lz4) or "disk" (Blosc zstd, bit shuffle)
     # camera frames: "none" (raw chunks, the least CPU in the control process) or "default"
@@ -532,6 +534,32 @@ class Recorder:
             ep.staging.flush()
 
     def _write_rows(self, ep: _Episode, s: Stream, items: list, lo: float, hi: float) -> None:
+        # One batch, a fixed number of numpy calls whatever its length: this thread holds the GIL the
+        # control threads need, and per-sample conversion held it for ~0.1-1 ms per wake (bench_record.py)
+        w = s.schema.width
+        n = len(items)
+        try:
+            t = np.array([it[0] for it in items], dtype=np.float64)
+            vals = np.array([it[1] for it in items], dtype=np.float64)
+            if t.shape != (n,) or vals.size != n * w:
+                raise ValueError("not one flat row per sample")
+        except (ValueError, TypeError):  # one entry per field, or a sample of the wrong shape: one by one
+            self._write_rows_each(ep, s, items, lo, hi)
+            return
+        keep = (t >= lo) & (t <= hi)
+        bad = keep & ~np.isfinite(t)
+        if bad.any():
+            s.bad += int(np.count_nonzero(bad))
+            keep &= ~bad
+        rows = np.empty((n, 1 + w), dtype=np.float64)
+        rows[:, 0] = t
+        rows[:, 1:] = vals.reshape(n, w)
+        if not keep.all():
+            rows = rows[keep]
+        if rows.shape[0]:
+            ep.staging.add_rows(s.name, rows)
+
+    def _write_rows_each(self, ep: _Episode, s: Stream, items: list, lo: float, hi: float) -> None:
         w = s.schema.width
         rows = np.empty((len(items), 1 + w), dtype=np.float64)
         k = 0
@@ -556,13 +584,17 @@ class Recorder:
 
     def _write_frames(self, ep: _Episode, s: Stream, items: list, lo: float, hi: float) -> None:
         shape = s.schema.fields[0].shape
+        written: list[float] = []  # index records of frames another process wrote: their times in one write
         for t, frame in items:
             if isinstance(frame, _Written):  # the writer process already wrote the chunk, inside the window
-                if frame.i != ep.staging.counts[s.name]:
+                if frame.i != ep.staging.counts[s.name] + len(written):
                     s.bad += 1
                     continue
-                ep.staging.add_written_frame(s.name, float(t))
+                written.append(float(t))
                 continue
+            if written:
+                ep.staging.add_written_frames(s.name, written)
+                written = []
             if not lo <= t <= hi:
                 continue
             a = np.asarray(frame)
@@ -570,6 +602,8 @@ class Recorder:
                 s.bad += 1
                 continue
             ep.staging.add_frame(s.name, float(t), a)
+        if written:
+            ep.staging.add_written_frames(s.name, written)
 
     def _w_start(self, task: str, meta: dict) -> _Episode:
         # the anchor: the wall clock read between two monotonic reads, the tightest pair of a few

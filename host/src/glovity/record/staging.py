@@ -72,7 +72,7 @@ class StagingEpisode:
         _write_group(self.path, {MANIFEST_KEY: self.manifest})
         for name, sch in self.streams.items():
             _write_group(self.path / name, {"schema": sch.as_dict(), "counters": {}})
-            self._files[name] = open(self.path / name / RAW, "ab")  # noqa: SIM115 (closed in close())
+            self._files[name] = open(self.path / name / RAW, "ab", buffering=0)  # noqa: SIM115 (closed in close())
             self.counts[name] = 0
             self.out_of_order[name] = 0
             if sch.kind == "image":
@@ -91,15 +91,22 @@ class StagingEpisode:
 
     def _note_time(self, name: str, t: np.ndarray) -> None:
         last = self.last_t.get(name, -np.inf)
-        seq = np.concatenate(([last], t))
-        self.out_of_order[name] += int(np.count_nonzero(np.diff(seq) < 0))
+        back = int(np.count_nonzero(t[1:] < t[:-1])) if t.shape[0] > 1 else 0
+        self.out_of_order[name] += back + int(t[0] < last)
         self.last_t[name] = max(last, float(t.max()))
         self.counts[name] += int(t.shape[0])
+
+    def _write(self, name: str, data: bytes) -> None:
+        # unbuffered: one write(2) per call, without the GIL; in the OS at once (survives a SIGKILL)
+        f = self._files[name]
+        view = memoryview(data)
+        while view:
+            view = view[f.write(view) :]
 
     def add_rows(self, name: str, rows: np.ndarray) -> None:
         """rows: (n, 1 + width) float64, time first."""
         self._note_time(name, rows[:, 0])
-        self._files[name].write(np.ascontiguousarray(rows, dtype="<f8").tobytes())
+        self._write(name, np.ascontiguousarray(rows, dtype="<f8").tobytes())
 
     def add_frame(self, name: str, t_s: float, frame: np.ndarray) -> None:
         arr = self._images[name]
@@ -124,23 +131,23 @@ class StagingEpisode:
             os.close(fd)
         os.replace(tmp, f"{d}/{i}.{self._chunk_tail[name]}")  # the frame first, then its time
         self._note_time(name, np.array([t_s]))
-        self._files[name].write(np.float64(t_s).astype("<f8").tobytes())
+        self._write(name, np.float64(t_s).astype("<f8").tobytes())
 
     def frame_dir(self, name: str) -> Path:
         """The image stream's chunk directory (an image writer process writes `<i>.0.0.0` files into it)."""
         return self.path / name / self.streams[name].fields[0].name
 
-    def add_written_frame(self, name: str, t_s: float) -> None:
-        """Frame number counts[name], whose chunk file another process wrote: record its time."""
+    def add_written_frames(self, name: str, t_s: list[float]) -> None:
+        """Frames counts[name], counts[name] + 1, ..., whose chunk files another process wrote: record their times."""
         arr = self._images[name]
-        if self.counts[name] >= arr.shape[0]:
+        while self.counts[name] + len(t_s) > arr.shape[0]:
             arr.resize(2 * arr.shape[0], *arr.shape[1:])
-        self._note_time(name, np.array([t_s]))
-        self._files[name].write(np.float64(t_s).astype("<f8").tobytes())
+        t = np.array(t_s, dtype="<f8")
+        self._note_time(name, t)
+        self._write(name, t.tobytes())
 
     def flush(self) -> None:
-        for f in self._files.values():
-            f.flush()  # into the OS: survives the process being killed
+        """Nothing to do: every append is already in the OS (unbuffered files)."""
 
     def close(self) -> None:
         for f in self._files.values():
