@@ -179,6 +179,7 @@ class Probe:
         self.gc: dict[str, list[tuple[int, float]]] = {}
         self.wakes: dict[str, list[tuple[float, float]]] = {}
         self.busy: dict[str, list[tuple[float, float]]] = {}  # activity -> (monotonic start, end): attribution
+        self.notes: list[str] = []
         self._t0 = 0.0
         self._gc = gc
 
@@ -382,6 +383,24 @@ def control_path(phase_s: float, phases: int, root: Path, camera: str = "process
         probe = Probe(phase)
         probe.wrap_writer(rec)
 
+        # the FT thread's own CPU time from its first listener to the sync write's return: a window's wall time
+        # minus it is time off the CPU (waiting for the GIL or preempted), the rest is work it did
+        cpu = {"c0": 0.0, "c1": 0.0}
+
+        def stamp(s):
+            cpu["c0"] = time.thread_time()
+
+        set_angles = fa.set_angles_deg
+
+        def set_angles_timed(*a, **k):
+            try:
+                return set_angles(*a, **k)
+            finally:
+                cpu["c1"] = time.thread_time()
+
+        fa.set_angles_deg = set_angles_timed
+        ft.add_listener(stamp)
+
         def tap(s):  # before the path's own listener: the append is inside the arrival -> bytes window
             t0 = time.perf_counter()
             if st_ft.append(s.t_s, ft_values(s.wrench, s.wrench)):
@@ -390,9 +409,11 @@ def control_path(phase_s: float, phases: int, root: Path, camera: str = "process
         if "ft" in LOADS:
             ft.add_listener(tap)
         samples: list[tuple[float, float, str]] = []
+        window_cpu: list[float] = []
 
         def on_cycle(info):
             samples.append((info["t_s"], info["latency_s"], phase["name"]))
+            window_cpu.append(cpu["c1"] - cpu["c0"])
             if "fc" in LOADS and path.last_command_deg is not None:
                 st_fc.append(fa.last_write_t, tuple(float(x) for x in path.last_command_deg))
 
@@ -429,6 +450,15 @@ def control_path(phase_s: float, phases: int, root: Path, camera: str = "process
             ring_prod.stop()
     lat = {p: np.array([ms * 1000 for _, ms, ph in samples if ph == p]) for p in ("off", "on")}
     lat_off = lat["off"] / 1000
+    for ph in ("off", "on"):
+        wc = np.array([c for c, (_, _, p) in zip(window_cpu, samples) if p == ph]) * 1000
+        if wc.size:
+            off_cpu = lat[ph] - wc
+            probe.notes.append(
+                f"   {ph:>3}: window on the FT thread's CPU p50 {np.percentile(wc, 50):.3f} p99 {np.percentile(wc, 99):.3f} "
+                f"ms; off the CPU (GIL wait, preempted) p50 {np.percentile(off_cpu, 50):.3f} "
+                f"p99 {np.percentile(off_cpu, 99):.3f} ms"
+            )
     probe.busy["feeder"] = prod.busy
 
     def pct(a, q):
@@ -453,6 +483,7 @@ def control_path(phase_s: float, phases: int, root: Path, camera: str = "process
         "direct_p99_us": float(np.percentile(np.array(direct) * 1e6, 99)) if direct else float("nan"),
         "direct_max_us": float(np.max(direct) * 1e6) if direct else float("nan"),
         "probe": probe.summary(phases * phase_s)
+        + probe.notes
         + probe.attribute(
             [(t, t + lat, ph) for t, lat, ph in samples], float(np.percentile(lat_off, 99)) if lat_off.size else 1.0
         ),

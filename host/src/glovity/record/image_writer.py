@@ -16,7 +16,7 @@ stdin (JSON lines): {"start": DIR, "t0": T} writes frames stamped >= T as chunks
 its scene was taken, and arrives a render later) until one stamped after T_END arrives or no frame
 has come for S seconds (a stalled source), then replies; {"quit": true}. End of stdin (the recorder is gone, even by SIGKILL) ends it too.
 stdout (JSON lines): {"ready": {"width", "height", "fps"}} once; {"i": i, "t": t_s, "seq": seq} per
-frame written; {"dropped": n} for frames the source numbered but this process never got, while
+frame written (sent in batches, every INDEX_BATCH_S, and before any other message); {"dropped": n} for frames the source numbered but this process never got, while
 recording; {"stopped": n_written}; {"error": "..."} (then exit 1).
 
 `ImageWriterProcess` is the recorder's handle on it.
@@ -49,6 +49,7 @@ log = logging.getLogger(__name__)
 _DIRECT = {"ok": hasattr(os, "O_DIRECT") and os.environ.get("GLOVITY_IMAGE_DIRECT", "1") != "0"}
 _BLOCK = 4096
 IMAGE_WRITER_NICE = int(os.environ.get("GLOVITY_IMAGE_WRITER_NICE", "10"))
+INDEX_BATCH_S = 0.1  # index records are sent this often (a crash loses at most these frames' times)
 BACKLOG = 3  # frames kept for a start command that arrives after frames stamped after its t0
 
 
@@ -97,9 +98,28 @@ def _child(spec: dict) -> int:
 
     out = sys.stdout
 
+    # Index records go out in batches (one write every INDEX_BATCH_S): each write wakes the recorder's reader
+    # thread, which then takes the GIL from the control threads; 30 wakes a second became 10. Any other
+    # message sends the batch first, so the order is kept and every record precedes "stopped".
+    pending: list[str] = []
+    first = [0.0]
+
+    def send() -> None:
+        if pending:
+            out.write("".join(pending))
+            out.flush()
+            pending.clear()
+
     def say(msg: dict) -> None:
-        out.write(json.dumps(msg) + "\n")
-        out.flush()
+        pending.append(json.dumps(msg) + "\n")
+        if "i" not in msg:
+            send()
+        elif len(pending) == 1:
+            first[0] = time.monotonic()
+
+    def send_due() -> None:
+        if pending and time.monotonic() - first[0] >= INDEX_BATCH_S:
+            send()
 
     # Below the control paths' threads: a frame waits in the ring (a second) or the backlog, a control
     # command cannot; the scheduler lets them preempt this process when they wake
@@ -107,6 +127,12 @@ def _child(spec: dict) -> int:
         os.nice(int(spec.get("nice", IMAGE_WRITER_NICE)))
     except (OSError, ValueError):
         pass
+    policy = os.environ.get("GLOVITY_IMAGE_WRITER_POLICY", "normal")
+    if policy in ("idle", "batch") and hasattr(os, "sched_setscheduler"):
+        try:
+            os.sched_setscheduler(0, os.SCHED_IDLE if policy == "idle" else os.SCHED_BATCH, os.sched_param(0))
+        except OSError:
+            pass
     cam = camera_from_spec(spec["camera"])
     codec = compressor(spec.get("compressor", "none"))
     try:
@@ -146,6 +172,7 @@ def _child(spec: dict) -> int:
         _write_chunk(st["dir"], st["i"], np.ascontiguousarray(f.rgb), codec)
         say({"i": st["i"], "t": f.t_s, "seq": f.seq})
         st["i"] += 1
+        send_due()
 
     last_seq = None
     k = 0
@@ -168,6 +195,7 @@ def _child(spec: dict) -> int:
                             st["deadline"] = time.monotonic() + st["wait_s"]
             except queue.Empty:
                 pass
+            send_due()
             if st["dir"] is not None and st["t_end"] is not None and time.monotonic() > st["deadline"]:
                 say({"stopped": st["i"]})
                 st["dir"] = None
@@ -189,6 +217,10 @@ def _child(spec: dict) -> int:
             backlog.append((f, gap))
             handle(f, gap)
     finally:
+        try:
+            send()
+        except (OSError, ValueError):  # the recorder is gone
+            pass
         cam.close()
 
 
