@@ -292,11 +292,18 @@ class Producer(threading.Thread):
         nxt = time.monotonic()
         period = 1.0 / FPS
         g_next = nxt
+        # The glove-like stream wakes at 100 Hz in both phases, as a glove reader thread does whether or not
+        # it is recorded (it used to poll every 0.5 ms between episodes: the phases without the recorder were
+        # the busier ones, 2000 wakes a second against 100); it appends only while `on`.
         while not self.quit.is_set():
             now = time.monotonic()
-            if self.on.is_set():
+            on = self.on.is_set()
+            if on:
                 self.busy.append((now, now))
-                if self.cam is not None and now >= nxt:
+            if self.cam is not None:
+                if not on:
+                    nxt = now + period
+                elif now >= nxt:
                     t = time.monotonic()
                     if self.cam.append(t, self.pool[k % len(self.pool)].copy()):
                         self.frames_sent.append(t)
@@ -306,14 +313,16 @@ class Producer(threading.Thread):
                     nxt += period
                     if nxt < now - period:
                         nxt = now  # fell behind: no burst
-                if self.glove is not None and now >= g_next:
+            if self.glove is not None and now >= g_next:
+                if on:
                     self.glove.append(now, (1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 0.5, 1500000, 0, 0, 0, 0, 0, now))
-                    g_next += 0.01
+                g_next += 0.01
+                if g_next < now - 0.01:
+                    g_next = now + 0.01
+            if on:
                 self.busy[-1] = (now, time.monotonic())
-            else:
-                nxt = g_next = now
-            wake = min(nxt if self.cam is not None else g_next, g_next) if self.glove is not None else nxt
-            time.sleep(max(0.0005, min(0.01, wake - time.monotonic())))
+            wakes = [x for x, there in ((nxt, self.cam is not None and on), (g_next, self.glove is not None)) if there]
+            time.sleep(max(0.0005, min(0.01, min(wakes, default=now + 0.01) - time.monotonic())))
 
 
 class _Null:
