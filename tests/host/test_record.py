@@ -114,6 +114,65 @@ def test_a_full_queue_drops_and_counts_and_append_never_blocks(tmp_path):
     assert worst < 0.05  # no append waited for the writer (a GIL switch is the worst case)
 
 
+def _c_calls(fn) -> int:
+    """How many C functions (numpy, builtins, file writes) fn calls on this thread."""
+    import sys
+
+    n = [0]
+
+    def prof(frame, event, arg):
+        if event == "c_call":
+            n[0] += 1
+
+    sys.setprofile(prof)
+    try:
+        fn()
+    finally:
+        sys.setprofile(None)
+    return n[0]
+
+
+def test_the_writer_stores_a_batch_with_a_fixed_number_of_calls_whatever_its_length(tmp_path):
+    """Regression (issue 13: recording added 0.88 ms to the twin wrench path's p99): the recorder's thread
+    converted and checked every queued sample on its own (~10 numpy calls each), holding the GIL the control
+    threads need for 0.1-1 ms per wake, 50 wakes a second. A batch is converted in one go now."""
+    with make(tmp_path, end_grace_s=0.0) as rec:
+        ft = rec.stream("ft", S.ft(100.0))
+        rec.start_episode()
+        ep, t0 = rec._ep, time.monotonic()
+
+        def batch(n, k0):
+            return [(t0 + (k0 + k) * 1e-6, (float(k0 + k),) * 12) for k in range(n)]  # all before the save
+
+        b10, b1000 = batch(10, 0), batch(1000, 10)
+        small = _c_calls(lambda: rec._write_rows(ep, ft, b10, ep.t_start_s - 1.0, np.inf))
+        large = _c_calls(lambda: rec._write_rows(ep, ft, b1000, ep.t_start_s - 1.0, np.inf))
+        assert large == small < 60, (small, large)  # per batch, not per sample (it was ~10 per sample)
+        wait_until(t0 + 0.002)
+        rep = rec.save_episode()
+    nat = Dataset(tmp_path / "ds").native(0)["ft"]
+    assert rep.quality["streams"]["ft"]["samples"] == nat.n == 1010
+    np.testing.assert_array_equal(nat.t_s, [t for t, _ in b10 + b1000])
+    np.testing.assert_array_equal(nat.values["wrench"][:, 0], np.arange(1010.0))
+
+
+def test_a_batch_with_one_odd_sample_stores_the_others_and_counts_the_bad_ones(tmp_path):
+    """The batch's fallback: one entry per field is flattened, a wrong width or a non-finite time is counted bad."""
+    with make(tmp_path, end_grace_s=0.0) as rec:
+        ft = rec.stream("ft", S.ft(100.0))
+        rec.start_episode()
+        t = rec._ep.t_start_s  # the samples are stamped before the save
+        good = [(t + 1e-6, (1.0,) * 12), (t + 2e-6, ((2.0,) * 6, np.full(6, 3.0)))]
+        for batch in ([(t + 3e-6, (4.0,) * 12), (t + 4e-6, (5.0,) * 11)], [(float("inf"), (6.0,) * 12)]):
+            rec._write_rows(rec._ep, ft, batch, rec._ep.t_start_s - 1.0, np.inf)
+        rec._write_rows(rec._ep, ft, good, rec._ep.t_start_s - 1.0, np.inf)
+        rep = rec.save_episode()
+    nat = Dataset(tmp_path / "ds").native(0)["ft"]
+    assert rep.quality["streams"]["ft"]["bad"] == 2 and "bad_samples" in rep.flag_codes()
+    np.testing.assert_array_equal(nat.values["wrench_raw"][:, 0], [1.0, 2.0, 4.0])
+    np.testing.assert_array_equal(nat.values["wrench"][:, 0], [1.0, 3.0, 4.0])
+
+
 def test_appends_outside_an_episode_are_refused_and_cost_nothing(tmp_path):
     with make(tmp_path) as rec:
         st = rec.stream("ft", S.ft())

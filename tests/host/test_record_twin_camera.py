@@ -155,11 +155,21 @@ def test_the_image_writer_process_stores_every_frame_of_a_ring_and_they_read_bac
             rec.stream("camera_0", S.camera(H, W, 30.0), source={"kind": "twin", "shm": ring.name})
             writer_pid = rec._sources["camera_0"].proc.pid
             assert writer_pid != os.getpid()
+            src = rec._sources["camera_0"]
+            arrivals = []
+            on_frame = src.on_frame
+            src.on_frame = lambda *a: arrivals.append(time.perf_counter()) or on_frame(*a)
             reps = []
             for _ in range(2):
                 rec.start_episode()
                 time.sleep(0.6)
                 reps.append(rec.save_episode())
+    # Regression (issue 13): one index record a write woke the recorder's reader thread, which took the GIL
+    # from the control threads, for every frame; they come in batches (every 0.1 s, and at the stop)
+    wakes = 1 + int(np.count_nonzero(np.diff(arrivals) > 0.02))
+    # (frames stamped after the save's end, written before the writer process heard of it, are cut at finalize)
+    assert len(arrivals) >= sum(r.quality["streams"]["camera_0"]["samples"] for r in reps)
+    assert wakes <= len(arrivals) // 2, (wakes, len(arrivals))
     check_replay_buffer_contract(tmp_path / "ds" / "replay.zarr")
     ds = Dataset(tmp_path / "ds")
     for i, rep in enumerate(reps):
