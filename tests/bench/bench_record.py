@@ -419,10 +419,12 @@ def control_path(phase_s: float, phases: int, root: Path, camera: str = "process
             ft.add_listener(tap)
         samples: list[tuple[float, float, str]] = []
         window_cpu: list[float] = []
+        pair_of: list[int] = []
 
         def on_cycle(info):
             samples.append((info["t_s"], info["latency_s"], phase["name"]))
             window_cpu.append(cpu["c1"] - cpu["c0"])
+            pair_of.append(phase.get("pair", -1))
             if "fc" in LOADS and path.last_command_deg is not None:
                 st_fc.append(fa.last_write_t, tuple(float(x) for x in path.last_command_deg))
 
@@ -432,7 +434,8 @@ def control_path(phase_s: float, phases: int, root: Path, camera: str = "process
         path.start()
         time.sleep(2.0)  # ramp and filter settle; not measured
         saves = []
-        for _ in range(phases):
+        for i in range(phases):
+            phase["pair"] = i
             phase["name"] = "off"
             time.sleep(phase_s)
             rec.start_episode()
@@ -459,6 +462,14 @@ def control_path(phase_s: float, phases: int, root: Path, camera: str = "process
             ring_prod.stop()
     lat = {p: np.array([ms * 1000 for _, ms, ph in samples if ph == p]) for p in ("off", "on")}
     lat_off = lat["off"] / 1000
+    by_pair: dict[tuple[int, str], list[float]] = {}
+    for (_, ms, ph), i in zip(samples, pair_of):
+        by_pair.setdefault((i, ph), []).append(ms * 1000)
+    pair_diffs = [
+        float(np.percentile(by_pair[(i, "on")], 99) - np.percentile(by_pair[(i, "off")], 99))
+        for i in range(phases)
+        if (i, "on") in by_pair and (i, "off") in by_pair
+    ]
     for ph in ("off", "on"):
         wc = np.array([c for c, (_, _, p) in zip(window_cpu, samples) if p == ph]) * 1000
         if wc.size:
@@ -491,6 +502,8 @@ def control_path(phase_s: float, phases: int, root: Path, camera: str = "process
         "pinned": bool(split),
         "direct_p99_us": float(np.percentile(np.array(direct) * 1e6, 99)) if direct else float("nan"),
         "direct_max_us": float(np.max(direct) * 1e6) if direct else float("nan"),
+        "pair_p99_diffs_ms": [round(d, 3) for d in pair_diffs],
+        "pair_p99_diff_median_ms": float(np.median(pair_diffs)) if pair_diffs else float("nan"),
         "probe": probe.summary(phases * phase_s)
         + probe.notes
         + probe.attribute(
@@ -730,6 +743,10 @@ def report_path(c: dict, args, rep) -> bool:
     print(f"   p50  {c['p50_off_ms']:.3f} ms / {c['p50_on_ms']:.3f} ms")
     print(f"   p99  {c['p99_off_ms']:.3f} ms / {c['p99_on_ms']:.3f} ms   ratio {c['p99_on_ms'] / c['p99_off_ms']:.2f}")
     print(f"   max  {c['max_off_ms']:.3f} ms / {c['max_on_ms']:.3f} ms")
+    print(
+        f"   p99 difference per adjacent pair of phases: median {c['pair_p99_diff_median_ms']:+.3f} ms "
+        f"{c['pair_p99_diffs_ms']} (printed only: the verdict is on the pooled p99 above)"
+    )
     print(f"   inside append on the control thread: p99 {c['direct_p99_us']:.1f} us, max {c['direct_max_us']:.1f} us")
     print("\n".join(c["probe"]))
     print(
