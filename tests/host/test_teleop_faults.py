@@ -181,9 +181,16 @@ def _fault(rig, device, fault, babble, base, affected, others, ended) -> None:
             safe_ms[p] = ev["fault_to_safe_ms"]
             assert ev["fault_to_safe_ms"] < SAFE_WITHIN_MS, ev
     for p in others:
-        assert kept[p] > KEPT, (p, kept)
         caused = [e for e in rig.events_since(p, t0) if STATUS_NAME[device] in e["devices"]]
         assert not caused, (p, caused)
+        # A path that held during the window for a reason of its own (CI load: "tracker stale (no valid pose
+        # for 125 ms)" during the RH56 fault) says nothing about this fault: its rate is not judged then. A
+        # path that slowed without going safe is judged.
+        own = [e for e in rig.events_since(p, t0 - 0.1) if STATUS_NAME[device] not in e["devices"]]
+        cur = rig._path(p).safety.current
+        if own or (cur is not None and cur["t_safe_s"] >= t0 - 0.1):
+            continue
+        assert kept[p] > KEPT, (p, kept)
     # end the fault; the device's paths come back (the arm after a re-engage)
     babble.set()
     if fault == "garbage":
@@ -201,10 +208,18 @@ def _fault(rig, device, fault, babble, base, affected, others, ended) -> None:
         rig.engage()
     for p in affected:
         n = rig.outputs()[p]
-        assert wait_for(lambda p=p, n=n: not rig.paths()[p]["safe"] and rig.outputs()[p] > n + 5, 15.0), (
-            p,
-            rig.paths()[p]["reason"],
-        )
+        moving = lambda p=p, n=n: not rig.paths()[p]["safe"] and rig.outputs()[p] > n + 5  # noqa: E731
+        if p == "arm":
+            # A loaded host can stall the tracker stream past its 80 ms once more after the re-engage (CI:
+            # "tracker stale (no valid pose for 85 ms)"); the arm then holds again and, like an operator,
+            # the test re-engages once the stream is fresh (a few times at most).
+            for _ in range(3):
+                if wait_for(moving, 5.0):
+                    break
+                if rig.rt.arm_teleop.path.state != "engaged":
+                    wait_for(lambda: not rig.rt.arm_teleop._reasons(time.monotonic()), 10.0)
+                    rig.engage()
+        assert wait_for(moving, 15.0), (p, rig.paths()[p]["reason"])
     FIGURES.append(
         {"device": device, "fault": fault, "safe_ms": safe_ms, "others": kept, "back_s": time.monotonic() - t_back}
     )

@@ -198,9 +198,13 @@ def test_rh56_commands_become_world_finger_targets_and_faults_still_hold():
     try:
         with RH56(RH56Config(port=twin.path)) as hand:
             hand.set_angles([0, 200, 400, 600, 800, 1000])
-            wait_for(lambda: np.max(np.abs(world.hand_angles() - [0, 200, 400, 600, 800, 1000])) < 15, 5, "fingers")
+            target = np.array([0, 200, 400, 600, 800, 1000])
+            wait_for(lambda: np.max(np.abs(world.hand_angles() - target)) < 15, 5, "fingers")
+            # what the hand reports is the world's angle a moment later (CI: 15 read while the world was at
+            # 14.x): wait on the reply itself, which is what is asserted
+            wait_for(lambda: np.max(np.abs(np.array(hand.read_angles()) - target)) < 15, 5, "reported angles")
             got = hand.read_angles()
-            assert np.max(np.abs(np.array(got) - [0, 200, 400, 600, 800, 1000])) < 15
+            assert np.max(np.abs(np.array(got) - target)) < 15
             assert hand.read_forces() == (0, 0, 0, 0, 0, 0)  # nothing touches the pads
             twin.inject_error(3, 0x01)  # stall on the index
             before = world.hand_angles()[3]

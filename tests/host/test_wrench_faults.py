@@ -228,6 +228,35 @@ def test_forearm_stall_is_reported_the_path_goes_neutral_and_recovers():
         r.close()
 
 
+def test_a_silent_forearm_bus_is_read_on_the_forearm_thread_and_never_stalls_the_ft_stream():
+    # Regression (CI, issue 12): the forearm's status read ran on the FT300 reader thread; on a silent or
+    # babbling servo bus every read waited out the SDK's reply timeout there, the FT frames waited behind it,
+    # the path saw "no valid FT frame for 147 ms" before it saw the forearm, and went safe 147 ms late.
+    r = Rig(rx_timeout_floor_ms=None, bus_watchdog_ms=100, read_period_s=0.02)  # production timing
+    readers: set[str] = set()
+    real = r.fa.read_status
+
+    def spy(*a, **kw):
+        readers.add(threading.current_thread().name)
+        return real(*a, **kw)
+
+    r.fa.read_status = spy
+    try:
+        r.start()
+        assert wait_for(lambda: len(readers) > 0, 2.0)
+        r.fat.stall()
+        assert wait_for(lambda: r.fa.health.state is not LinkState.OK, 2.0)
+        n0 = r.path.meter.inputs
+        assert wait_for(lambda: r.path.meter.inputs >= n0 + 20, 2.0), "the FT stream stopped with the servo bus"
+        assert "ft300-reader" not in readers, readers
+        assert "forearm" in _safe_event(r, "forearm")["devices"]
+        r.fat.resume()
+        assert wait_for(lambda: r.fa.health.state is LinkState.OK, 5.0), r.fa.health.snapshot()
+        assert wait_for(r.at_target)
+    finally:
+        r.close()
+
+
 def test_forearm_garbage_between_replies_is_dropped_and_counted_and_garbled_replies_go_safe_and_recover(rig):
     t0 = time.monotonic()
     for _ in range(10):  # bursts of noise between (and during) the transactions

@@ -318,15 +318,22 @@ def test_frames_that_piled_up_behind_a_slow_cycle_are_marked_and_only_the_newest
             stalled.set()
             time.sleep(0.035)  # the reader is busy: 3-4 frames wait in the port (stale only after 50 ms)
 
+    def newest_of_read(s):  # the frames after s from the same read (the reader publishes them one by one)
+        return [n for n in list(seen) if n.seq > s.seq and n.t_s == s.t_s]
+
+    def read_done() -> bool:  # some frames piled up, and the newest of their read has been published too
+        piled = [s for s in list(seen) if s.superseded]
+        return bool(piled) and all(any(not n.superseded for n in newest_of_read(s)) for s in piled)
+
     rig.path.start()
     rig.ft.add_listener(slow_once)
     deadline = time.monotonic() + 5.0
-    while time.monotonic() < deadline and not any(s.superseded for s in seen):
+    while time.monotonic() < deadline and not read_done():
         time.sleep(0.01)
     rig.ft.remove_listener(slow_once)
     piled = [s for s in seen if s.superseded]
     assert piled, "no frames piled up behind the slow listener"
     for s in piled:  # each superseded frame has a newer one from the same read, which is not superseded
-        newer = [n for n in seen if n.seq > s.seq and n.t_s == s.t_s]
+        newer = newest_of_read(s)
         assert newer and not newer[-1].superseded
     assert 1 <= rig.path.superseded <= len(piled) + 5  # counted, not commanded (a few more may pile later)

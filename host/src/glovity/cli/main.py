@@ -159,6 +159,20 @@ class _OneLineFormatter(logging.Formatter):
 _log_state: dict = {}
 
 
+class _StderrHandler(logging.StreamHandler):
+    """Writes to whatever sys.stderr is at the time of the record, not the stream of the first call (a
+    driver thread that logs after main() returned, in tests or an embedding program, would otherwise write
+    to a closed file: 'I/O operation on closed file')."""
+
+    @property
+    def stream(self):
+        return sys.stderr
+
+    @stream.setter
+    def stream(self, _value) -> None:
+        pass
+
+
 def setup_logging(verbose: int) -> None:
     """Default: warnings and errors, one line each, each distinct message once. -v: info and
     tracebacks with timestamps; -vv: debug."""
@@ -166,7 +180,7 @@ def setup_logging(verbose: int) -> None:
     for h in list(root.handlers):
         if getattr(h, "_glovity", False):
             root.removeHandler(h)
-    handler = logging.StreamHandler(sys.stderr)
+    handler = _StderrHandler()
     handler._glovity = True  # type: ignore[attr-defined]
     if verbose:
         handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))

@@ -32,12 +32,20 @@ class WrenchPathConfig:
     gravity_in_sensor_mps2: tuple[float, float, float] = bounded((0.0, 0.0, -STANDARD_GRAVITY_MPS2), -20.0, 20.0)
     latency_window: int = bounded(6000, 10, 1_000_000)  # 60 s at 100 Hz
     verify_neutral: bool = True  # read the goal registers back after the neutral command
+    # How long a command may wait for the forearm's bus (its status read in progress) before it is skipped:
+    # the FT reader thread that writes it must stay well inside stale_after_s on a silent or babbling bus.
+    bus_wait_s: float = bounded(0.02, 0.001, 0.25, "s")
 
     def validate(self) -> None:
         check_fields(self)
         if self.watchdog_period_s > self.stale_after_s:
             raise ConfigError(
                 f"watchdog_period_s ({self.watchdog_period_s}) must not exceed stale_after_s ({self.stale_after_s})"
+            )
+        if self.bus_wait_s >= self.stale_after_s:
+            raise ConfigError(
+                f"bus_wait_s ({self.bus_wait_s}) must be below stale_after_s ({self.stale_after_s}): a command "
+                "waiting that long for the bus would make the FT stream look stale"
             )
 
 

@@ -2,9 +2,12 @@
 
 Event-driven by `FT300.add_listener`: each valid frame is processed on the FT reader thread the
 moment it is parsed (no queue, no polling): the pure `paths.wrench_path.WrenchPipeline` (tare,
-filter, Eq. 1-2), one sync write of the four goal positions, then (when due) the forearm's slower
-status read, which therefore never delays a command. Corrupt frames never reach this path: the FT
-driver drops them. Latency: the frame's arrival (`WrenchSample.t_s`) -> the sync-write bytes handed
+filter, Eq. 1-2), then one sync write of the four goal positions. The forearm's slower status read
+runs on the forearm's own thread, right after a write (devices/forearm/bus.py): it never runs on
+the FT reader thread, so a silent or babbling servo bus cannot make the FT stream look stale (CI:
+with the read on this thread, a babbling bus kept it 147 ms from the next frame). A command waits
+at most `bus_wait_s` for the bus, else it is skipped (`bus_busy`). Corrupt frames never reach this
+path: the FT driver drops them. Latency: the frame's arrival (`WrenchSample.t_s`) -> the sync-write bytes handed
 to the OS (`Forearm.last_write_t`).
 
 Safe state (row `wrench` of `runtime.safety.POLICIES`): the servos at neutral (one sync write, no
@@ -100,8 +103,10 @@ class WrenchPath:
         self.saturated = 0
         self.missed_frames = 0
         self.superseded = 0  # valid frames not commanded: a newer one came in the same read
+        self.bus_busy = 0  # frames not commanded: the forearm's bus stayed busy for bus_wait_s
         self.neutral_failures = 0
         self.last_neutral_error: str = ""
+        self._last_neutral_exc: DeviceError | None = None
         self._last_seq: int | None = None
         self.fault: BaseException | None = None
         self.last_raw: np.ndarray | None = None
@@ -212,7 +217,11 @@ class WrenchPath:
             raw = np.asarray(wrench_raw, dtype=float).reshape(6)
             comp, w, target = self.pipeline.step(raw, t_arrival_s, self._gravity_fn())
             try:
-                cmd = self.forearm.set_angles_deg(target)
+                cmd = self.forearm.set_angles_deg(target, wait_s=self.config.bus_wait_s)
+                if cmd is None:  # the bus stayed busy (a status read waiting on a silent line): the next frame
+                    self.bus_busy += 1
+                    self.meter.note_skipped()
+                    return None
                 written = self.forearm.last_write_t
                 lat = written - t_arrival_s
                 self.meter.note_output(t_arrival_s, written)
@@ -221,7 +230,6 @@ class WrenchPath:
                     self.late_cycles += 1
                 self.last_raw, self.last_compensated, self.last_wrench = raw, comp, w
                 self.last_target_deg, self.last_command_deg = target, cmd
-                self.forearm.service()  # status read, after the write
             except DeviceError as exc:
                 self._device_error(exc, t_arrival_s)
                 return None
@@ -313,6 +321,7 @@ class WrenchPath:
         except DeviceError as exc:
             self.neutral_failures += 1
             self.last_neutral_error = str(exc)
+            self._last_neutral_exc = exc
             log.error("wrench path: neutral (%s) failed: %s", why, exc)
             return False
         self.last_neutral_t = self.forearm.last_write_t
@@ -360,10 +369,14 @@ class WrenchPath:
             else:
                 self._next_neutral_try = now + 0.2  # retry, without flooding the log
                 if ev is not None:
+                    from glovity.devices.forearm.bus import ForearmLinkError
+
                     ah = _health_of(self.forearm)
-                    if ah is not None and ah.state is LinkState.LOST:
-                        # the bus went away during the write: nothing can reach the servos; their Bus
-                        # Watchdog stops them (the hardware backstop), and the path stays safe
+                    no_reply = isinstance(self._last_neutral_exc, ForearmLinkError)
+                    if no_reply or (ah is not None and ah.state is LinkState.LOST):
+                        # the bus went away, or the servos do not answer (a stalled or babbling line): nothing
+                        # confirms the neutral; their Bus Watchdog stops them (the hardware backstop), the path
+                        # stays safe and tries again. A servo that answers with a wrong goal is a failure.
                         self._set_action(ev, "unreachable")
                     else:
                         self._set_action(ev, f"failed: {self.last_neutral_error}")
@@ -419,6 +432,7 @@ class WrenchPath:
             "saturated": self.saturated,
             "missed_frames": self.missed_frames,
             "superseded": self.superseded,
+            "bus_busy": self.bus_busy,
             "fault": None if self.fault is None else str(self.fault),
             "ft_health": health(self.ft),
             "forearm_health": health(self.forearm),
@@ -439,6 +453,7 @@ class WrenchPath:
             "neutral_failures": self.neutral_failures,
             "missed_frames": self.missed_frames,
             "superseded": self.superseded,
+            "bus_busy": self.bus_busy,
             "saturated": self.saturated,
             "late_cycles": self.late_cycles,
         }

@@ -21,6 +21,14 @@ While LOST nothing is written; the keeper thread reopens the same path every
 comes back with torque off and its RAM at defaults), then the health is OK
 again and the next command ramps from where the servos are.
 
+Threads: the keeper thread is the forearm's own I/O thread. It reads status
+every `read_period_s` (right after a command went out, so the read is over
+before the next one comes), keeps the Bus Watchdog fed when no command goes
+out, and reconnects. The caller's thread (the FT300 reader, for the wrench
+path) only writes commands, and `set_angles_deg(..., wait_s=)` bounds how long
+a command waits for the bus: a status read stuck on a silent or babbling bus
+then costs the caller at most wait_s, never its own stream's freshness.
+
 Note on limits: the XL330 enforces Min/Max Position Limit only in position mode
 (3); in current-based position mode (5, the default) the registers are written
 too but the servo does not apply them (devices.md 2.4), so the host clamp and
@@ -467,6 +475,7 @@ class Forearm:
         self._last_tx_mono = 0.0
         self._keeper: threading.Thread | None = None
         self._stop = threading.Event()
+        self._tx_event = threading.Event()  # a command went out: the keeper's cue for a due status read
         self._next_reconnect = 0.0
         self._last_reconnect_error = ""
         self._guardian = None  # guardian.Guardian while torque may be on
@@ -480,6 +489,7 @@ class Forearm:
             "watchdog_fires": 0,
             "reconnect_attempts": 0,
             "keepalives": 0,
+            "busy_skips": 0,
         }
         self.rejected_commands = 0
 
@@ -925,31 +935,47 @@ class Forearm:
         with self._lock:
             self._ramp_t0 = None
 
-    def set_angles_deg(self, angles_deg) -> np.ndarray:
-        """Command four servo angles (deg) in one sync write; returns what was sent after clamp, ramp, slew."""
+    def set_angles_deg(self, angles_deg, wait_s: float | None = None) -> np.ndarray | None:
+        """Command four servo angles (deg) in one sync write; returns what was sent after clamp, ramp, slew.
+
+        wait_s bounds the wait for the bus (a status read in progress): None waits as long as it takes; on
+        a timeout nothing is sent, `busy_skips` counts it and None is returned (the caller's next command
+        supersedes this one)."""
         self._require_torque()
-        cfg = self.config
         target = self.clamp(angles_deg)
-        with self._lock:
-            self._require_torque()
-            now = self._clock()
-            if self._ramp_t0 is None:
-                self._ramp_t0 = now
-                self._ramp_from = self._cmd_deg.copy()
-            alpha = min(1.0, (now - self._ramp_t0) / cfg.ramp_s)
-            if alpha < 1.0:
-                target = self._ramp_from + alpha * (target - self._ramp_from)
-            dt = max(0.0, now - self._last_cmd_t)
-            step = np.clip(target - self._cmd_deg, -cfg.slew_deg_per_s * dt, cfg.slew_deg_per_s * dt)
-            cmd = self._cmd_deg + step
-            try:
-                self._send(cmd)
-            except ForearmLinkError as exc:
-                self._note_failure(exc)
-                raise
-            self._cmd_deg = cmd
-            self._last_cmd_t = now
-            return cmd.copy()
+        if wait_s is None:
+            self._lock.acquire()
+        elif not self._lock.acquire(timeout=wait_s):
+            self._count("busy_skips")
+            return None
+        try:
+            return self._set_locked(target)
+        finally:
+            self._lock.release()
+
+    def _set_locked(self, target: np.ndarray) -> np.ndarray:
+        """set_angles_deg with the bus lock held."""
+        cfg = self.config
+        self._require_torque()
+        now = self._clock()
+        if self._ramp_t0 is None:
+            self._ramp_t0 = now
+            self._ramp_from = self._cmd_deg.copy()
+        alpha = min(1.0, (now - self._ramp_t0) / cfg.ramp_s)
+        if alpha < 1.0:
+            target = self._ramp_from + alpha * (target - self._ramp_from)
+        dt = max(0.0, now - self._last_cmd_t)
+        step = np.clip(target - self._cmd_deg, -cfg.slew_deg_per_s * dt, cfg.slew_deg_per_s * dt)
+        cmd = self._cmd_deg + step
+        try:
+            self._send(cmd)
+        except ForearmLinkError as exc:
+            self._note_failure(exc)
+            raise
+        self._cmd_deg = cmd
+        self._last_cmd_t = now
+        self._tx_event.set()
+        return cmd.copy()
 
     def go_neutral(self, verify: bool = False) -> np.ndarray:
         """Command neutral at once (the retreat position; no host slew), and re-arm the ramp.
@@ -1181,8 +1207,8 @@ class Forearm:
         self.health.ok()
 
     def service(self) -> ForearmStatus | None:
-        """Read status if read_period_s has passed, or at once while the last read failed (call between
-        commands, never right before one)."""
+        """Read status if read_period_s has passed, or at once while the last read failed (the keeper thread
+        does this by itself after connect(); for a caller driving a forearm attached without it)."""
         if not self.connected:
             return None
         due = self._clock() - self._last_status_t >= self.config.read_period_s
@@ -1199,12 +1225,19 @@ class Forearm:
     # -- keeper thread: keepalive and reconnect ---------------------------------
     def _keeper_loop(self) -> None:
         cfg = self.config
-        period = min(cfg.keepalive_s / 2.0, 0.02)
-        while not self._stop.wait(period):
+        period = min(cfg.keepalive_s / 2.0, 0.02, cfg.read_period_s)
+        while not self._stop.is_set():
+            self._tx_event.wait(period)  # woken right after a command went out, else every period
+            self._tx_event.clear()
+            if self._stop.is_set():
+                break
             try:
                 self._check_guardian()
                 if self.connected:
-                    if self.torque_on and time.monotonic() - self._last_tx_mono >= cfg.keepalive_s:
+                    due = self._clock() - self._last_status_t >= cfg.read_period_s
+                    if due or self.health.state is LinkState.STALE:
+                        self.read_status()  # also feeds the Bus Watchdog
+                    elif self.torque_on and time.monotonic() - self._last_tx_mono >= cfg.keepalive_s:
                         # no command went out lately (stale FT stream, paused path): keep the watchdog fed
                         self._count("keepalives")
                         self.read_status()
@@ -1382,6 +1415,7 @@ class Forearm:
         """Neutral, torque off (both read back: `last_readback`, `safe_error`), close the port. Never raises;
         safe to call twice."""
         self._stop.set()
+        self._tx_event.set()
         if self._keeper is not None and self._keeper is not threading.current_thread():
             self._keeper.join(timeout=2.0)
         self._keeper = None
