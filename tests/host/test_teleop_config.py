@@ -3,14 +3,15 @@ or the port and the program holding it), the value and what is allowed, with the
 input, 1 a device problem), and nothing is opened before it is refused. The table below is the one in
 runtime/README.md ("Bad config and bad input")."""
 
+import dataclasses
 import os
 import subprocess
 import sys
-import time
 
 import pytest
 
 from glovity.cli.main import main
+from glovity.errors import ConfigError
 from glovity.runtime.rig_config import load_rig_config, shipped_configs
 
 HAND = '[glove]\nport = "{a}"\n[hand]\nport = "{b}"\n'
@@ -104,17 +105,33 @@ def _one_line(capsys) -> str:
 
 @pytest.mark.parametrize(("case", "text", "code", "fragments"), CASES, ids=[c[0] for c in CASES])
 def test_a_bad_rig_config_is_refused_in_one_line_before_any_device_is_opened(
-    case, text, code, fragments, ptys, tmp_path, capsys
+    case, text, code, fragments, ptys, tmp_path, capsys, monkeypatch
 ):
+    from glovity.runtime.runtime import Runtime
+
+    opened = []
+
+    def spy(name):
+        real = getattr(Runtime, name)
+
+        def wrapper(self, *a, **kw):
+            opened.append(name)
+            return real(self, *a, **kw)
+
+        return wrapper
+
+    # no device is opened: the runtime never gets to open its sensors or actuators (a wall-clock bound here
+    # failed at load 10, where the import alone took 13 s)
+    for name in ("_open_sensors", "_open_actuators"):
+        monkeypatch.setattr(Runtime, name, spy(name))
     cfg = tmp_path / "rig.toml"
     cfg.write_text(text.replace("{a}", ptys[0]).replace("{b}", ptys[1]))
-    t0 = time.monotonic()
     assert main(["teleop", "--config", str(cfg), "--duration-s", "5"]) == code
     line = _one_line(capsys)
     assert line.startswith(f"glovity: error: {cfg}: ") or line.startswith("glovity: error: config file")
     for frag in fragments:
         assert frag in line, f"{frag!r} not in {line!r}"
-    assert time.monotonic() - t0 < 5.0  # refused at once: nothing was started
+    assert not opened
 
 
 BAD_ARGS = [
@@ -159,11 +176,39 @@ def test_a_port_held_by_another_program_is_refused_naming_its_pid_and_the_holder
 
 def test_the_shipped_configs_load_and_name_the_paths_they_run():
     by_name = {p.name: load_rig_config(p) for p in shipped_configs()}
-    assert set(by_name) == {"sim.toml", "ur5e-rh56-ft300.toml"}
+    assert set(by_name) == {"sim.toml", "sim-camera.toml", "ur5e-rh56-ft300.toml"}
     for cfg in by_name.values():
         assert cfg.paths == ("hand", "haptics", "wrench", "arm")
     assert by_name["sim.toml"].twin.kind == "world" and by_name["ur5e-rh56-ft300.toml"].twin is None
     assert set(by_name["sim.toml"].twin_devices()) == {"glove", "rh56", "ft300", "forearm", "ur"}
+    # sim-camera.toml is sim.toml (by extends) plus the twin's scene camera for the recorder
+    sim, cam = by_name["sim.toml"], by_name["sim-camera.toml"]
+    assert sim.camera is None and cam.camera.kind == "twin" and cam.camera.device == "scene"
+    assert dataclasses.replace(cam, camera=None, source=sim.source) == sim
+
+
+def test_a_config_extends_its_base_table_by_table_and_a_bad_extends_names_the_file(tmp_path):
+    base = tmp_path / "base.toml"
+    base.write_text(
+        WRENCH.replace("{a}", "/dev/null").replace("{b}", "/dev/null") + "\n[wrench]\nstale_after_s = 0.07\n"
+    )
+    child = tmp_path / "child.toml"
+    child.write_text('extends = "base.toml"\n[wrench]\nwatchdog_period_s = 0.005\n')
+    cfg = load_rig_config(child)
+    assert cfg.paths == ("wrench",)
+    assert cfg.wrench[0].stale_after_s == 0.07 and cfg.wrench[0].watchdog_period_s == 0.005  # merged key by key
+    loop = tmp_path / "loop.toml"
+    loop.write_text('extends = "loop.toml"\n')
+    with pytest.raises(ConfigError, match="loop"):
+        load_rig_config(loop)
+    missing = tmp_path / "m.toml"
+    missing.write_text('extends = "nowhere.toml"\n')
+    with pytest.raises(ConfigError, match="nowhere.toml does not exist"):
+        load_rig_config(missing)
+    bad = tmp_path / "b.toml"
+    bad.write_text("extends = 3\n")
+    with pytest.raises(ConfigError, match=r"b\.toml: extends: 3 is not a \.toml file"):
+        load_rig_config(bad)
 
 
 SUBSETS = [

@@ -169,7 +169,9 @@ class RecordSession:
 
             self.control = ControlClient(chans["control"]).connect()
         if not self.has_camera:
-            log.info("recording without a camera: the rig config names no camera source")
+            log.info(
+                "recording without a camera: the rig config names no camera source (configs/sim-camera.toml adds the twin's)"
+            )
 
     @property
     def has_camera(self) -> bool:
@@ -494,7 +496,10 @@ def run_record(opts: RecordOptions, view=None, keys: Keys | None = None, out=Non
         tui = getattr(getattr(view, "live", None), "mode", None) == "tui"
         _say(out, f"recording to {opts.out_dir}: streams {', '.join(session.streams)}")
         if not session.has_camera:
-            _say(out, "recording without a camera: the rig config names no camera source")
+            _say(
+                out,
+                "recording without a camera: the rig config names no camera source (configs/sim-camera.toml adds the twin's)",
+            )
         chans = (session.runtime.twin_info or {}).get("channels")
         if chans:
             _say(out, f"world twin channels: {json.dumps(chans)}")

@@ -518,12 +518,41 @@ def _decide_paths(cfg: RigConfig) -> tuple[str, ...]:
     return paths
 
 
+MAX_EXTENDS = 8
+
+
+def _merge(base: dict, over: dict) -> dict:
+    """`over` on top of `base`: tables merge key by key, any other value replaces."""
+    out = dict(base)
+    for k, v in over.items():
+        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def _load_with_extends(p: Path, chain: tuple[Path, ...] = ()) -> dict:
+    """The file's tables on top of those of the file its top-level `extends` names (a path relative to
+    this file; extends may chain): a rig variant states only what differs from its base."""
+    data = load_file(p)
+    base = data.pop("extends", None)
+    if base is None:
+        return data
+    if not isinstance(base, str) or not base.endswith(".toml"):
+        raise ConfigError(f"{p}: extends: {base!r} is not a .toml file name (a path relative to {p.parent})")
+    bp = (p.parent / base).resolve()
+    if bp in chain or len(chain) >= MAX_EXTENDS:
+        raise ConfigError(f"{p}: extends: {base!r} makes a loop (" + " -> ".join(str(c) for c in (*chain, bp)) + ")")
+    if not bp.is_file():
+        raise ConfigError(f"{p}: extends: {bp} does not exist")
+    return _merge(_load_with_extends(bp, (*chain, bp)), data)
+
+
 def load_rig_config(path: str | Path) -> RigConfig:
-    """A rig config file (TOML), checked entirely; errors name the file and the dotted key."""
+    """A rig config file (TOML), checked entirely; errors name the file and the dotted key. A top-level
+    `extends = "base.toml"` starts from that file (configs/sim-camera.toml: sim.toml plus a camera)."""
     p = Path(path)
     if p.suffix != ".toml":
         raise ConfigError(f"--config: {p} is not a .toml file (a rig config is TOML)")
-    data = load_file(p)
+    data = _load_with_extends(p, (p.resolve(),))
     try:
         return rig_config_from_mapping(data, str(p))
     except ConfigError as exc:
