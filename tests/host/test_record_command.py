@@ -225,3 +225,36 @@ def test_glovity_record_keys_on_a_terminal_start_and_save_and_sigterm_discards_t
     ds = Dataset(out)
     check_replay_buffer_contract(ds.path)
     assert ds.n_episodes == 1 and not any(ds.uncommitted().values()), ds.uncommitted()
+
+
+def test_glovity_record_with_the_sim_camera_config_stores_frames_the_twin_rendered(tmp_path):
+    # configs/sim-camera.toml (sim.toml + the twin's scene camera) end to end: the runtime starts the twin's
+    # renderer, the recorder takes its ring, the image writer stores the frames. Smaller frames at 10 fps by
+    # extends on top of it, to keep this test's CPU small.
+    from glovity.runtime.rig_config import shipped_configs
+
+    base = next(p for p in shipped_configs() if p.name == "sim-camera.toml")
+    cfg = tmp_path / "cam.toml"
+    cfg.write_text(f'extends = "{base}"\n[camera]\nwidth = 160\nheight = 120\nfps = 10\n[hand]\ntimeout_s = 0.25\n')
+    out = tmp_path / "ds"
+    cmd = [sys.executable, "-m", "glovity", "record", "--config", str(cfg), "--out", str(out)]
+    proc = subprocess.run(
+        [*cmd, "--episodes", "1", "--episode-s", "2", "--no-tui"],
+        capture_output=True,
+        text=True,
+        timeout=240,
+        env=dict(os.environ, PYTHONUNBUFFERED="1"),
+    )
+    assert proc.returncode in (0, 3), proc.stderr[-3000:]  # 3: saved, with quality flags (a loaded host)
+    assert "recording without a camera" not in proc.stdout
+    ds = Dataset(out)
+    assert ds.n_episodes == 1
+    check_replay_buffer_contract(ds.path)
+    frames = ds.native(0)["camera_0"]
+    assert frames.n >= 5, frames.n  # 2 s at 10 fps: 20 on a quiet host
+    rgb = frames.values["rgb"]
+    assert rgb.shape[1:] == (120, 160, 3) and rgb.dtype == np.uint8
+    for i in (0, frames.n - 1):
+        assert len(np.unique(rgb[i].reshape(-1, 3), axis=0)) > 50  # a rendered scene, not a blank frame
+    assert np.all(np.diff(frames.t_s[: frames.n]) > 0)
+    assert ds.table(0)["camera_0"].shape[1:] == (120, 160, 3)
