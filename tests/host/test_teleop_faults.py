@@ -186,9 +186,13 @@ def _fault(rig, device, fault, babble, base, affected, others, ended) -> None:
         # A path that held during the window for a reason of its own (CI load: "tracker stale (no valid pose
         # for 125 ms)" during the RH56 fault) says nothing about this fault: its rate is not judged then. A
         # path that slowed without going safe is judged.
-        own = [e for e in rig.events_since(p, t0 - 0.1) if STATUS_NAME[device] not in e["devices"]]
-        cur = rig._path(p).safety.current
-        if own or (cur is not None and cur["t_safe_s"] >= t0 - 0.1):
+        since = t0 - 0.5  # the window the rates were taken over, and a margin
+        own = [
+            e
+            for e in list(rig._path(p).safety.events)
+            if STATUS_NAME[device] not in e["devices"] and (e["t_resume_s"] is None or e["t_resume_s"] >= since)
+        ]
+        if own:
             continue
         assert kept[p] > KEPT, (p, kept)
     # end the fault; the device's paths come back (the arm after a re-engage)

@@ -250,9 +250,13 @@ def test_world_steps_in_real_time_and_snapshots_are_consistent_from_another_thre
         th.join()
         world.stop()
     assert not errors
-    assert 0.9 < rtf < 1.1
     st = world.stats.as_dict()
-    assert st["steps"] >= 1300 and st["cpu_share_of_real_time"] < 1.0
+    assert rtf < 1.1  # paced: never ahead of the clock
+    assert st["cpu_share_of_real_time"] < 1.0  # its own steps cost less than the time they simulate
+    # In real time, or it says it fell behind: at load 10 on two cores the thread got the CPU for 0.44 of
+    # real time (make test, 15 other processes); the real-time factor is bench_world.py's figure.
+    assert rtf > 0.9 or st["late_resets"] > 0, (rtf, st)
+    assert st["steps"] >= 1300 * min(1.0, rtf / 0.9)
 
 
 def test_world_twin_config_refuses_a_non_loopback_address():
