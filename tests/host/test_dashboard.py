@@ -256,6 +256,30 @@ def test_plain_live_view_logs_on_its_own_thread_and_reports_a_problem_once_when_
     assert st["frames"] >= 5 and st["cpu_s"] > 0 and st["frame_cpu_ms_p50"] is not None
 
 
+def test_a_flapping_device_is_one_problem_and_its_clear_line_says_how_often_it_came_back():
+    # Regression: a device that flapped (or a message whose figures changed: "for 62 ms", "for 71 ms")
+    # printed a PROBLEM/cleared pair per frame and flooded the plain log.
+    src, out = _Source(), io.StringIO()
+    view = LiveView(src, print_hz=50.0, mode="plain", out=out)
+    view.start()
+    try:
+        ft = src.status["devices"]["ft300"]
+        for k in range(4):  # lost, back, lost again... each state held for a few frames
+            n = src.calls
+            ft.update(state="stale", message=f"no valid frame for {60 + k} ms")
+            assert _wait(lambda n=n: src.calls >= n + 3)
+            n = src.calls
+            ft.update(state="ok", message="")
+            assert _wait(lambda n=n: src.calls >= n + 3)
+        assert _wait(lambda: "cleared: ft300" in out.getvalue(), 10.0)
+    finally:
+        view.stop()
+    text = out.getvalue()
+    assert text.count("PROBLEM: ft300") == 1, text
+    assert text.count("cleared: ft300") == 1
+    assert "(it came back 3 times)" in text
+
+
 def test_the_tui_updates_in_place_on_a_terminal_and_keeps_going_when_status_fails():
     src = _Source()
     buf = io.StringIO()

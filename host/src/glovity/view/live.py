@@ -20,6 +20,7 @@ per period, plus one line when a problem appears and when it clears; no escape c
 from __future__ import annotations
 
 import logging
+import re
 import sys
 import threading
 import time
@@ -84,7 +85,9 @@ class LiveView:
         self.cpu_s = 0.0
         self._t_start: float | None = None
         self._t_stop: float | None = None
-        self._shown_problems: set[str] = set()
+        # shown problems by their text with the numbers taken out ("no valid FT frame for # ms"): the text, when
+        # it was last seen, how often it came back within CLEAR_AFTER_S (a flapping device)
+        self._shown_problems: dict[str, dict] = {}
         self._final_status: dict | None = None
         self.last_view: dict | None = None
 
@@ -244,14 +247,31 @@ class LiveView:
 
         self._write([*self._problem_lines(view), plain_line(view)])
 
+    CLEAR_AFTER_S = 2.0  # a problem is "cleared" once it stayed away this long
+
     def _problem_lines(self, view: dict) -> list[str]:
+        """PROBLEM once when a problem appears, cleared once it stayed away CLEAR_AFTER_S. A device that flaps
+        (back within that time), or a message whose figures change ("for 62 ms", "for 71 ms"), is one
+        problem, not a PROBLEM/cleared pair per frame; its clear line says how often it came back."""
         lines = []
-        now = set(problems(view))
-        for p in sorted(now - self._shown_problems):
-            lines.append(f"PROBLEM: {p}")
-        for p in sorted(self._shown_problems - now):
-            lines.append(f"cleared: {p}")
-        self._shown_problems = now
+        t = self._clock()
+        now = {_problem_key(p): p for p in problems(view)}
+        for key, text in sorted(now.items()):
+            shown = self._shown_problems.get(key)
+            if shown is None:
+                lines.append(f"PROBLEM: {text}")
+                self._shown_problems[key] = {"text": text, "t_seen": t, "away": False, "returns": 0}
+            else:
+                if shown["away"]:
+                    shown["returns"] += 1
+                shown.update(t_seen=t, away=False)
+        for key in sorted(set(self._shown_problems) - set(now)):
+            shown = self._shown_problems[key]
+            shown["away"] = True
+            if t - shown["t_seen"] >= self.CLEAR_AFTER_S:
+                n = shown["returns"]
+                lines.append(f"cleared: {shown['text']}" + (f" (it came back {n} times)" if n else ""))
+                del self._shown_problems[key]
         return lines
 
     def _write(self, lines: list[str]) -> None:
@@ -441,6 +461,13 @@ class TeleopView:
         if self.engage_requests:
             lines.append(f"  keys     arm re-engaged {self.engage_requests}x from the dashboard")
         return lines
+
+
+def _problem_key(text: str) -> str:
+    return _NUMBER.sub("#", text)
+
+
+_NUMBER = re.compile(r"\d+(?:\.\d+)?")
 
 
 def _pct(x) -> str:
