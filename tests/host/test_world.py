@@ -198,9 +198,13 @@ def test_rh56_commands_become_world_finger_targets_and_faults_still_hold():
     try:
         with RH56(RH56Config(port=twin.path)) as hand:
             hand.set_angles([0, 200, 400, 600, 800, 1000])
-            wait_for(lambda: np.max(np.abs(world.hand_angles() - [0, 200, 400, 600, 800, 1000])) < 15, 5, "fingers")
+            target = np.array([0, 200, 400, 600, 800, 1000])
+            wait_for(lambda: np.max(np.abs(world.hand_angles() - target)) < 15, 5, "fingers")
+            # what the hand reports is the world's angle a moment later (CI: 15 read while the world was at
+            # 14.x): wait on the reply itself, which is what is asserted
+            wait_for(lambda: np.max(np.abs(np.array(hand.read_angles()) - target)) < 15, 5, "reported angles")
             got = hand.read_angles()
-            assert np.max(np.abs(np.array(got) - [0, 200, 400, 600, 800, 1000])) < 15
+            assert np.max(np.abs(np.array(got) - target)) < 15
             assert hand.read_forces() == (0, 0, 0, 0, 0, 0)  # nothing touches the pads
             twin.inject_error(3, 0x01)  # stall on the index
             before = world.hand_angles()[3]
@@ -246,9 +250,13 @@ def test_world_steps_in_real_time_and_snapshots_are_consistent_from_another_thre
         th.join()
         world.stop()
     assert not errors
-    assert 0.9 < rtf < 1.1
     st = world.stats.as_dict()
-    assert st["steps"] >= 1300 and st["cpu_share_of_real_time"] < 1.0
+    assert rtf < 1.1  # paced: never ahead of the clock
+    assert st["cpu_share_of_real_time"] < 1.0  # its own steps cost less than the time they simulate
+    # In real time, or it says it fell behind: at load 10 on two cores the thread got the CPU for 0.44 of
+    # real time (make test, 15 other processes); the real-time factor is bench_world.py's figure.
+    assert rtf > 0.9 or st["late_resets"] > 0, (rtf, st)
+    assert st["steps"] >= 1300 * min(1.0, rtf / 0.9)
 
 
 def test_world_twin_config_refuses_a_non_loopback_address():
