@@ -262,7 +262,8 @@ class Probe:
             out.append(
                 f"   {ph:>3}: gc {gtxt}; writer wakes {len(self.wakes.get(ph, [])) / seconds:.0f}/s, "
                 f"wall p99 {np.percentile(w[:, 0], 99):.3f} max {w[:, 0].max():.3f} ms, "
-                f"cpu p99 {np.percentile(w[:, 1], 99):.3f} max {w[:, 1].max():.3f} ms"
+                f"cpu p99 {np.percentile(w[:, 1], 99):.3f} max {w[:, 1].max():.3f} ms, "
+                f"cpu in all {w[:, 1].sum() / seconds:.2f} ms/s"
             )
         return out
 
