@@ -29,9 +29,14 @@ measures the old path instead (frames appended in this process, written by the r
    frames stored and dropped, and the episode's cadence gate (judged against the configured rate).
    Target: 0 dropped frames at 30 fps, every frame produced in the window stored.
 
+The twin path also prints what the recorder does in its process per phase (`Probe`: gc pauses, the writer
+thread's wakes and CPU, the FT thread's CPU inside each window against its wall time, which activity
+overlaps the slow windows) and the p99 difference per pair of phases; `--without ft,fc,glove,camera` leaves
+loads out of the "with" phases (ablation).
+
 Usage: .venv/bin/python tests/bench/bench_record.py [--phase-s 2] [--phases 15] [--camera-s 20]
-       [--no-camera] [--camera-source-only] [--camera-in-process] [--skip-path] [--skip-twin-camera]
-       [--writer-apart]; BENCH_IMAGES=default
+       [--no-camera] [--camera-source-only] [--camera-in-process] [--skip-path] [--skip-loop]
+       [--skip-camera-storage] [--skip-twin-camera] [--without LOADS] [--writer-apart]; BENCH_IMAGES=default
        compresses the loop's camera frames with lz4 (the recorder's image_compressor).
 """
 
