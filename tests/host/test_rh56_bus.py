@@ -33,15 +33,20 @@ def hand(twin):
 # -- bus scheduler ---------------------------------------------------------------
 
 
-def test_bus_writes_every_cycle_and_interleaves_force_reads(hand, twin):
-    with HandBus(hand, HandBusConfig(ramp_s=0, idle_period_s=0.005)) as bus:
+def test_bus_writes_every_cycle_and_interleaves_force_reads_within_the_read_budget(hand, twin):
+    reads0, t0 = twin.stats.reads, time.monotonic()
+    with HandBus(hand, HandBusConfig(ramp_s=0, idle_period_s=0.005, read_rate_hz=50)) as bus:
         bus.command([700] * 6)
         assert wait_for(lambda: bus.stats["force_reads"] >= 20)
         s = bus.stats
+        reads, elapsed = twin.stats.reads - reads0 - 1, time.monotonic() - t0  # less start()'s probe
     assert twin.angle_set() == (700,) * 6
-    # One read per written cycle; forces take every other read.
+    # Every cycle writes (keep-alive at up to 200/s); at most one read per cycle and within the 50/s
+    # budget (plus the two reads it may hold), two in three of them forces.
     assert s["writes"] >= 20
-    assert s["force_reads"] >= s["writes"] // 2 - 2
+    assert reads <= s["writes"] + 2
+    assert reads <= 50 * elapsed + 3
+    assert s["force_reads"] >= 2 * reads // 3 - 1
     assert bus.feedback().forces_g == (0,) * 6
     assert bus.feedback().status is not None and bus.feedback().error == (0,) * 6
 
