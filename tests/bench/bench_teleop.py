@@ -186,8 +186,11 @@ def main() -> int:
     if bus1:
         # where the hand path's commands go: one ANGLE_SET per glove frame unless the bus is busy (a frame
         # that comes during a transaction waits for it; a second one replaces it) or the hand did not answer
-        d = {k: int(bus1.get(k, 0)) - int(bus0.get(k, 0)) for k in ("commands_during_transaction", "RH56Timeout")}
+        keys = ("commands_during_transaction", "commands_during_read", "RH56Timeout", "force_reads")
+        d = {k: int(bus1.get(k, 0)) - int(bus0.get(k, 0)) for k in keys}
         rep.figure("hand: frames that came while the RH56 bus was busy", d["commands_during_transaction"] / wall, "Hz")
+        rep.figure("hand: ... of them during a read", d["commands_during_read"] / wall, "Hz")
+        rep.figure("hand: RH56 force reads (the haptics' input)", d["force_reads"] / wall, "Hz")
         rep.figure("hand: RH56 transactions without a reply in time", d["RH56Timeout"], "")
     host_pct = 100.0 * (cpu1 - cpu0) / wall
     what = {"none": "", "tui": ", the dashboard at 4 Hz included", "plain": ", the plain log included"}[args.view]
