@@ -365,3 +365,71 @@ def test_a_command_written_on_the_callers_thread_while_a_fault_holds_keeps_the_s
             bus.command([50] * 6)
         assert bus.stats["caller_writes"] > before
         assert twin.angle_set() == (600,) * 6
+
+
+# -- write priority (regression: a glove frame waited behind a force read that started after it came) --
+
+
+def transaction_log(hand):
+    """Record every transaction the bus starts on `hand`, in order: ("write", values) or ("read", register)."""
+    log, lock = [], threading.Lock()
+    read, write = hand.read_register, hand.set_angles
+
+    def read_register(reg):
+        with lock:
+            log.append(("read", reg.name))
+        return read(reg)
+
+    def set_angles(angles):
+        with lock:
+            log.append(("write", tuple(int(a) for a in angles)))
+        return write(angles)
+
+    hand.read_register, hand.set_angles = read_register, set_angles
+    return log
+
+
+def next_after(log, entry):
+    i = log.index(entry)
+    return log[i + 1] if i + 1 < len(log) else None
+
+
+@pytest.mark.parametrize("write_on_caller", [False, True])
+def test_a_command_that_comes_while_a_write_is_on_the_wire_is_written_next_before_any_read(hand, twin, write_on_caller):
+    # Before: the bus thread decided on its read before its write and started it even though a newer
+    # glove frame had come during the write, so that frame waited a whole read (~2.5 ms at 115 200 bps).
+    log = transaction_log(hand)
+    a, b = (410,) * 6, (420,) * 6
+    with HandBus(hand, HandBusConfig(ramp_s=0, idle_period_s=1.0, write_on_caller=write_on_caller)) as bus:
+        fired = threading.Event()
+
+        def during_write(src_t, tx_t, written):  # runs on the writing thread, the transaction in progress
+            if written == a and not fired.is_set():
+                fired.set()
+                bus.command(b)
+
+        bus.add_write_listener(during_write)
+        assert wait_for(lambda: bus._parked and not bus._claimed)
+        bus.command(a)
+        assert wait_for(lambda: twin.angle_set() == b)
+    assert fired.is_set()
+    assert next_after(log, ("write", a)) == ("write", b)
+
+
+def test_a_command_that_comes_during_a_force_read_is_written_right_after_it(hand, twin):
+    # A due read delays a pending angle write by at most the one transaction already on the wire.
+    log = transaction_log(hand)
+    c_ = (430,) * 6
+    with HandBus(hand, HandBusConfig(ramp_s=0, idle_period_s=0.005)) as bus:
+        bus.command([500] * 6)
+        fired = threading.Event()
+
+        def during_read(fb):  # runs on the bus thread right after a force read, still inside it
+            if not fired.is_set():
+                fired.set()
+                bus.command(c_)
+
+        bus.add_listener(during_read)
+        assert wait_for(lambda: twin.angle_set() == c_)
+    i = log.index(("write", c_))
+    assert log[i - 1] == ("read", "FORCE_ACT")
