@@ -1,11 +1,17 @@
 """The RH56 bus scheduler (`HandBus`) and the glove-clock read placement (`FrameClock`).
 
 `HandBus` runs the bus on its own thread: every cycle writes ANGLE_SET (the
-newest command, or the held one) and then one read from a rotation in which
-FORCE_ACT is every other read and ANGLE_ACT / STATUS / ERROR share the rest.
-At 115 200 bps a 6-angle write is 1.74 ms + 0.78 ms ack and a force read
-0.78 ms + 1.74 ms (devices.md 6.2 and 13), so a cycle is about 5 ms on the
-wire: 200 writes/s and 100 force reads/s at most.
+newest command, or the held one) and then, within a read budget (``read_rate_hz``,
+75/s), one read from a rotation in which FORCE_ACT is two reads in three and
+ERROR / ANGLE_ACT / STATUS share the rest. At 115 200 bps a 6-angle write is
+1.74 ms + 0.78 ms ack and a force read 0.78 ms + 1.74 ms (devices.md 6.2 and
+13), so a cycle is about 5 ms on the wire.
+
+A pending angle write goes before a due read: whoever starts a transaction
+takes the wire under the bus lock, and the bus thread starts a read only when
+no command waits, so a command delays behind at most the one transaction
+already on the wire. The budget is below the glove rate, so a cycle whose read
+would not fit before the next frame skips it and the force rate holds.
 
 A cycle starts as soon as a new command arrives and at least every
 ``idle_period_s`` otherwise. When the bus thread is idle, `command()` writes
@@ -18,8 +24,7 @@ predicts the next glove frame's arrival from the glove's own sample clock
 after a write, the read is started only if it ends ``read_margin_s`` plus
 that early-arrival quantile before the predicted arrival, and is deferred
 otherwise, but never for longer than ``max_read_gap_s``. At the glove's
-default 100 Hz that gives 100 writes/s and 44-50 force reads/s; at 200 Hz,
-200 writes/s and 20-25 force reads/s. ``fill_idle_reads`` adds reads between
+default 100 Hz that gives 100 writes/s and about 50 force reads/s. ``fill_idle_reads`` adds reads between
 frames where they fit the same rule (off by default).
 
 Faults (the hand's `Health`, `glovity.devices.health`), each putting only the hand
@@ -171,7 +176,8 @@ class HandBusConfig:
     # At most one read per cycle, taken in turn: forces two reads in three. Must read "forces"
     # (haptics) and "error" (faults are only seen there).
     read_pattern: tuple[str, ...] = (
-        "forces", "forces", "error", "forces", "forces", "angles", "forces", "forces", "status",
+        "forces", "forces", "error", "forces", "forces", "angles",
+        "forces", "forces", "error", "forces", "forces", "status",
     )  # fmt: skip
     # Reads per second at most (a budget that refills at this rate, up to two reads' worth): below the
     # glove rate, so a cycle whose read would not end before the next frame can skip it without the
