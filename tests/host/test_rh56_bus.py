@@ -1,5 +1,6 @@
 """The RH56 bus scheduler (HandBus) against the RH56 twin, and its read placement (FrameClock)."""
 
+import itertools
 import threading
 import time
 
@@ -398,9 +399,11 @@ def next_after(log, entry):
 def test_a_command_that_comes_while_a_write_is_on_the_wire_is_written_next_before_any_read(hand, twin, write_on_caller):
     # Before: the bus thread decided on its read before its write and started it even though a newer
     # glove frame had come during the write, so that frame waited a whole read (~2.5 ms at 115 200 bps).
+    # (Within max_read_gap_s: an overdue read goes first, see the starvation test below.)
     log = transaction_log(hand)
     a, b = (410,) * 6, (420,) * 6
-    with HandBus(hand, HandBusConfig(ramp_s=0, idle_period_s=1.0, write_on_caller=write_on_caller)) as bus:
+    cfg = HandBusConfig(ramp_s=0, idle_period_s=1.0, max_read_gap_s=1.0, write_on_caller=write_on_caller)
+    with HandBus(hand, cfg) as bus:
         fired = threading.Event()
 
         def during_write(src_t, tx_t, written):  # runs on the writing thread, the transaction in progress
@@ -433,3 +436,21 @@ def test_a_command_that_comes_during_a_force_read_is_written_right_after_it(hand
         assert wait_for(lambda: twin.angle_set() == c_)
     i = log.index(("write", c_))
     assert log[i - 1] == ("read", "FORCE_ACT")
+
+
+def test_commands_that_keep_coming_never_starve_the_reads_past_max_read_gap(hand, twin):
+    # A glove faster than the bus can follow always has a command waiting when a transaction ends: the write
+    # priority must not stop the force reads (haptics) and the ERROR reads (faults) for good.
+    with HandBus(hand, HandBusConfig(ramp_s=0, write_on_caller=False, max_read_gap_s=0.02)) as bus:
+        k = itertools.count()
+
+        def flood(src_t, tx_t, written):  # a newer command is waiting whenever a write ends
+            bus.command([300 + next(k) % 400] * 6)
+
+        bus.add_write_listener(flood)
+        bus.command([300] * 6)
+        assert wait_for(lambda: bus.stats.get("reads_yielded", 0) >= 5)
+        f0, e0 = bus.stats["force_reads"], twin.stats.reads
+        assert wait_for(lambda: bus.stats["force_reads"] >= f0 + 5)
+        assert twin.stats.reads > e0
+        bus.remove_write_listener(flood)

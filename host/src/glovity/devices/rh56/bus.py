@@ -517,8 +517,8 @@ class HandBus:
     def _loop(self) -> None:
         i = 0
         pattern = self.config.read_pattern
-        last_read_t = 0.0
-        budget, budget_t = 1.0, time.monotonic()  # reads allowed now (refills at read_rate_hz, up to 2)
+        last_read_t = time.monotonic()  # start() has just read the angles
+        budget, budget_t = 1.0, last_read_t  # reads allowed now (refills at read_rate_hz, up to 2)
         while not self._stop.is_set():
             if self._needs_recovery():
                 self._own_wire()
@@ -588,9 +588,12 @@ class HandBus:
                         continue
                 if self._needs_recovery():
                     continue
+            overdue = time.monotonic() - last_read_t >= self.config.max_read_gap_s
             with self._cond:
-                if self._new or self._claimed or self._clear_requested or self._stop.is_set():
-                    # A command came after the write: it goes first, the read waits for the next cycle.
+                if self._claimed or self._clear_requested or self._stop.is_set() or (self._new and not overdue):
+                    # A command came after the write: it goes first, the read waits for the next cycle; but
+                    # never past max_read_gap_s, or a glove the bus cannot keep up with would starve the
+                    # forces (haptics) and the ERROR bits (faults).
                     with self._st_lock:
                         self._st.counters["reads_yielded"] += 1
                     continue
