@@ -22,7 +22,7 @@ from glovity.runtime.rig_config import default_config_path
 from glovity.runtime.teleop import TeleopOptions, run_teleop
 from glovity.view.dashboard import plain_line, render
 from glovity.view.live import TeleopView
-from glovity.view.status import ERMS, FINGERS, teleop_view
+from glovity.view.status import BAD_STATES, ERMS, FINGERS, teleop_view
 
 ANSI = re.compile(r"\x1b\[[0-9;?]*[A-Za-z]")
 PATHS = ("hand", "haptics", "wrench", "arm")
@@ -161,8 +161,13 @@ def test_the_dashboard_shows_every_figure_of_a_real_runtime_status(run):
     task = _row(lines, f" {t['name']}")
     assert f"phase {t['phase']}" in task and f"operator {t['operator']['phase']}" in task
     assert ("all OK" in lines[0]) == (not st["faults"] and not any(p["safe"] for p in st["paths"].values()))
+    # every fault is in the banner: as the runtime worded it, or (a device in a bad state) on that device's own
+    # banner line, which carries the same message (the banner says it once: view.status.problems)
+    devices = teleop_view(st)["devices"]
     for f in st["faults"]:
-        assert any(f in ln for ln in lines), f
+        name, _, msg = f.partition(": ")
+        own = name in devices and devices[name]["state"] in BAD_STATES
+        assert any(f in ln or (own and name in ln and msg in ln) for ln in lines), (f, lines[:8])
 
 
 def test_the_plain_log_line_carries_the_same_figures(run):
