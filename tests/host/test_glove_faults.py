@@ -225,3 +225,24 @@ def test_haptics_test_unplugged_mid_pulse_ends_non_zero_with_one_line_naming_the
     lines = [line for line in err.splitlines() if line.startswith("glovity: error:")]
     assert rc == 1 and len(lines) == 1, err
     assert "lost" in lines[0] and twin.path in lines[0] and "Traceback" not in err
+
+
+def test_a_command_right_after_the_reader_dropped_the_lost_port_says_lost_not_merely_not_connected(twin):
+    # the bug (a flake of the haptics-test above on a loaded machine): the reader dropped the port before it
+    # marked the link LOST, so a command sent in between failed with "glove on ... is not connected", no reason
+    with _link(twin.path, handshake=False) as link:
+        assert link.wait_state(2.0)
+        errors = []
+        drop = link._drop_port
+
+        def drop_then_send() -> None:  # a command thread that runs the moment the port is gone
+            drop()
+            try:
+                link.send_haptics([0.0] * 5)
+            except DeviceError as exc:
+                errors.append(str(exc))
+
+        link._drop_port = drop_then_send
+        twin.unplug()
+        assert wait_for(lambda: errors, 3.0)
+        assert f"glove on {twin.path} lost" in errors[0], errors

@@ -368,8 +368,9 @@ class GloveLink:
             except _TRANSPORT_ERRORS as exc:  # only the port's errors: a bug elsewhere must not look like a lost port
                 if self._stop.is_set():
                     break
-                self._drop_port()
+                # LOST (with its message) before the port goes: a command that finds no port then says why
                 self._lost(exc)
+                self._drop_port()
                 with self._cv:
                     self._cv.notify_all()  # commands waiting for a reply fail now, not at their timeout
                 if not self.config.reconnect:
