@@ -232,10 +232,11 @@ def test_a_command_right_after_the_reader_dropped_the_lost_port_says_lost_not_me
     # marked the link LOST, so a command sent in between failed with "glove on ... is not connected", no reason
     with _link(twin.path, handshake=False) as link:
         assert link.wait_state(2.0)
-        errors = []
+        errors, seen = [], []
         drop = link._drop_port
 
         def drop_then_send() -> None:  # a command thread that runs the moment the port is gone
+            seen.append((link.health.state, link.is_stale()))  # and the hand path, a moment before
             drop()
             try:
                 link.send_haptics([0.0] * 5)
@@ -246,3 +247,4 @@ def test_a_command_right_after_the_reader_dropped_the_lost_port_says_lost_not_me
         twin.unplug()
         assert wait_for(lambda: errors, 3.0)
         assert f"glove on {twin.path} lost" in errors[0], errors
+        assert seen == [(LinkState.LOST, True)]

@@ -368,7 +368,9 @@ class GloveLink:
             except _TRANSPORT_ERRORS as exc:  # only the port's errors: a bug elsewhere must not look like a lost port
                 if self._stop.is_set():
                     break
-                # LOST (with its message) before the port goes: a command that finds no port then says why
+                # stale, then LOST (with its message), then the port goes: whoever sees the port gone or the
+                # link LOST also sees it stale, and a command that finds no port says why
+                self._connected.clear()
                 self._lost(exc)
                 self._drop_port()
                 with self._cv:
