@@ -10,6 +10,7 @@ import pytest
 from record_helpers import check_replay_buffer_contract, wait_for, wait_until
 
 from glovity.record import Dataset, Recorder, RecorderConfig
+from glovity.record.session import RecordSession
 from glovity.record.taps import ft_values, glove_values, hand_values, tap_rig
 from glovity.runtime.rig_config import rig_config_from_mapping
 from glovity.runtime.runtime import Runtime
@@ -68,7 +69,10 @@ class Truth:
 @pytest.mark.slow
 def test_an_episode_recorded_on_the_twin_rig_reads_back_with_the_same_values_and_timestamps(tmp_path):
     with Runtime(rig_config_from_mapping(TWINS, "twins")) as rig:
-        with Recorder(RecorderConfig(out_dir=str(tmp_path / "ds"), task="twin rig")) as rec:
+        # the grace a session uses (record/README.md): on a loaded machine a sample stamped before the save can
+        # reach the taps later than the default 50 ms; the truth window would still have it
+        cfg = RecorderConfig(out_dir=str(tmp_path / "ds"), task="twin rig", end_grace_s=RecordSession.END_GRACE_S)
+        with Recorder(cfg) as rec:
             tap = tap_rig(rec, rig)
             truth = Truth(rig)
             assert wait_for(lambda: all(len(truth.s[k]) > 5 for k in truth.s), 20.0), {
