@@ -107,7 +107,9 @@ def test_glovity_record_saves_an_episode_of_the_twin_that_reads_back_exactly_and
     check_replay_buffer_contract(ds.path)
     assert ds.uncommitted()["partial_episodes"], ds.uncommitted()
     rec = ds.episodes[0]
-    assert rec["task"] == "page-flip" and rec["duration_s"] == pytest.approx(3.0, abs=0.5)
+    # --episode-s 3 (as before, 0.5 s less at most); the save comes when the loop sees the time is up and the world
+    # answered for the success detector: on a loaded machine a second or more late (3.75 s seen under load)
+    assert rec["task"] == "page-flip" and 2.5 <= rec["duration_s"] <= 6.0, rec["duration_s"]
     assert rec["meta"]["scene"] == "fresh" and rec["meta"]["world_seed"] == 2 and "world" in rec["meta"]
     # the printed report is the stored one
     flags = {f["code"] + (f" {f['stream']}" if f["stream"] else "") for f in rec["quality"]["flags"]}
