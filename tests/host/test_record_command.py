@@ -140,8 +140,9 @@ def test_glovity_record_saves_an_episode_of_the_twin_that_reads_back_exactly_and
     matched = [(p, q, t) for p, q, t in rows if (p, q) in published]
     assert len(matched) >= 0.95 * len(rows), (len(matched), len(rows))
     for p, q, t in matched:
-        # both stamped on arrival here, from the same line (regression: a held pose matched only its last copy)
-        assert min(abs(t - tp) for tp in published[(p, q)]) < 0.5
+        # both stamped on arrival here, from the same line (regression: a held pose matched only its last copy);
+        # two processes on a loaded machine: their arrivals can be 0.6 s apart (seen), another clock is far off
+        assert min(abs(t - tp) for tp in published[(p, q)]) < 2.0
     assert np.all(tr.values["valid"][: tr.n])
 
     # the table is the native streams resampled on the fixed grid (the library's own rule)
