@@ -16,13 +16,14 @@ import numpy as np
 import pytest
 
 from glovity.devices.forearm import xl330
-from glovity.devices.forearm.bus import ForearmConfig
+from glovity.devices.forearm.bus import ForearmConfig, open_port_handler
 from glovity.devices.forearm.twin import ForearmTwin
 from glovity.devices.ft300.twin import FT300Twin
 
 IDS = [1, 2, 3, 4]
 SRC = Path(__file__).resolve().parents[2] / "host" / "src"
 WATCHDOG_S = ForearmConfig().bus_watchdog_ms / 1000.0  # the documented time: 100 ms after the last packet
+PATIENT_MS = 250.0  # the driver's rx_timeout_floor_ms for a twin in the same process on a loaded host
 TWIN_READ_SLACK_S = 0.05  # how late the in-process twin's thread may read a packet on a loaded host
 
 
@@ -108,24 +109,32 @@ def test_sigkill_of_wrench_run_the_bus_watchdog_stops_every_servo_within_its_tim
         # which load can delay past the moment this test saw the death, by a scheduling delay (not 100 ms)
         t_last_packet = t_fire - silence_s
         assert t_last_packet - t_dead <= TWIN_READ_SLACK_S, (sid, t_fire - t_dead)
-    # Read back with the real SDK (the dead process's exclusive lock went with it).
-    ph = dxl.PortHandler(fat.path)
-    assert ph.openPort() and ph.setBaudRate(1_000_000)
+    # Read back with the real SDK (the dead process's exclusive lock went with it), with the driver's patient
+    # reply timeout: the twin shares this process, and under load a reply can miss the SDK's 34 ms (a failed
+    # read returned 0 for Present Position once, and the check below compared that)
+    _, ph = open_port_handler(dxl, fat.path, PATIENT_MS, "test read-back")
+    assert ph.setBaudRate(1_000_000)
     pk = dxl.PacketHandler(2.0)
+
+    def read(sid, address, size):
+        value, res, _err = getattr(pk, f"read{size}ByteTxRx")(ph, sid, address)
+        assert res == dxl.COMM_SUCCESS, (sid, address, pk.getTxRxResult(res))
+        return value
+
     try:
         for sid in IDS:
-            wd, res, _ = pk.read1ByteTxRx(ph, sid, xl330.ADDR_BUS_WATCHDOG)
-            assert res == dxl.COMM_SUCCESS and xl330.to_signed(wd, 1) == xl330.BUS_WATCHDOG_ERROR
-            moving, _, _ = pk.read1ByteTxRx(ph, sid, xl330.ADDR_MOVING)
-            goal, _, _ = pk.read4ByteTxRx(ph, sid, xl330.ADDR_GOAL_POSITION)
-            present, _, _ = pk.read4ByteTxRx(ph, sid, xl330.ADDR_PRESENT_POSITION)
-            torque, _, _ = pk.read1ByteTxRx(ph, sid, xl330.ADDR_TORQUE_ENABLE)
+            wd = read(sid, xl330.ADDR_BUS_WATCHDOG, 1)
+            assert xl330.to_signed(wd, 1) == xl330.BUS_WATCHDOG_ERROR
+            moving = read(sid, xl330.ADDR_MOVING, 1)
+            goal = read(sid, xl330.ADDR_GOAL_POSITION, 4)
+            present = read(sid, xl330.ADDR_PRESENT_POSITION, 4)
+            torque = read(sid, xl330.ADDR_TORQUE_ENABLE, 1)
             # what the XL330 does (e-Manual, Bus Watchdog): it stops where it is, torque stays on
             assert moving == 0 and abs(goal - present) <= 1 and torque == 1
             # and ignores new goals until register 98 is written 0 (Data Range Error)
             res, err = pk.write4ByteTxRx(ph, sid, xl330.ADDR_GOAL_POSITION, goal + 100)
             assert res == dxl.COMM_SUCCESS and err & 0x7F == 0x04
-            assert pk.read4ByteTxRx(ph, sid, xl330.ADDR_GOAL_POSITION)[0] == goal
+            assert read(sid, xl330.ADDR_GOAL_POSITION, 4) == goal
     finally:
         ph.closePort()
     # a new run clears the fired watchdog and takes over
