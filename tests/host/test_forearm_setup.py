@@ -14,7 +14,7 @@ from glovity.cli.main import main
 from glovity.devices.forearm import calibration as calib
 from glovity.devices.forearm import setup as fs
 from glovity.devices.forearm import xl330
-from glovity.devices.forearm.bus import Forearm, ForearmConfig
+from glovity.devices.forearm.bus import Forearm, ForearmConfig, open_port_handler
 from glovity.devices.forearm.twin import ForearmTwin
 from glovity.errors import ConfigError, DeviceError, DeviceNotFound
 
@@ -46,9 +46,11 @@ def setup_on(twin, scan_ids=(1, 3), bauds=ALL_BAUDS):
 
 
 def sdk_ping(path, baud, sid):
-    """A ping with the bare SDK, as any other tool would send it: (model, comm_result)."""
-    ph = sdk.PortHandler(path)
-    assert ph.openPort() and ph.setBaudRate(baud)
+    """A ping with the real SDK from a client of its own, as any other tool would send it: (model, comm_result).
+    With the same floor under the reply timeout as the setup: the SDK's own 34 ms missed a reply of the twin
+    in this process under load (a flake: RX timeout where the servo was there)."""
+    _, ph = open_port_handler(sdk, path, PATIENT_MS, "test ping")
+    assert ph.setBaudRate(baud)
     try:
         model, res, _ = sdk.PacketHandler(2.0).ping(ph, sid)
     finally:
