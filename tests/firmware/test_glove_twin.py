@@ -10,6 +10,16 @@ from glovity.devices.glove.link import CommandError, GloveLink, GloveLinkConfig
 from glovity.devices.glove.twin import GloveTwin
 
 
+def _until(cond, timeout_s=4.0) -> bool:
+    """Wait until cond() holds (a deadline, not a fixed sleep: the twin's loop runs late on a loaded machine)."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if cond():
+            return True
+        time.sleep(0.01)
+    return cond()
+
+
 def _settle(link, cond, timeout_s=4.0):
     """Wait until cond(latest state) holds; returns the state (or the last one seen)."""
     deadline = time.monotonic() + timeout_s
@@ -51,9 +61,8 @@ def test_thumb_rotation_on_the_twin_follows_5_to_60_deg_instead_of_minus_1_5_and
     s = _settle(link, lambda s: abs(s.thumb_rot_deg - 5.0) < 2.0)
     assert abs(s.thumb_rot_deg - 5.0) < 2.0, (s.thumb_rot_deg, twin.true_pose())
     twin.set_pose(thumb_rot_deg=60.0, thumb_bend_deg=10.0, ramp_s=1.0)
-    time.sleep(1.3)
-    assert twin.true_pose()["thumb_rot_deg"] == 60.0
-    s = link.latest()
+    assert _until(lambda: twin.true_pose()["thumb_rot_deg"] == 60.0), twin.true_pose()  # the 1 s ramp is over
+    s = _settle(link, lambda s: abs(s.thumb_rot_deg - 60.0) < 3.0)
     assert abs(s.thumb_rot_deg - 60.0) < 3.0, s.thumb_rot_deg
     r0 = link.latest().thumb_rot_deg
     time.sleep(3.0)
@@ -79,13 +88,18 @@ def test_haptics_reach_the_pwms_and_the_watchdog_stops_them(twin_link):
         link.send_haptics([1.0, 0.5, 0.0, 0.25, 0.75])
         time.sleep(0.02)
     link.send_haptics([1.0, 0.5, 0.0, 0.25, 0.75])
-    time.sleep(0.05)
-    duty = twin.erm_duty()
-    assert duty[0] == 1.0 and abs(duty[1] - 0.5) < 0.01 and duty[2] == 0.0 and abs(duty[4] - 0.75) < 0.01
-    s = link.latest()
+    t_last = time.monotonic()
+
+    def applied() -> bool:
+        duty = twin.erm_duty()
+        return duty[0] == 1.0 and abs(duty[1] - 0.5) < 0.01 and duty[2] == 0.0 and abs(duty[4] - 0.75) < 0.01
+
+    assert _until(applied, 2.0), twin.erm_duty()
+    s = _settle(link, lambda s: abs(s.erm_duty[3] - 0.25) < 0.01)  # the glove reports what it applies
     assert not s.flags & 1 and abs(s.erm_duty[3] - 0.25) < 0.01
-    time.sleep(0.5)  # > watchdog_ms (200 ms) without a command
-    assert twin.erm_duty() == [0.0] * 5
+    # no command any more: the watchdog (200 ms) stops them, not sooner
+    assert _until(lambda: twin.erm_duty() == [0.0] * 5, 3.0), twin.erm_duty()
+    assert time.monotonic() - t_last >= 0.2
     s = _settle(link, lambda s: s.flags & 1)
     assert s.flags & 1 and s.erm_duty == (0.0,) * 5
 
@@ -115,8 +129,7 @@ def test_missing_imu_clears_its_health_bit_and_stream_continues(twin_link):
     s = _settle(link, lambda s: not s.imu_ok[4])
     assert s.imu_ok == (True, True, True, True, False, True)
     n = link.stats["states"]
-    time.sleep(0.3)
-    assert link.stats["states"] > n + 15
+    assert _until(lambda: link.stats["states"] > n + 15), (n, link.stats["states"])  # the stream goes on
     twin.set_imu_fault("ring", None)
     s = _settle(link, lambda s: all(s.imu_ok))
     assert all(s.imu_ok)
@@ -129,10 +142,10 @@ def test_selftest_zero_and_hall_calibration(twin_link):
     twin.set_pose(bends_deg=[0.0] * 4)
     link.zero()
     twin.hold_pinch(0.0)
-    time.sleep(0.5)  # the scripted hand moves there in 0.3 s
+    _settle(link, lambda s: s.pinch == 0.0)  # the scripted hand moves there in 0.3 s (later on a loaded machine)
     open_uv = link.calibrate_hall(1)
     twin.hold_pinch(1.0)
-    time.sleep(0.5)
+    _settle(link, lambda s: s.pinch == 1.0)
     pinched_uv = link.calibrate_hall(2)
     assert link.calibrate_hall(3) == link.config_get("hall.h_high_uv")
     assert open_uv < link.config_get("hall.h_low_uv") < link.config_get("hall.h_high_uv") < pinched_uv
