@@ -157,14 +157,30 @@ def test_a_session_on_the_world_twin_records_every_stream_exactly_flags_stalls_a
     # the arm's targets: the same commands, stamped on the tracker thread right after the path sent them
     # (none when a stall on this loaded machine made the arm hold before the episode began: it holds until
     # re-engaged, and the scripted operator does not re-clutch)
+    # This copy is stamped after the recorder's, so near the episode's ends it can fall on the other side of a
+    # boundary (a flake under load: 178 recorded, 177 in the window): the recorded rows are a run of these
+    # commands, in order, each up to lag_s after its recorded stamp, and every command sent well inside the
+    # episode is among them.
+    lag_s = 0.1
     with truth.lock:
-        cmds = [(t, v) for t, v in truth.arm_cmd if rec["t_start_s"] <= t <= rec["t_end_s"]]
+        cmds = list(truth.arm_cmd)
     ac = nat["arm_cmd"]
-    assert ac.n == len(cmds), (ac.n, len(cmds))
-    if cmds:
-        np.testing.assert_array_equal(flat(ac), np.array([v for _, v in cmds]))
-        lag = np.array([t for t, _ in cmds]) - ac.t_s
-        assert np.all(lag >= 0) and np.all(lag < 0.1), lag
+    inside = [i for i, (t, _) in enumerate(cmds) if rec["t_start_s"] + lag_s <= t <= rec["t_end_s"]]
+    if ac.n == 0:
+        assert not inside, len(inside)
+    else:
+        got_v, got_t = flat(ac), ac.t_s
+
+        def run_at(k: int) -> bool:
+            run = cmds[k : k + ac.n]
+            lag = np.array([t for t, _ in run]) - got_t
+            return bool(
+                np.array_equal(got_v, np.array([v for _, v in run])) and np.all(lag >= 0) and np.all(lag < lag_s)
+            )
+
+        starts = [k for k in range(len(cmds) - ac.n + 1) if run_at(k)]
+        assert starts, (ac.n, len(cmds))
+        assert all(starts[0] <= i < starts[0] + ac.n for i in inside), (starts[0], ac.n, inside[:1], inside[-1:])
 
     # replay the episode to the twin: the hand goes to what was commanded, and every device is left safe
     res = replay_episode(out, 0, rig_config=cfg)
