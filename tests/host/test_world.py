@@ -330,3 +330,20 @@ def test_glovity_wrench_tare_world_recovers_the_models_hand_mass_and_com():
     assert res["mass_kg"] == pytest.approx(truth["mass_kg"], rel=0.01)
     np.testing.assert_allclose(res["com_m"], truth["com_m"], atol=0.002)
     np.testing.assert_allclose(res["bias"][:3], truth["bias"][:3], atol=0.1)
+
+
+def test_a_world_twin_whose_stop_hangs_exits_anyway_after_its_stop_timeout():
+    # Regression: a `glovity twin world` whose parent was gone (stdin closed) hung in stop() and, an orphan,
+    # kept stepping the physics at half a core for 40 minutes (it loaded every later test on the machine).
+    code = (
+        "import sys, time\n"
+        "import glovity.world.host as h\n"
+        "h.STOP_TIMEOUT_S = 1.0\n"
+        "h.WorldTwinHost.stop = lambda self: time.sleep(600)\n"
+        "sys.exit(h.serve_world(h.WorldTwinConfig(devices=()), status_period_s=60, duration_s=0.2))\n"
+    )
+    t0 = time.monotonic()
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 1, proc.stderr[-2000:]
+    assert "stopping took more than 1 s" in proc.stderr
+    assert time.monotonic() - t0 < 100  # not the 600 s the stop would have taken

@@ -794,7 +794,17 @@ def serve_world(
             if t_end is not None and now >= t_end:
                 break
     finally:
-        host.stop()
+        # A stop that hangs (a twin's thread that never ends) must not leave this process running with
+        # nobody to stop it: once its parent is gone it is an orphan. One was found still stepping the
+        # physics at half a core 40 minutes after its test ended. After STOP_TIMEOUT_S it exits anyway
+        # (no hardware here; the renderer child exits with us: PR_SET_PDEATHSIG and its stdin).
+        guard = threading.Timer(STOP_TIMEOUT_S, _exit_stuck, args=(STOP_TIMEOUT_S,))
+        guard.daemon = True
+        guard.start()
+        try:
+            host.stop()
+        finally:
+            guard.cancel()
         signal.signal(signal.SIGINT, old_int)
         signal.signal(signal.SIGTERM, old_term)
     if done.is_set() and rc == 0:
@@ -803,6 +813,22 @@ def serve_world(
         out.write(dumps({**host.status(), "event": "stopped"}).decode())
         out.flush()
     return rc
+
+
+STOP_TIMEOUT_S = 15.0  # how long `glovity twin world` waits for its twins to stop before it exits anyway
+
+
+def _exit_stuck(timeout_s: float) -> None:
+    try:
+        print(
+            f"glovity: twin world: stopping took more than {timeout_s:g} s (a twin's thread did not end); "
+            "exiting without it",
+            file=sys.stderr,
+            flush=True,
+        )
+    except (OSError, ValueError):  # stderr is gone with the parent: exit all the same
+        pass
+    os._exit(1)
 
 
 def _control_line(host: WorldTwinHost, line: str) -> dict:
