@@ -480,3 +480,24 @@ def test_stop_without_any_reply_is_not_confirmed_safe(twin):
     fa._read_once = no_reply  # and no register read-back is answered either
     fa.close()
     assert fa.safe_error is not None and "not left safe" in str(fa.safe_error)
+
+
+def test_neutral_after_a_fired_bus_watchdog_clears_it_and_is_confirmed_and_stop_leaves_safe(twin):
+    # Regression (test_wrench_run_process under load): after a host stall the Bus Watchdog had fired, so the
+    # goals were read-only; the stop's neutral then failed ("Goal Position reads 175.8 deg, commanded 180.0")
+    # and the watchdog was cleared only afterwards, so the stop said "not left safe".
+    clock = FakeClock()
+    fa = make(twin, clock, bus_watchdog_ms=1000, read_period_s=0.5)  # the keeper's reads come late
+    fa.connect()
+    prime(fa, clock)
+    fa.set_angles_deg([200.0, 160.0, 200.0, 160.0])
+    assert goals_reach(twin, [200.0, 160.0, 200.0, 160.0])
+    twin.fire_bus_watchdog(2)
+    assert fa.go_neutral(verify=True) is not None  # confirmed by reading the goals back
+    assert np.allclose(goals(twin), 180.0, atol=PULSE_DEG)
+    assert twin.register(2, "bus_watchdog") == fa.config.watchdog_units  # cleared and re-armed
+    fa.set_angles_deg([200.0, 160.0, 200.0, 160.0])
+    twin.fire_bus_watchdog(3)
+    fa.close()
+    assert fa.safe_error is None and fa.last_readback is not None and fa.last_readback.safe
+    assert np.allclose(goals(twin), 180.0, atol=PULSE_DEG) and torque(twin) == [0] * 4

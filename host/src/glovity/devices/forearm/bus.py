@@ -998,7 +998,32 @@ class Forearm:
                 self._verify_goals(self.neutral_deg)
             return self._cmd_deg.copy()
 
-    def _verify_goals(self, expected_deg: np.ndarray) -> None:
+    def _clear_fired_watchdogs(self) -> list[int]:
+        """Clear the Bus Watchdog of every servo where it fired (98 reads -1: goals are read-only until it is
+        cleared); returns their ids. Re-armed when torque is on. Raises ForearmLinkError when it cannot tell."""
+        ids = self.config.servo_ids
+        with self._lock:
+            if not self._group_read(self._gsr_wd, 1):
+                raise self._link_error("read of the Bus Watchdog registers", "no valid reply")
+            fired = [
+                sid
+                for sid in ids
+                if xl330.to_signed(self._gsr_wd.getData(sid, xl330.ADDR_BUS_WATCHDOG, 1), 1) == xl330.BUS_WATCHDOG_ERROR
+            ]
+            for sid in fired:
+                self._write(sid, xl330.ADDR_BUS_WATCHDOG, 1, 0, check_alert=False)
+            if fired:
+                self._count("watchdog_fires")
+                log.warning(
+                    "%s: the Bus Watchdog had fired on servo id(s) %s (their goals were read-only); cleared",
+                    self._where(),
+                    ", ".join(map(str, fired)),
+                )
+                if self.torque_on:
+                    self._arm_watchdog()
+            return fired
+
+    def _verify_goals(self, expected_deg: np.ndarray, retry_after_watchdog: bool = True) -> None:
         ids = self.config.servo_ids
         # the read-back is asked again when a reply is missed (a loaded host): the neutral goal is written
         # once; only an answer confirms it, and no answer after STOP_CONFIRM_TRIES is a failure
@@ -1018,6 +1043,18 @@ class Forearm:
             for i in ids
         ]
         bad = [(sid, g, e) for sid, g, e in zip(ids, goals, expected_deg) if abs(g - e) > 2 * xl330.DEG_PER_PULSE]
+        if bad and retry_after_watchdog:
+            # A fired Bus Watchdog (the host stalled longer than bus_watchdog_ms) makes the goals read-only: clear
+            # it and send the goal once more before calling it a failure (test_wrench_run_process under load:
+            # "Goal Position reads 175.8 deg, commanded 180.0" at stop, the watchdog cleared only afterwards)
+            try:
+                fired = self._clear_fired_watchdogs()
+            except ForearmLinkError:
+                fired = []
+            if fired:
+                self._send(expected_deg)
+                self._verify_goals(expected_deg, retry_after_watchdog=False)
+                return
         if bad:
             err = ForearmSafeError(
                 f"{self._where()}: going to neutral failed on "
@@ -1352,6 +1389,10 @@ class Forearm:
         not_neutral: list[int] | None = []
         if self.torque_on and self.hardware_fault is None:
             try:
+                try:  # a fired Bus Watchdog would leave the neutral goal unwritten (read-only goals)
+                    self._clear_fired_watchdogs()
+                except ForearmLinkError as exc:
+                    log.debug("%s: Bus Watchdog check before neutral: %s", self._where(), exc)
                 self.go_neutral()
                 deadline = time.monotonic() + self.config.neutral_settle_s  # a real wait, whatever the clock
                 while time.monotonic() < deadline:

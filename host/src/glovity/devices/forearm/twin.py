@@ -341,6 +341,12 @@ class ForearmTwin(Twin):
             s.set("hardware_error_status", s.get("hardware_error_status") | bits)
             s.set("torque_enable", 0)
 
+    def fire_bus_watchdog(self, servo_id: int) -> None:
+        """Fire that servo's Bus Watchdog now, as a host stall longer than its time would (98 := -1, it stops
+        where it is, its goals read-only until 98 is written)."""
+        with self._lock:
+            self._fire_watchdog(self.servos[servo_id], time.monotonic())
+
     def drop_replies(self, count: int, servo_id: int | None = None) -> None:
         """Swallow the next `count` replies (of one servo, or of any)."""
         with self._lock:
