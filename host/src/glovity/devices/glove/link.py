@@ -368,8 +368,11 @@ class GloveLink:
             except _TRANSPORT_ERRORS as exc:  # only the port's errors: a bug elsewhere must not look like a lost port
                 if self._stop.is_set():
                     break
-                self._drop_port()
+                # stale, then LOST (with its message), then the port goes: whoever sees the port gone or the
+                # link LOST also sees it stale, and a command that finds no port says why
+                self._connected.clear()
                 self._lost(exc)
+                self._drop_port()
                 with self._cv:
                     self._cv.notify_all()  # commands waiting for a reply fail now, not at their timeout
                 if not self.config.reconnect:
