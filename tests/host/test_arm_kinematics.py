@@ -4,7 +4,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import assume, given, settings
+from hypothesis import assume, example, given, settings
 from hypothesis import strategies as st
 
 from glovity.devices.arm import kinematics as k
@@ -100,6 +100,9 @@ def test_nearest_wraps_by_whole_turns_into_the_joint_range():
 
 
 @given(joints, st.floats(-0.5, 0.5), st.sampled_from([0.0, math.pi]))
+# regression (hypothesis found it): q5 = pi through a rotation vector leaves |sin q5| ~ 6e-10 of noise, which
+# picked a far member of the singular family, so ik answered from the other shoulder branch
+@example((-5.125, -5.125, 0.6675, 0.0, 0.0, 0.668), 0.0, math.pi)
 def test_wrist_singular_poses_are_rejected_naming_the_wrist(q, frac, base):
     q = list(q)
     q[4] = base + frac * CFG.wrist_min_sin  # |sin q5| below the margin

@@ -300,8 +300,8 @@ def _ik_all(m, q6_hint, params) -> list:
         for i5, wr in enumerate((1.0, -1.0)):
             q5 = math.atan2(wr * s5_abs, c5)
             s5 = wr * s5_abs
-            if s5_abs < 1e-10:
-                q6 = q6_hint  # wrist singularity: only q4 + q6 is determined
+            if s5_abs < _WRIST_S5_EPS:
+                q6 = q6_hint  # wrist singularity: q6 is not determined; the hint picks one of the family
             else:
                 q6 = math.atan2(wr * num, wr * den)
             s6, c6 = math.sin(q6), math.cos(q6)
@@ -332,6 +332,13 @@ def _ik_all(m, q6_hint, params) -> list:
                     _wrap_pi(q6),
                 )
     return out
+
+
+# Below this |sin q5| the q6 from atan2 is rounding noise: a pose that went through a rotation vector near a
+# rotation of pi carries ~1e-9 there (hypothesis found q5 = pi with 6e-10: the noise picked a far member of
+# the singular family, and `ik` answered from another shoulder branch instead of naming the wrist). Taking
+# the hint there changes the orientation by at most about this much (rad).
+_WRIST_S5_EPS = 1e-7
 
 
 def _wrap_pi(a: float) -> float:
