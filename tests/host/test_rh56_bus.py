@@ -1,6 +1,5 @@
 """The RH56 bus scheduler (HandBus) against the RH56 twin, and its read placement (FrameClock)."""
 
-import itertools
 import threading
 import time
 
@@ -34,20 +33,15 @@ def hand(twin):
 # -- bus scheduler ---------------------------------------------------------------
 
 
-def test_bus_writes_every_cycle_and_interleaves_force_reads_within_the_read_budget(hand, twin):
-    reads0, t0 = twin.stats.reads, time.monotonic()
-    with HandBus(hand, HandBusConfig(ramp_s=0, idle_period_s=0.005, read_rate_hz=50)) as bus:
+def test_bus_writes_every_cycle_and_interleaves_force_reads(hand, twin):
+    with HandBus(hand, HandBusConfig(ramp_s=0, idle_period_s=0.005)) as bus:
         bus.command([700] * 6)
         assert wait_for(lambda: bus.stats["force_reads"] >= 20)
         s = bus.stats
-        reads, elapsed = twin.stats.reads - reads0 - 1, time.monotonic() - t0  # less start()'s probe
     assert twin.angle_set() == (700,) * 6
-    # Every cycle writes (keep-alive at up to 200/s); at most one read per cycle and within the 50/s
-    # budget (plus the two reads it may hold), two in three of them forces.
+    # One read per written cycle; forces take every other read.
     assert s["writes"] >= 20
-    assert reads <= s["writes"] + 2
-    assert reads <= 50 * elapsed + 3
-    assert s["force_reads"] >= 2 * reads // 3 - 1
+    assert s["force_reads"] >= s["writes"] // 2 - 2
     assert bus.feedback().forces_g == (0,) * 6
     assert bus.feedback().status is not None and bus.feedback().error == (0,) * 6
 
@@ -366,91 +360,3 @@ def test_a_command_written_on_the_callers_thread_while_a_fault_holds_keeps_the_s
             bus.command([50] * 6)
         assert bus.stats["caller_writes"] > before
         assert twin.angle_set() == (600,) * 6
-
-
-# -- write priority (regression: a glove frame waited behind a force read that started after it came) --
-
-
-def transaction_log(hand):
-    """Record every transaction the bus starts on `hand`, in order: ("write", values) or ("read", register)."""
-    log, lock = [], threading.Lock()
-    read, write = hand.read_register, hand.set_angles
-
-    def read_register(reg):
-        with lock:
-            log.append(("read", reg.name))
-        return read(reg)
-
-    def set_angles(angles):
-        with lock:
-            log.append(("write", tuple(int(a) for a in angles)))
-        return write(angles)
-
-    hand.read_register, hand.set_angles = read_register, set_angles
-    return log
-
-
-def next_after(log, entry):
-    i = log.index(entry)
-    return log[i + 1] if i + 1 < len(log) else None
-
-
-@pytest.mark.parametrize("write_on_caller", [False, True])
-def test_a_command_that_comes_while_a_write_is_on_the_wire_is_written_next_before_any_read(hand, twin, write_on_caller):
-    # Before: the bus thread decided on its read before its write and started it even though a newer
-    # glove frame had come during the write, so that frame waited a whole read (~2.5 ms at 115 200 bps).
-    # (Within max_read_gap_s: an overdue read goes first, see the starvation test below.)
-    log = transaction_log(hand)
-    a, b = (410,) * 6, (420,) * 6
-    cfg = HandBusConfig(ramp_s=0, idle_period_s=1.0, max_read_gap_s=1.0, write_on_caller=write_on_caller)
-    with HandBus(hand, cfg) as bus:
-        fired = threading.Event()
-
-        def during_write(src_t, tx_t, written):  # runs on the writing thread, the transaction in progress
-            if written == a and not fired.is_set():
-                fired.set()
-                bus.command(b)
-
-        bus.add_write_listener(during_write)
-        assert wait_for(lambda: bus._parked and not bus._claimed)
-        bus.command(a)
-        assert wait_for(lambda: twin.angle_set() == b)
-    assert fired.is_set()
-    assert next_after(log, ("write", a)) == ("write", b)
-
-
-def test_a_command_that_comes_during_a_force_read_is_written_right_after_it(hand, twin):
-    # A due read delays a pending angle write by at most the one transaction already on the wire.
-    log = transaction_log(hand)
-    c_ = (430,) * 6
-    with HandBus(hand, HandBusConfig(ramp_s=0, idle_period_s=0.005)) as bus:
-        bus.command([500] * 6)
-        fired = threading.Event()
-
-        def during_read(fb):  # runs on the bus thread right after a force read, still inside it
-            if not fired.is_set():
-                fired.set()
-                bus.command(c_)
-
-        bus.add_listener(during_read)
-        assert wait_for(lambda: twin.angle_set() == c_)
-    i = log.index(("write", c_))
-    assert log[i - 1] == ("read", "FORCE_ACT")
-
-
-def test_commands_that_keep_coming_never_starve_the_reads_past_max_read_gap(hand, twin):
-    # A glove faster than the bus can follow always has a command waiting when a transaction ends: the write
-    # priority must not stop the force reads (haptics) and the ERROR reads (faults) for good.
-    with HandBus(hand, HandBusConfig(ramp_s=0, write_on_caller=False, max_read_gap_s=0.02)) as bus:
-        k = itertools.count()
-
-        def flood(src_t, tx_t, written):  # a newer command is waiting whenever a write ends
-            bus.command([300 + next(k) % 400] * 6)
-
-        bus.add_write_listener(flood)
-        bus.command([300] * 6)
-        assert wait_for(lambda: bus.stats.get("reads_yielded", 0) >= 5)
-        f0, e0 = bus.stats["force_reads"], twin.stats.reads
-        assert wait_for(lambda: bus.stats["force_reads"] >= f0 + 5)
-        assert twin.stats.reads > e0
-        bus.remove_write_listener(flood)

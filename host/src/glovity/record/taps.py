@@ -112,9 +112,9 @@ def tap_hand_path(rec: Recorder, path, glove_rate_hz: float = 100.0) -> Tap:
 
 
 def _force_read_hz(bus) -> float:
-    # reads follow the writes at the glove rate (100 Hz), at most read_rate_hz of them; forces their share
+    # one force read every other read; a read follows each write at the glove rate
     pattern = bus.config.read_pattern
-    return min(100.0, bus.config.read_rate_hz) * pattern.count("forces") / len(pattern)
+    return 100.0 * pattern.count("forces") / len(pattern)
 
 
 def tap_ft(rec: Recorder, ft, compensate, rate_hz: float = 100.0) -> Tap:

@@ -1,17 +1,11 @@
 """The RH56 bus scheduler (`HandBus`) and the glove-clock read placement (`FrameClock`).
 
 `HandBus` runs the bus on its own thread: every cycle writes ANGLE_SET (the
-newest command, or the held one) and then, within a read budget (``read_rate_hz``,
-75/s), one read from a rotation in which FORCE_ACT is two reads in three and
-ERROR / ANGLE_ACT / STATUS share the rest. At 115 200 bps a 6-angle write is
-1.74 ms + 0.78 ms ack and a force read 0.78 ms + 1.74 ms (devices.md 6.2 and
-13), so a cycle is about 5 ms on the wire.
-
-A pending angle write goes before a due read: whoever starts a transaction
-takes the wire under the bus lock, and the bus thread starts a read only when
-no command waits, so a command delays behind at most the one transaction
-already on the wire. The budget is below the glove rate, so a cycle whose read
-would not fit before the next frame skips it and the force rate holds.
+newest command, or the held one) and then one read from a rotation in which
+FORCE_ACT is every other read and ANGLE_ACT / STATUS / ERROR share the rest.
+At 115 200 bps a 6-angle write is 1.74 ms + 0.78 ms ack and a force read
+0.78 ms + 1.74 ms (devices.md 6.2 and 13), so a cycle is about 5 ms on the
+wire: 200 writes/s and 100 force reads/s at most.
 
 A cycle starts as soon as a new command arrives and at least every
 ``idle_period_s`` otherwise. When the bus thread is idle, `command()` writes
@@ -24,7 +18,8 @@ predicts the next glove frame's arrival from the glove's own sample clock
 after a write, the read is started only if it ends ``read_margin_s`` plus
 that early-arrival quantile before the predicted arrival, and is deferred
 otherwise, but never for longer than ``max_read_gap_s``. At the glove's
-default 100 Hz that gives 100 writes/s and about 50 force reads/s. ``fill_idle_reads`` adds reads between
+default 100 Hz that gives 100 writes/s and 44-50 force reads/s; at 200 Hz,
+200 writes/s and 20-25 force reads/s. ``fill_idle_reads`` adds reads between
 frames where they fit the same rule (off by default).
 
 Faults (the hand's `Health`, `glovity.devices.health`), each putting only the hand
@@ -173,16 +168,9 @@ class HandBusConfig:
     # glove reader) instead of waking the bus thread: no thread wake-up in the latency,
     # but the caller is blocked for the write and its ack (~2.5 ms at 115 200 bps).
     write_on_caller: bool = True
-    # At most one read per cycle, taken in turn: forces two reads in three. Must read "forces"
+    # One read per cycle, taken in turn: forces every other cycle. Must read "forces"
     # (haptics) and "error" (faults are only seen there).
-    read_pattern: tuple[str, ...] = (
-        "forces", "forces", "error", "forces", "forces", "angles",
-        "forces", "forces", "error", "forces", "forces", "status",
-    )  # fmt: skip
-    # Reads per second at most (a budget that refills at this rate, up to two reads' worth): below the
-    # glove rate, so a cycle whose read would not end before the next frame can skip it without the
-    # force rate dropping (75/s with the pattern above: 50 force reads/s at a 100 Hz glove).
-    read_rate_hz: float = bounded(75.0, 1.0, 1000.0, "Hz")
+    read_pattern: tuple[str, ...] = ("forces", "angles", "forces", "status", "forces", "error")
     # First command, and the first after the hand came back: move from the measured angles
     # to the target over this time (0: no host ramp; the hand's SPEED_SET still limits it).
     ramp_s: float = bounded(1.0, 0.0, 10.0, "s")
@@ -373,19 +361,15 @@ class HandBus:
                     self._st.counters[f"commands_during_{self._in_transaction}"] += 1
             if not (
                 self.config.write_on_caller
-                and self._thread is not None
+                and self._parked
                 and not self._claimed
-                and not self._bus_owns
                 and not self._clear_requested
                 and not self._stop.is_set()
-                and not self._st.lost
-                and self.hand.is_connected
             ):
                 self._new = True
                 self._cond.notify()
                 return
-            # No transaction on the wire (the bus thread is parked or between two): write on this thread,
-            # with no thread hand-off; the bus thread does not start a read while a caller holds the wire.
+            # The bus thread is parked: write on this thread, with no thread hand-off.
             self._claimed = True
             with self._st_lock:
                 self._st.counters["caller_writes"] += 1
@@ -517,15 +501,10 @@ class HandBus:
     def _loop(self) -> None:
         i = 0
         pattern = self.config.read_pattern
-        last_read_t = time.monotonic()  # start() has just read the angles
-        budget, budget_t = 1.0, last_read_t  # reads allowed now (refills at read_rate_hz, up to 2)
+        last_read_t = 0.0
         while not self._stop.is_set():
             if self._needs_recovery():
-                self._own_wire()
-                try:
-                    self._recover_once()
-                finally:
-                    self._release_wire()
+                self._recover_once()
                 continue
             with self._cond:
                 if (
@@ -549,75 +528,37 @@ class HandBus:
                 frames, self._frames = self._frames, []
                 clear = self._clear_requested
                 self._clear_requested = False
-                keep_alive = not new and not caller_wrote and target is not None and self._idle_write_due()
-                # The wire is the bus thread's from here to the end of the write: a command that comes
-                # meanwhile is the next write (command() sees _bus_owns), never overtaken by a read.
-                self._bus_owns = bool(clear or new or keep_alive)
             if self._needs_recovery():  # a caller's write just lost the port
                 with self._cond:
                     self._new = self._new or new
                     self._clear_requested = self._clear_requested or clear
-                    self._bus_owns = False
                 continue
-            try:
-                if clear:
-                    self._do(self._clear, "clear")
-                if new or keep_alive:
+            if clear:
+                self._do(self._clear, "clear")
+            if new or caller_wrote or (target is not None and self._idle_write_due()):
+                if new or not caller_wrote:
                     self._do(  # the lambda runs at once, inside this iteration
                         lambda: self._write(target, src_t if new else None, cmd_t if new else None, during),  # noqa: B023
                         "write",
                     )
-            finally:
-                self._release_wire()
-            for dev_t, host_t in frames:
-                self.clock.note_frame(dev_t, host_t)
-            now = time.monotonic()
-            budget = min(2.0, budget + (now - budget_t) * self.config.read_rate_hz)
-            budget_t = now
-            if new or caller_wrote or keep_alive:
-                if now - last_read_t < self.config.max_read_gap_s:
-                    if budget < 1.0:
-                        # The reads the haptics need are done for now: leave this cycle's bus free.
-                        with self._st_lock:
-                            self._st.counters["reads_skipped"] += 1
-                        continue
-                    if (new or caller_wrote) and not self._room_for_a_read():
-                        # The next glove frame is due before a read would end: keep the bus free.
-                        with self._st_lock:
-                            self._st.counters["reads_deferred"] += 1
-                        continue
+                for dev_t, host_t in frames:
+                    self.clock.note_frame(dev_t, host_t)
+                if (
+                    (new or caller_wrote)
+                    and not self._room_for_a_read()
+                    and time.monotonic() - last_read_t < self.config.max_read_gap_s
+                ):
+                    # The next glove frame is due before a read would end: keep the bus free.
+                    with self._st_lock:
+                        self._st.counters["reads_deferred"] += 1
+                    continue
                 if self._needs_recovery():
                     continue
-            overdue = time.monotonic() - last_read_t >= self.config.max_read_gap_s
-            with self._cond:
-                if self._claimed or self._clear_requested or self._stop.is_set() or (self._new and not overdue):
-                    # A command came after the write: it goes first, the read waits for the next cycle; but
-                    # never past max_read_gap_s, or a glove the bus cannot keep up with would starve the
-                    # forces (haptics) and the ERROR bits (faults).
-                    with self._st_lock:
-                        self._st.counters["reads_yielded"] += 1
-                    continue
-                self._bus_owns = True
             t0 = time.monotonic()
-            try:
-                self._do(lambda: self._read(pattern[i % len(pattern)]), "read")  # noqa: B023 (runs at once)
-            finally:
-                self._release_wire()
+            self._do(lambda: self._read(pattern[i % len(pattern)]), "read")  # noqa: B023 (runs at once)
             last_read_t = time.monotonic()
-            budget = max(0.0, budget - 1.0)
             self._read_s = 0.8 * self._read_s + 0.2 * (last_read_t - t0)
             i += 1
-
-    def _own_wire(self) -> None:
-        """Take the wire for the bus thread (after a caller's write in progress)."""
-        with self._cond:
-            while self._claimed and not self._stop.is_set():
-                self._cond.wait(0.05)
-            self._bus_owns = True
-
-    def _release_wire(self) -> None:
-        with self._cond:
-            self._bus_owns = False
 
     # Reads are placed so that a new command does not wait for the bus (see FrameClock).
     _read_s = 0.0025  # EWMA of one read transaction
@@ -633,7 +574,6 @@ class HandBus:
     _in_transaction = ""  # the kind of transaction on the wire, "" when idle
     _parked = False  # the bus thread waits for work (guarded by _cond)
     _claimed = False  # command() is writing on the caller's thread (guarded by _cond)
-    _bus_owns = False  # the bus thread has the wire for a transaction (guarded by _cond)
     _caller_wrote = False  # ... and has written; the bus thread places the read next
 
     def _do(self, fn, kind: str) -> None:
