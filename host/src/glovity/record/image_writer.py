@@ -131,8 +131,8 @@ def _child(spec: dict) -> int:
     if policy in ("idle", "batch") and hasattr(os, "sched_setscheduler"):
         try:
             os.sched_setscheduler(0, os.SCHED_IDLE if policy == "idle" else os.SCHED_BATCH, os.sched_param(0))
-        except OSError:
-            pass
+        except OSError as exc:  # an experiment's knob: say that it did not take, and run as normal
+            log.warning("image writer: GLOVITY_IMAGE_WRITER_POLICY=%s refused (%s); running as normal", policy, exc)
     cam = camera_from_spec(spec["camera"])
     codec = compressor(spec.get("compressor", "none"))
     try:
