@@ -21,6 +21,8 @@ from glovity.world.process import WorldTwinProcess  # noqa: F401 - re-exported f
 
 import numpy as np
 
+PATIENT_STALE_S = 0.15  # the FT stream's stale bound here (the drivers' default: 0.05 s; see _start_ft)
+
 
 class HostHarness:
     """The host side on a WorldTwinProcess's ports and channels (see the module docstring)."""
@@ -59,7 +61,13 @@ class HostHarness:
         from glovity.devices.ft300 import FT300, FT300Config
         from glovity.paths.tare import TareResult
 
-        self.ft = self._stack.enter_context(FT300(FT300Config(port=self.info["ft300"]["port"])))
+        # Patient stream bounds: these end-to-end tests pin the feedback loop (press -> feel -> flip); the 100 ms
+        # fault -> safe bounds are pinned by test_teleop_faults and test_wrench_faults. With the drivers' 50 ms
+        # a loaded host put the servos at neutral dozens of times mid-press, and the operator, feeling nothing,
+        # pressed into the force stop (make test on a clean clone: "excessive force stop").
+        self.ft = self._stack.enter_context(
+            FT300(FT300Config(port=self.info["ft300"]["port"], stale_after_s=PATIENT_STALE_S))
+        )
         got = []
         deadline = time.monotonic() + 10.0
         while len(got) < 50 and time.monotonic() < deadline:
@@ -97,6 +105,7 @@ class HostHarness:
         from glovity.devices.forearm.bus import Forearm, ForearmConfig, min_watchdog_ms
         from glovity.paths.wrench_filter import DynamicWindowFilter
         from glovity.paths.wrench_map import WrenchMapper, combined_limits, load_map_config
+        from glovity.paths.wrench_path import WrenchPathConfig
         from glovity.runtime.wrench import WrenchPath
 
         s = self._stack
@@ -114,7 +123,12 @@ class HostHarness:
         neutral, lo, hi = combined_limits(map_cfg, self.forearm)
         self.mapper = WrenchMapper(map_cfg.with_servo_limits(neutral, lo, hi))
         self.wrench_path = WrenchPath(
-            self.ft, self.forearm, self.mapper, DynamicWindowFilter(map_cfg.filter), self.tare
+            self.ft,
+            self.forearm,
+            self.mapper,
+            DynamicWindowFilter(map_cfg.filter),
+            self.tare,
+            config=WrenchPathConfig(stale_after_s=PATIENT_STALE_S),
         )
         s.enter_context(self.wrench_path)
 
