@@ -216,10 +216,9 @@ def _fault(rig, device, fault, babble, base, affected, others, ended) -> None:
         if p == "arm":
             # A loaded host can stall the tracker stream past its 80 ms once more after the re-engage (CI:
             # "tracker stale (no valid pose for 85 ms)"); the arm then holds again and, like an operator,
-            # the test re-engages once the stream is fresh (a few times at most).
-            for _ in range(3):
-                if wait_for(moving, 5.0):
-                    break
+            # the test re-engages once the stream is fresh, for up to 40 s.
+            deadline = time.monotonic() + 40.0  # a clean clone on a slow machine needed more than 3 tries
+            while time.monotonic() < deadline and not wait_for(moving, 5.0):
                 if rig.rt.arm_teleop.path.state != "engaged":
                     wait_for(lambda: not rig.rt.arm_teleop._reasons(time.monotonic()), 10.0)
                     rig.engage()
