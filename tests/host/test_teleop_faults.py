@@ -64,10 +64,16 @@ class FaultRig:
         assert wait_for(lambda: self.rt.arm_teleop.path.state == "engaged", 10.0), self.rt.status()["arm"]
 
     def ready(self, paths) -> None:
-        """The arm engaged, and the paths about to be faulted up and not safe."""
-        if self.rt.arm_teleop.path.state != "engaged":
-            self.engage()
-        assert wait_for(lambda: not any(self.paths()[p]["safe"] for p in paths), 20.0), {
+        """The arm engaged, and the paths about to be faulted up and not safe. A tracker stall of a loaded
+        host disengages the arm on its own: it is engaged again once the stream is fresh, as an operator would."""
+        deadline = time.monotonic() + 40.0
+        while True:
+            if self.rt.arm_teleop.path.state != "engaged":
+                wait_for(lambda: not self.rt.arm_teleop._reasons(time.monotonic()), 10.0)
+                self.engage()
+            if wait_for(lambda: not any(self.paths()[p]["safe"] for p in paths), 5.0) or time.monotonic() > deadline:
+                break
+        assert not any(self.paths()[p]["safe"] for p in paths), {
             n: p["reason"] for n, p in self.paths().items() if p["safe"]
         }
 
