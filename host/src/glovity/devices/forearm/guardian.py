@@ -203,7 +203,7 @@ class _Run:
         except OSError as exc:  # the event itself is on stderr above; say that its record is missing
             try:
                 print(f"glovity forearm guardian: could not write {log_path()}: {exc}", file=sys.stderr, flush=True)
-            except OSError:
+            except OSError:  # stderr is gone too: nobody is left to tell (the torque-off itself is read back)
                 pass
 
     def port_handler(self):
