@@ -51,6 +51,15 @@ def no_usb(monkeypatch):
     monkeypatch.setattr(list_ports, "comports", lambda *a, **k: [])
 
 
+@pytest.fixture
+def priority_granted(monkeypatch):
+    """The machine grants the priority a config asks for (CI may not run as root); test_priority.py covers
+    the refused case."""
+    from glovity import priority
+
+    monkeypatch.setattr(priority, "probe", lambda p: (True, f"{p} allowed"))
+
+
 def _run(capsys, argv):
     rc = main(argv)
     out = capsys.readouterr()
@@ -286,7 +295,9 @@ def test_ports_probe_refuses_a_missing_port_and_assign_at_once(no_usb, capsys):
     assert rc == 2 and "--probe and --assign" in err
 
 
-def test_the_shipped_twin_config_passes_with_the_runtimes_loader_and_every_device_on_the_twin(no_usb, capsys):
+def test_the_shipped_twin_config_passes_with_the_runtimes_loader_and_every_device_on_the_twin(
+    no_usb, priority_granted, capsys
+):
     from glovity.runtime.rig_config import default_config_path
 
     rc, out, _ = _run(capsys, ["doctor", "--json", "--config", str(default_config_path())])
@@ -300,7 +311,9 @@ def test_the_shipped_twin_config_passes_with_the_runtimes_loader_and_every_devic
     }
 
 
-def test_the_papers_rig_config_without_hardware_names_each_missing_adapter_and_the_config_field_to_fix(no_usb, capsys):
+def test_the_papers_rig_config_without_hardware_names_each_missing_adapter_and_the_config_field_to_fix(
+    no_usb, priority_granted, capsys
+):
     from glovity.runtime.rig_config import shipped_configs
 
     cfg = next(str(p) for p in shipped_configs() if p.name == "ur5e-rh56-ft300.toml")
@@ -317,7 +330,9 @@ def test_the_papers_rig_config_without_hardware_names_each_missing_adapter_and_t
     assert lines[-1] == "4 problems found (each with its fix above)"
 
 
-def test_a_missing_optional_package_is_named_with_the_pip_line_that_installs_it(no_usb, monkeypatch, capsys):
+def test_a_missing_optional_package_is_named_with_the_pip_line_that_installs_it(
+    no_usb, priority_granted, monkeypatch, capsys
+):
     import importlib.util
 
     from glovity.runtime.rig_config import default_config_path

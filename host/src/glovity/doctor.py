@@ -42,7 +42,7 @@ class Check:
     detail: str  # one line: what was found
     fix: str | None = None  # one line: exactly what to do (only when not ok)
     role: str | None = None
-    kind: str = ""  # found, permissions, free, latency, identity, config, inventory
+    kind: str = ""  # found, permissions, free, latency, identity, config, inventory, software, priority
 
     def as_dict(self) -> dict:
         return {
@@ -251,7 +251,26 @@ def check_config(path: str) -> tuple[list[Check], dict[str, dict]]:
         devices[role] = settings
     return [Check(f"config {path}", True, f"valid ({cfg.summary()})", None, None, "config")] + check_software(
         cfg
-    ), devices
+    ) + check_priority(cfg.rig.priority), devices
+
+
+def check_priority(priority: str, probe=None) -> list[Check]:
+    """Whether the CPU priority the config asks for (`[rig] priority`) is granted, asked for on a throwaway
+    thread (glovity.priority.probe); refused, the rig runs as it was and its latency tail grows on a loaded
+    machine. `probe` is for tests."""
+    if priority == "normal":
+        return []
+    from glovity import priority as P
+
+    ok, detail = (probe or P.probe)(priority)
+    fix = None
+    if not ok:
+        item = f"rtprio {P.RT_PRIORITY}" if priority == "realtime" else f"nice {P.HIGH_NICE}"
+        fix = (
+            f"allow it: add the line '@dialout - {item}' to /etc/security/limits.d/99-glovity.conf and log in "
+            'again (or run as root); or set [rig] priority = "normal" in the config'
+        )
+    return [Check(f"priority {priority}", ok, detail, fix, None, "priority")]
 
 
 def check_software(cfg) -> list[Check]:

@@ -54,3 +54,29 @@ def restore(got: dict | None) -> None:
         os.setpriority(os.PRIO_PROCESS, 0, max(nice, os.getpriority(os.PRIO_PROCESS, 0)))
     except OSError as exc:  # raising nice back may be refused without CAP_SYS_NICE: harmless
         log.debug("priority restore: %s", exc)
+
+
+def probe(priority: str) -> tuple[bool, str]:
+    """Whether this process may take `priority`, found by asking for it on a throwaway thread (policy and nice
+    are per thread on Linux, so nothing else changes). Returns (allowed, what was found)."""
+    import resource
+    import threading
+
+    if priority not in PRIORITIES:
+        raise ValueError(f"priority: must be one of {', '.join(PRIORITIES)}, got {priority!r}")
+    if priority == "normal":
+        return True, "normal (nothing to ask)"
+    out: dict = {}
+
+    def ask() -> None:
+        out["got"] = set_priority(priority, "priority probe")
+
+    t = threading.Thread(target=ask, name="priority-probe", daemon=True)
+    t.start()
+    t.join(5.0)
+    got = out.get("got") or {"got": "unknown", "note": "the probe thread did not answer"}
+    if got["got"] == priority:
+        return True, f"{priority} allowed"
+    limit = resource.getrlimit(resource.RLIMIT_RTPRIO if priority == "realtime" else resource.RLIMIT_NICE)[0]
+    which = "rtprio" if priority == "realtime" else "nice"
+    return False, f"{priority} refused ({got['note'] or 'no reason given'}; {which} limit {limit}, uid {os.geteuid()})"

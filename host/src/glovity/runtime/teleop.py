@@ -290,6 +290,14 @@ def summary_lines(st: dict | None, rep, peaks: dict, rt, problems: list[str]) ->
     if st is None:
         return lines + ["  no status was taken"]
     lines.append(f"  rig      {rt.config.summary()} ({st['t_s']:.1f} s)")
+    pr = st.get("priority")
+    if pr and pr.get("asked") != pr.get("got"):
+        lines.append(
+            f"  priority asked {pr['asked']}, got {pr['got']}: {pr.get('note') or 'refused'} (latency tails grow on "
+            "a loaded machine; `glovity doctor --config ...` prints the fix)"
+        )
+    elif pr:
+        lines.append(f"  priority {pr['got']}")
     lines.append("  path     rate       latency p50 / p99 / max (arrival -> command bytes)  inputs  commands  safe")
     for name, p in st["paths"].items():
         worst = p.get("fault_to_safe_ms_max")
