@@ -31,7 +31,9 @@ def test_doctor_fails_a_config_whose_realtime_priority_is_refused_and_prints_the
     from serial.tools import list_ports
 
     monkeypatch.setattr(list_ports, "comports", lambda *a, **k: [])
-    monkeypatch.setattr(priority, "probe", lambda p: (False, f"{p} refused (SCHED_RR 10 refused (Operation not permitted))"))
+    monkeypatch.setattr(
+        priority, "probe", lambda p: (False, f"{p} refused (SCHED_RR 10 refused (Operation not permitted))")
+    )
     rc = main(["doctor", "--config", str(default_config_path())])
     out = capsys.readouterr().out
     assert rc == 1, out
