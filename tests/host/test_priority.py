@@ -58,3 +58,28 @@ def test_the_teleop_summary_says_when_the_asked_priority_was_refused_and_where_t
     assert "asked realtime, got normal: SCHED_RR 10 refused (EPERM)" in line and "glovity doctor" in line
     lines = _summary({"asked": "realtime", "got": "realtime", "nice": 0, "note": ""})
     assert "  priority realtime" in lines
+
+
+def test_background_work_started_by_a_realtime_rig_drops_to_the_ordinary_policy_at_its_nice():
+    import threading
+
+    seen: dict = {}
+
+    def rig_thread() -> None:  # the runtime's calling thread after set_priority("realtime")
+        seen["rig"] = priority.set_priority("realtime", "test rig")
+
+        def writer() -> None:  # a thread the rig starts: it inherits the rig's policy
+            seen["inherited"] = os.sched_getscheduler(0)
+            priority.background(7, "test writer")
+            seen["after"] = (os.sched_getscheduler(0), os.getpriority(os.PRIO_PROCESS, threading.get_native_id()))
+
+        t = threading.Thread(target=writer)
+        t.start()
+        t.join(5.0)
+
+    t = threading.Thread(target=rig_thread)
+    t.start()
+    t.join(10.0)
+    if seen["rig"]["got"] == "realtime":  # granted here (root or an rtprio limit): the inheritance is real
+        assert seen["inherited"] == os.SCHED_RR
+    assert seen["after"][0] == os.SCHED_OTHER and seen["after"][1] >= 7

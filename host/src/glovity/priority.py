@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import logging
 import os
+import threading
 
 log = logging.getLogger(__name__)
 
@@ -44,6 +45,22 @@ def set_priority(priority: str, who: str = "this process") -> dict:
     return {"asked": asked, "got": got, "nice": nice, "note": note, "before": list(before)}
 
 
+def background(nice: int = 0, who: str = "this thread") -> str:
+    """Put the calling thread below the rig's paths: the ordinary policy (a thread or process started by a
+    realtime rig inherits SCHED_RR, and nice means nothing to a real-time task) at `nice` or lower. For the
+    batch work beside the paths (the recorder's writer, the image writer, the live view, the renderer): a
+    frame can wait in its queue, a command cannot. Lowering is always allowed. Returns what it is now."""
+    try:
+        if os.sched_getscheduler(0) != os.SCHED_OTHER:
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        tid = threading.get_native_id()
+        if nice > os.getpriority(os.PRIO_PROCESS, tid):
+            os.setpriority(os.PRIO_PROCESS, tid, nice)
+    except (OSError, AttributeError) as exc:
+        log.debug("%s: cannot lower its priority: %s", who, exc)
+    return f"policy {os.sched_getscheduler(0)}, nice {os.getpriority(os.PRIO_PROCESS, 0)}"
+
+
 def restore(got: dict | None) -> None:
     """Put the calling thread back to what `set_priority` found (lowering a priority is always allowed)."""
     if not got or got.get("asked") == "normal":
@@ -60,7 +77,6 @@ def probe(priority: str) -> tuple[bool, str]:
     """Whether this process may take `priority`, found by asking for it on a throwaway thread (policy and nice
     are per thread on Linux, so nothing else changes). Returns (allowed, what was found)."""
     import resource
-    import threading
 
     if priority not in PRIORITIES:
         raise ValueError(f"priority: must be one of {', '.join(PRIORITIES)}, got {priority!r}")

@@ -41,6 +41,7 @@ from collections.abc import Callable
 
 import numpy as np
 
+from glovity import priority
 from glovity.errors import DeviceError
 
 log = logging.getLogger(__name__)
@@ -123,10 +124,8 @@ def _child(spec: dict) -> int:
 
     # Below the control paths' threads: a frame waits in the ring (a second) or the backlog, a control
     # command cannot; the scheduler lets them preempt this process when they wake
-    try:
-        os.nice(int(spec.get("nice", IMAGE_WRITER_NICE)))
-    except (OSError, ValueError):
-        pass
+    # (a realtime rig's SCHED_RR is inherited by this process, and nice means nothing to a real-time task)
+    priority.background(int(spec.get("nice", IMAGE_WRITER_NICE)), "image writer")
     policy = os.environ.get("GLOVITY_IMAGE_WRITER_POLICY", "normal")
     if policy in ("idle", "batch") and hasattr(os, "sched_setscheduler"):
         try:

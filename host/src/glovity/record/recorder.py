@@ -33,6 +33,7 @@ from typing import Any
 
 import numpy as np
 
+from glovity import priority
 from glovity.errors import ConfigError, GlovityError
 from glovity.record import staging as stg
 from glovity.record.quality import QualityConfig, assess
@@ -470,11 +471,7 @@ class Recorder:
                 os.sched_setaffinity(threading.get_native_id(), set(self.config.writer_cpus))
             except (AttributeError, OSError) as exc:
                 log.warning("recorder: cannot pin the writer thread to CPUs %s: %s", self.config.writer_cpus, exc)
-        if WRITER_NICE:
-            try:
-                os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), WRITER_NICE)
-            except (AttributeError, OSError):
-                pass
+        priority.background(WRITER_NICE, "recorder writer")  # never at the realtime rig's priority
         wep: _Episode | None = None
         while True:
             try:

@@ -27,6 +27,7 @@ import time
 from collections import deque
 from collections.abc import Callable
 
+from glovity import priority
 from glovity.view.status import problems, teleop_view
 
 log = logging.getLogger(__name__)
@@ -160,6 +161,7 @@ class LiveView:
 
     # -- the thread ------------------------------------------------------------------------------------
     def _run(self) -> None:
+        priority.background(0, "live view")  # a frame can wait; the paths' threads of a realtime rig cannot
         if self.status_fn is None:
             self._run_pushed()
             return

@@ -144,6 +144,9 @@ class VizView:
         return self
 
     def _run(self) -> None:
+        from glovity import priority
+
+        priority.background(0, "viz view")  # a frame can wait; the paths' threads of a realtime rig cannot
         period = 1.0 / self.config.rate_hz
         while not self._stop.wait(period):
             self._frame()

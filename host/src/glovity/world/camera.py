@@ -240,6 +240,11 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.WARNING, format="%(message)s")
     argv = sys.argv[1:] if argv is None else argv
     cfg = RendererConfig(**json.loads(argv[0]))
+    # Not at the realtime twin's SCHED_RR it inherits: a frame late by a render is a dropped camera frame,
+    # counted; a twin device's reply late by one is a control path's latency
+    from glovity import priority
+
+    priority.background(0, "camera renderer")
     r = Renderer(cfg)
     try:
         try:
