@@ -36,7 +36,10 @@ class _PortTx:
             frame[0] = self.twin.major_override
             frame[-2:] = codec.crc16(bytes(frame[:-2])).to_bytes(2, "little")
             data = codec.frame_device(bytes(frame))
-        self.twin.send(data)
+        if self.twin.collect is not None:
+            self.twin.collect += data
+        else:
+            self.twin.send(data)
         return len(mv)
 
 
@@ -76,6 +79,8 @@ class FirmwareLinkGlove(Twin):
         self.stalled = False
         self.answer_ping = True
         self.text_before_next: bytes = b""
+        self.burst = 1  # STATE frames per tick, in one write (a host reader that was late reads them at once)
+        self.collect: bytearray | None = None
 
     def on_rx(self, data, now_s):
         self.rx.push(data)
@@ -95,8 +100,15 @@ class FirmwareLinkGlove(Twin):
         if self.text_before_next:
             self.send(self.text_before_next)
             self.text_before_next = b""
-        self.n += 1
-        t = (self.wrap_offset_us + int(self.n * self.tick_period_s * 1e6)) % (1 << 30)
-        self.t_us = t
-        bend = (self.n * 10) % 9000
-        self.link.send_state(t, 500, 0, 63, 0, bend, bend, bend, bend, 100, -100, 5000, 1650000, 0, 0, 0, 0, 0, 150)
+        burst = self.burst
+        if burst > 1:
+            self.collect = bytearray()
+        for _ in range(burst):
+            self.n += 1
+            t = (self.wrap_offset_us + int(self.n * self.tick_period_s * 1e6)) % (1 << 30)
+            self.t_us = t
+            bend = (self.n * 10) % 9000
+            self.link.send_state(t, 500, 0, 63, 0, bend, bend, bend, bend, 100, -100, 5000, 1650000, 0, 0, 0, 0, 0, 150)
+        if self.collect is not None:
+            data, self.collect = bytes(self.collect), None
+            self.send(data)

@@ -169,3 +169,18 @@ def test_stats_can_be_read_while_the_reader_appends(glove):
             assert link.stats["states"] >= 1
             n += 1
         assert n > 10
+
+
+def test_frames_read_together_mark_all_but_the_newest_superseded(glove):
+    # a reader that was late reads several STATE frames at once: only the newest may command a device
+    glove.burst = 3
+    with GloveLink(GloveLinkConfig(port=glove.path)) as link:
+        seen = []
+        link.add_listener(lambda s: seen.append((s.seq, s.t_host_s, s.superseded)))
+        assert _wait(lambda: len(seen) >= 60)
+    groups: dict[float, list] = {}
+    for seq, t, sup in seen:
+        groups.setdefault(t, []).append(sup)
+    assert all(g[-1] is False for g in groups.values())  # the newest of each read is never superseded
+    assert all(all(g[:-1]) for g in groups.values())  # every older one of the same read is
+    assert sum(len(g) - 1 for g in groups.values()) >= 20  # and the bursts did come in single reads

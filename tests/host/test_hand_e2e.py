@@ -173,3 +173,27 @@ def test_haptics_test_cli_pulses_each_erm_of_the_glove_twin_in_order_then_all_of
         assert rc == 0
         assert seen == [0, 1, 2, 3, 4]  # thumb, index, middle, ring, little
         assert wait_for(lambda: glove_twin.erm_duty() == [0.0] * 5, 1.0)
+
+
+def test_glove_frames_read_together_command_the_hand_once_from_the_newest():
+    # regression: the older of two frames read at once was written to the RH56 (a write and its ack) in
+    # front of the newer one, which then waited for the bus
+    from glove_fakes import FirmwareLinkGlove
+
+    with FirmwareLinkGlove(rate_hz=30) as glove, RH56Twin(wire_time=False) as hand_twin:
+        glove.burst = 3
+        link = GloveLink(GloveLinkConfig(port=glove.path))
+        link.connect()
+        hand = RH56(RH56Config(port=hand_twin.path))
+        bus = HandBus(hand, HandBusConfig(ramp_s=0.2))
+        path = HandPath(link, bus, Retargeter(PROFILE, RetargetCalibration(glove_id=link.glove_id)), HandPathConfig())
+        try:
+            with path:
+                assert wait_for(lambda: path.hand.glove_frames >= 60, 10.0)
+                frames, superseded = path.hand.glove_frames, path.hand.superseded
+                outputs = path.hand.meter.outputs
+        finally:
+            hand.close()
+            link.close()
+    assert superseded >= frames // 2  # 2 of every 3 (a burst split over two reads marks fewer)
+    assert outputs <= frames - superseded + 2  # one command per read at most (+ the ones in flight)

@@ -88,6 +88,7 @@ class GloveHandPath:
         self.meter = PathMeter("hand")
         self.last_command: tuple[int, ...] | None = None
         self.glove_frames = 0
+        self.superseded = 0  # glove frames not commanded: a newer one came in the same read
         self.on_command: Callable[[float, tuple], None] | None = None
         self._last_frame_t: float | None = None
         self._running = False
@@ -143,8 +144,14 @@ class GloveHandPath:
                     self.safety.leave()
                     if ev is not None and "glove" in ev["devices"]:
                         self.bus.restart_ramp()  # the hand moves from where it is, never with a jump
-            self.last_command = angles
             self.glove_frames += 1
+            if getattr(state, "superseded", False):
+                # a newer frame of the same read follows at once: commanding this one would only hold the
+                # bus (a write and its ack) in front of it
+                self.superseded += 1
+                self.meter.note_skipped()
+                return
+            self.last_command = angles
             t_cmd = now()
             self.bus.command(angles, t_in, state.t_device_s)
             if self.on_command is not None:
@@ -184,7 +191,7 @@ class GloveHandPath:
         return True
 
     def status(self) -> dict:
-        return {**self.meter.snapshot(), **self.safety.snapshot(), "glove_frames": self.glove_frames}
+        return {**self.meter.snapshot(), **self.safety.snapshot(), "glove_frames": self.glove_frames, "superseded": self.superseded}
 
 
 class HapticsPath:

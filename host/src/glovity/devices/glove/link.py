@@ -81,6 +81,8 @@ class GloveState:
     flags: int
     # bound of the thumb-rotation drift since its last reference (pinch, flat hand, gravity)
     thumb_rot_drift_deg: float = 0.0
+    # a newer STATE frame came in the same read (the reader was late): record it, do not command from it
+    superseded: bool = False
 
     def as_dict(self) -> dict:
         return {
@@ -153,7 +155,9 @@ class _Stats:
     offsets: collections.deque = field(default_factory=lambda: collections.deque(maxlen=2000))
 
 
-def state_from_decoded(d: codec.Decoded, seq: int, t_device_s: float, t_host_s: float) -> GloveState:
+def state_from_decoded(
+    d: codec.Decoded, seq: int, t_device_s: float, t_host_s: float, superseded: bool = False
+) -> GloveState:
     v = d.values
     i = _IDX
     return GloveState(
@@ -182,6 +186,7 @@ def state_from_decoded(d: codec.Decoded, seq: int, t_device_s: float, t_host_s: 
         overruns=v[i["overruns"]],
         flags=v[i["flags"]],
         thumb_rot_drift_deg=v[i["thumb_rot_drift"]] / 100.0,
+        superseded=superseded,
     )
 
 
@@ -427,10 +432,11 @@ class GloveLink:
             version_error = self._decoder.last_version_error
         if version_error and self._fatal is None:
             self._fault(self._version_error(version_error))
-        for d in decoded:
-            self._on_frame(d, now)
+        last_state = max((k for k, d in enumerate(decoded) if d.msg.name == "STATE"), default=-1)
+        for k, d in enumerate(decoded):
+            self._on_frame(d, now, superseded=k < last_state)
 
-    def _on_frame(self, d: codec.Decoded, now: float) -> None:
+    def _on_frame(self, d: codec.Decoded, now: float, superseded: bool = False) -> None:
         st = self._stats
         name = d.msg.name
         with self._slock:
@@ -455,7 +461,7 @@ class GloveLink:
             elif name == "LOG":
                 st.logs += 1
         if name == "STATE":
-            state = state_from_decoded(d, seq, t_dev, now)
+            state = state_from_decoded(d, seq, t_dev, now, superseded)
             with self._cv:
                 self._latest = state
                 self._cv.notify_all()
