@@ -179,7 +179,7 @@ def test_frames_read_together_mark_all_but_the_newest_superseded(glove):
         link.add_listener(lambda s: seen.append((s.seq, s.t_host_s, s.superseded)))
         assert _wait(lambda: len(seen) >= 60)
     groups: dict[float, list] = {}
-    for seq, t, sup in seen:
+    for _seq, t, sup in seen:
         groups.setdefault(t, []).append(sup)
     assert all(g[-1] is False for g in groups.values())  # the newest of each read is never superseded
     assert all(all(g[:-1]) for g in groups.values())  # every older one of the same read is
