@@ -191,7 +191,12 @@ class GloveHandPath:
         return True
 
     def status(self) -> dict:
-        return {**self.meter.snapshot(), **self.safety.snapshot(), "glove_frames": self.glove_frames, "superseded": self.superseded}
+        return {
+            **self.meter.snapshot(),
+            **self.safety.snapshot(),
+            "glove_frames": self.glove_frames,
+            "superseded": self.superseded,
+        }
 
 
 class HapticsPath:
