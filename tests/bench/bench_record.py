@@ -32,11 +32,13 @@ measures the old path instead (frames appended in this process, written by the r
 The twin path also prints what the recorder does in its process per phase (`Probe`: gc pauses, the writer
 thread's wakes and CPU, the FT thread's CPU inside each window against its wall time, which activity
 overlaps the slow windows) and the p99 difference per pair of phases; `--without ft,fc,glove,camera` leaves
-loads out of the "with" phases (ablation).
+loads out of the "with" phases (ablation). This process runs at `--host-priority` (realtime, what the shipped
+rig configs ask); the recorder's writer, the image writer and the camera source put themselves below it.
 
 Usage: .venv/bin/python tests/bench/bench_record.py [--phase-s 2] [--phases 15] [--camera-s 20]
        [--no-camera] [--camera-source-only] [--camera-in-process] [--skip-path] [--skip-loop]
-       [--skip-camera-storage] [--skip-twin-camera] [--without LOADS] [--writer-apart]; BENCH_IMAGES=default
+       [--skip-camera-storage] [--skip-twin-camera] [--without LOADS] [--writer-apart]
+       [--host-priority realtime|high|normal]; BENCH_IMAGES=default
        compresses the loop's camera frames with lz4 (the recorder's image_compressor).
 """
 
@@ -115,6 +117,12 @@ finally:
 """
 
 
+def _camera_priority() -> None:
+    from glovity import priority
+
+    priority.background(0, "ring producer")
+
+
 class RingProducer:
     """A synthetic 640x480 RGB camera at FPS in a process of its own, writing a FrameRing (like the twin's
     renderer); each frame carries its number in its first 8 bytes."""
@@ -129,6 +137,7 @@ class RingProducer:
             stdout=subprocess.PIPE,
             text=True,
             env=dict(os.environ, PYTHONPATH=str(REPO / "host" / "src")),
+            preexec_fn=_camera_priority,  # a camera is not part of a realtime rig's paths
         )
         if cpus:
             try:
@@ -802,6 +811,13 @@ def main(argv=None) -> int:
     ap.add_argument("--skip-camera-storage", action="store_true", help="no camera storage run")
     ap.add_argument("--skip-twin-camera", action="store_true", help="no run of the world twin's renderer")
     ap.add_argument("--twin-fps", default="30,15", help="the world twin camera's configured rates, comma-separated")
+    ap.add_argument(
+        "--host-priority",
+        choices=("realtime", "high", "normal"),
+        default="realtime",
+        help="this process's CPU priority, asked before any thread starts, as the shipped rig configs' [rig] "
+        "priority (default realtime); the recorder's writer, the image writer and the camera source run below it",
+    )
     args = ap.parse_args(argv)
     gone = {x.strip() for x in args.without.split(",") if x.strip()}
     if gone - LOADS:
@@ -811,6 +827,10 @@ def main(argv=None) -> int:
     ok = True
     rep = Report("recording: control-path latency and camera storage")
     print(f"load average at the start: {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs")
+    from glovity.priority import set_priority
+
+    prio = set_priority(args.host_priority, "bench_record")
+    print(f"host priority: asked {prio['asked']}, got {prio['got']}" + (f" ({prio['note']})" if prio["note"] else ""))
     if gone:
         print(f"ablation: the 'with' phases record without {sorted(gone)}")
     mode = "none" if args.no_camera else ("inproc" if args.camera_in_process else "process")
