@@ -230,6 +230,30 @@ def test_a_clean_episode_with_contact_has_no_flags(tmp_path):
     assert rep.flags == [] and rep.ok and rep.quality["contact"]["max_force_n"] == 5.0
 
 
+def test_the_arm_targets_silence_while_the_clutch_is_released_is_not_flagged_a_tracker_silence_is(tmp_path):
+    # regression: every twin episode was flagged "stale arm_cmd": the arm path sends targets only while
+    # the operator holds the clutch, so its silences are the operator's, not a stream's fault
+    with make(tmp_path, table_rate_hz=10.0, end_grace_s=0.0) as rec:
+        ft = rec.stream("ft", S.ft(100.0))
+        cmd = rec.stream("arm_cmd", S.arm_cmd(100.0))
+        pose = rec.stream("tracker", S.tracker(100.0))
+        rec.start_episode()
+        t0 = time.monotonic()
+        wait_until(t0 + 1.2)
+        for k in range(int((time.monotonic() - t0) * 100)):
+            t = t0 + k * 0.01
+            ft.append(t, (0, 0, 5.0, 0, 0, 0, 0, 0, 5.0, 0, 0, 0))
+            if 0.3 <= k * 0.01 < 0.8:
+                continue  # clutch released for 0.5 s (and, for the test, the tracker silent as long)
+            cmd.append(t, (0.0,) * 12)
+            pose.append(t, (0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0))
+        rep = rec.save_episode(success=True)
+    flags = {(f["code"], f["stream"]) for f in rep.flags}
+    assert ("stale", "tracker") in flags
+    assert not {f for f in flags if f[1] == "arm_cmd"}
+    assert rep.quality["streams"]["arm_cmd"]["max_gap_s"] > 0.4  # the silence is measured, only not gated
+
+
 def test_discard_keeps_nothing_and_the_next_saved_episode_takes_the_next_index(tmp_path):
     with make(tmp_path) as rec:
         ft = rec.stream("ft", S.ft())

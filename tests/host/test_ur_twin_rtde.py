@@ -207,6 +207,19 @@ def test_driver_servo_tracks_a_trajectory_within_the_stated_joint_error(twin, mo
     assert any("stopScript" in e for e in events(twin))
 
 
+def test_the_servo_process_relays_the_arm_status_on_a_100_hz_grid(twin):
+    # regression: "10 ms since the last" on 2 ms servo ticks relayed every 12 ms (the recording's arm
+    # stream ran at 89 Hz and its cadence gate flagged every episode)
+    with URDriver(URDriverConfig(host=twin.address, state_timeout_s=PATIENT_STATE_TIMEOUT_S)) as arm:
+        arm.wait_for(lambda s: s.state in ("holding", "running") and s.q_rad is not None, 10.0)
+        stamps: list[float] = []
+        arm.add_status_listener(lambda st: stamps.append(st.t_s))
+        assert wait_until(lambda: len(stamps) >= 200)
+    dt_ms = np.diff(np.array(stamps)) * 1e3
+    # the median, not the mean: a loaded machine's late ticks restart the grid, they do not shift it
+    assert 9.0 <= np.median(dt_ms) <= 10.5, np.percentile(dt_ms, [10, 50, 90])
+
+
 def test_first_target_far_away_ramps_instead_of_jumping(twin):
     with URDriver(URDriverConfig(host=twin.address, joint_speed_max_rad_s=0.5, joint_acc_max_rad_s2=2.0)) as arm:
         st = arm.wait_for(lambda s: s.state in ("holding", "running") and s.q_rad is not None, 10.0)

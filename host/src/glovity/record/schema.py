@@ -53,6 +53,9 @@ class StreamSchema:
     resample: str = "hold"  # table value at t: last sample at or before t ("hold") or interpolated ("linear")
     stale_after_s: float | None = None  # a gap longer than this is a stale stream; None: max(0.1, 5 / rate_hz)
     description: str = ""
+    # sampled only while its path acts (the arm's targets: only while the clutch is engaged): its silences
+    # are the operator's, so the stale and cadence gates pass over it (dropped and bad samples still count)
+    event: bool = False
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "fields", tuple(self.fields))
@@ -123,6 +126,7 @@ class StreamSchema:
             "rate_hz": self.rate_hz,
             "resample": self.resample,
             "stale_after_s": self.stale_s,
+            "event": self.event,
             "description": self.description,
             "fields": [
                 {
@@ -163,6 +167,7 @@ class StreamSchema:
             d.get("resample", "hold"),
             d.get("stale_after_s"),
             d.get("description", ""),
+            bool(d.get("event", False)),
         )
 
 
@@ -232,7 +237,8 @@ def arm_cmd(rate_hz: float = 100.0) -> StreamSchema:
             Field("q_target", (6,), unit="rad", frame="joint target (IK) sent with servoJ"),
         ),
         rate_hz,
-        description="arm targets commanded by the arm path (after limits)",
+        description="arm targets commanded by the arm path (after limits), while the clutch is engaged",
+        event=True,
     )
 
 

@@ -43,6 +43,7 @@ RECEIVE_VARIABLES = [
 PROTECTIVE_BITS = 1 << 2
 ESTOP_BITS = (1 << 5) | (1 << 6) | (1 << 7)
 RUNTIME_PLAYING = 2
+STATUS_PERIOD_S = 0.01  # status relayed to the driver at 100 Hz (the recording's arm stream)
 ROBOT_RUNNING = 7
 EXIT_OK, EXIT_CONNECT_FAILED, EXIT_LOST, EXIT_PARENT_GONE = 0, 2, 3, 4
 
@@ -120,7 +121,7 @@ class ServoLoop:
         self.late_ticks = 0
         self.periods: deque = deque(maxlen=20000)
         self.history: deque = deque(maxlen=1000)  # (tick start, q_cmd) for the force-stop record
-        self.last_publish = 0.0
+        self.next_publish = 0.0
         self.closing = False
         self.tick_start = 0.0
         self.prev_tick_start = 0.0
@@ -137,9 +138,14 @@ class ServoLoop:
         if state is not None and state != self.state:
             self.state = state
             force = True
-        if not force and now - self.last_publish < 0.01:
+        due = now >= self.next_publish
+        if not force and not due:
             return
-        self.last_publish = now
+        if due:
+            # on a grid, not "10 ms since the last": on 2 ms servo ticks that made 10-12 ms intervals, 89 Hz
+            # (the recording's cadence gate flagged every episode's arm stream); a late tick restarts it
+            nxt = self.next_publish + STATUS_PERIOD_S
+            self.next_publish = nxt if nxt > now else now + STATUS_PERIOD_S
         rm, sm, sb, rs, rb = self.modes
         self.send(
             (
