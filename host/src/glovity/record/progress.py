@@ -19,7 +19,7 @@ class Progress:
         self.out = out or sys.stderr
         self.every_s = every_s
         self._tty = bool(getattr(self.out, "isatty", lambda: False)())
-        self._last = 0.0
+        self._last: float | None = None  # the first update always shows (monotonic time starts near boot)
         self._t0 = time.monotonic()
         self._lock = threading.Lock()
         self._shown = False
@@ -49,7 +49,7 @@ class Progress:
 
     def _show(self, make) -> None:
         t = time.monotonic()
-        if t - self._last < (0.1 if self._tty else self.every_s):
+        if self._last is not None and t - self._last < (0.1 if self._tty else self.every_s):
             return
         text = make()
         self.out.write(("\r" + text + "\033[K") if self._tty else text + "\n")
