@@ -104,3 +104,48 @@ def test_replay_to_a_real_rig_config_needs_the_confirmation_before_any_device_is
     assert r.returncode == 2 and "--confirm-real-rig" in r.stderr and "REAL rig" in r.stderr, r.stderr
     r = _glovity("dataset", "replay", str(tmp_path / "ds"), "5")
     assert r.returncode == 2 and "EPISODE: 5 is not an episode" in r.stderr, r.stderr
+
+
+class _SettlingRuntime:
+    """A runtime whose hand path is safe (its start-up) until `ok_at_s`, then every path and device is OK."""
+
+    def __init__(self, ok_at_s: float | None):
+        self.t_start_s = time.monotonic()
+        self.ok_at_s = ok_at_s
+        self.polls = 0
+
+    def status(self) -> dict:
+        self.polls += 1
+        ok = self.ok_at_s is not None and time.monotonic() - self.t_start_s >= self.ok_at_s
+        return {
+            "paths": {"hand": {"safe": not ok}, "wrench": {"safe": False}},
+            "devices": {"hand": {"state": "ok" if ok else "stale"}, "ft300": {"state": "ok"}},
+        }
+
+
+def _settling_session(tmp_path, rt):
+    from glovity.record.session import RecordOptions, RecordSession
+
+    s = RecordSession(RecordOptions(out_dir=str(tmp_path / "ds")))
+    s.runtime = rt
+    s.SETTLE_S, s.SETTLE_AFTER_START_S, s.SETTLE_TIMEOUT_S = 0.2, 0.4, 3.0
+    return s
+
+
+def test_the_first_episode_waits_until_every_path_and_device_has_been_ok_for_the_settle_time(tmp_path):
+    # regression: episode 0 of every twin recording was flagged "stale hand" by the RH56's start-up
+    rt = _SettlingRuntime(ok_at_s=0.5)
+    s = _settling_session(tmp_path, rt)
+    assert s._settle() is True
+    waited = time.monotonic() - rt.t_start_s
+    assert waited >= 0.5 + 0.2  # OK from 0.5 s, then OK for SETTLE_S
+    assert waited < 3.0 and rt.polls > 2
+
+
+def test_a_rig_that_never_settles_is_recorded_anyway_after_the_timeout_and_says_so(tmp_path):
+    rt = _SettlingRuntime(ok_at_s=None)
+    s = _settling_session(tmp_path, rt)
+    s.SETTLE_TIMEOUT_S = 0.5
+    t0 = time.monotonic()
+    assert s._settle() is False
+    assert time.monotonic() - t0 >= 0.5

@@ -188,6 +188,8 @@ class RecordSession:
             if self.state != "idle":
                 raise RuntimeError(f"start_episode: an episode is already {self.state}")
             info: dict = {"rig": self.config.summary()}
+            if self.started == 0:
+                info["settled"] = self._settle()
             if self.control is not None:
                 self._stop_operator_run()
                 base = self.opts.seed if self.opts.seed is not None else self._first_seed
@@ -210,6 +212,35 @@ class RecordSession:
             self.t_episode_s = now()
             self.state = "recording"
             return self.recorder.episodes_saved
+
+    # The first episode waits for the rig to settle: every path out of its safe state and every device OK for
+    # SETTLE_S, at least SETTLE_AFTER_START_S after the runtime started (the hand's start-up ramp, the RH56's
+    # first force reads), so a start-up transient is not flagged against the demonstration. After
+    # SETTLE_TIMEOUT_S it records anyway (its flags then say what was wrong) and meta["settled"] is False.
+    SETTLE_S = 1.0
+    SETTLE_AFTER_START_S = 2.0
+    SETTLE_TIMEOUT_S = 15.0
+
+    def _settle(self) -> bool:
+        rt = self.runtime
+        t_end = now() + self.SETTLE_TIMEOUT_S
+        ok_since: float | None = None
+        ev = threading.Event()
+        while now() < t_end:
+            st = rt.status()
+            ok = all(not p.get("safe") for p in st["paths"].values()) and all(
+                h["state"] == "ok" for h in (st.get("devices") or {}).values()
+            )
+            t = now()
+            ok_since = (ok_since or t) if ok else None
+            if ok_since is not None and t - ok_since >= self.SETTLE_S and t - rt.t_start_s >= self.SETTLE_AFTER_START_S:
+                return True
+            ev.wait(0.05)
+        log.warning(
+            "the rig did not settle within %.0f s (a path safe or a device not OK); recording anyway",
+            self.SETTLE_TIMEOUT_S,
+        )
+        return False
 
     # the episode starts when the operator has taken the arm (its clutch in), so the arm's command stream
     # runs from the first sample; a run that does not engage within this is recorded anyway (meta says so)
