@@ -222,3 +222,28 @@ def test_jacobian_matches_finite_differences_and_its_determinant_factors(q):
     sh, el, wr = k.singularity_factors(q)
     a2, a3 = k.UR5E_DH[1].a_m, k.UR5E_DH[2].a_m
     assert abs(np.linalg.det(j)) == pytest.approx(abs(a2 * a3) * sh * el * wr, rel=1e-6, abs=1e-12)
+
+
+def _rodrigues_reference(rv):
+    """The textbook matrix form, independent of kinematics.rotvec_to_matrix's scalar expansion."""
+    rv = np.asarray(rv, dtype=float)
+    th = float(np.linalg.norm(rv))
+    if th < 1e-12:
+        return np.eye(3)
+    kk = rv / th
+    kx = np.array([[0.0, -kk[2], kk[1]], [kk[2], 0.0, -kk[0]], [-kk[1], kk[0], 0.0]])
+    return np.eye(3) + math.sin(th) * kx + (1.0 - math.cos(th)) * (kx @ kx)
+
+
+@given(st.tuples(*[st.floats(-4.0, 4.0)] * 3))
+@example((0.0, 0.0, 0.0))
+@example((1e-13, 0.0, -1e-13))
+@example((0.0, math.pi - 1e-8, 0.0))
+@example((math.pi / math.sqrt(3),) * 3)
+def test_rotation_vector_and_matrix_agree_with_rodrigues_and_round_trip(rv):
+    r = k.rotvec_to_matrix(rv)
+    np.testing.assert_allclose(r, _rodrigues_reference(rv), atol=1e-12)
+    np.testing.assert_allclose(r @ r.T, np.eye(3), atol=1e-12)
+    back = k.matrix_to_rotvec(r)
+    assert np.linalg.norm(back) <= math.pi + 1e-9
+    np.testing.assert_allclose(k.rotvec_to_matrix(back), r, atol=1e-7)  # the same rotation (angle folded to [0, pi])

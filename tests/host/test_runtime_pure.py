@@ -151,3 +151,13 @@ def test_the_meter_gives_rates_and_percentiles_of_arrival_to_command_bytes():
     assert snap["rate_hz"] == pytest.approx(100.0, rel=0.01) and snap["input_hz"] == pytest.approx(100.0, rel=0.01)
     assert snap["latency_p50_ms"] == pytest.approx(1.0) and snap["latency_max_ms"] == pytest.approx(10.0)
     assert snap["outputs"] == snap["inputs"] == 200 and math.isfinite(snap["latency_p99_ms"])
+
+
+def test_the_meters_rate_counts_only_the_last_window_and_is_zero_after_a_silence():
+    m = PathMeter("t", rate_window_s=2.0)
+    for k in range(1000):  # 10 s at 100 Hz, then 2 s at 50 Hz
+        m.note_output(None, 0.01 * k)
+    for k in range(1, 101):
+        m.note_output(None, 10.0 + 0.02 * k)
+    assert m.snapshot(12.0)["rate_hz"] == pytest.approx(50.0, rel=0.02)
+    assert m.snapshot(20.0)["rate_hz"] == 0.0

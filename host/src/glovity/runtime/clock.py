@@ -75,31 +75,43 @@ class PathMeter:
             self._lat.clear()
 
     @staticmethod
-    def _rate(times: list[float], t_now: float, span_s: float) -> float:
-        recent = [t for t in times if t_now - t <= span_s]
-        if len(recent) < 2 or recent[-1] <= recent[0]:
+    def _rate(times: deque, t_now: float, span_s: float) -> float:
+        # newest first, stopping at the first one older than the span: a 2 s span at 100 Hz walks 200
+        # entries, not the whole window (this runs under the lock the path's thread takes per command)
+        n, newest, oldest = 0, None, None
+        for t in reversed(times):
+            if t_now - t > span_s:
+                break
+            if newest is None:
+                newest = t
+            oldest = t
+            n += 1
+        if n < 2 or newest <= oldest:
             return 0.0
-        return (len(recent) - 1) / (recent[-1] - recent[0])
+        return (n - 1) / (newest - oldest)
 
     def snapshot(self, t_now: float | None = None) -> dict:
         """JSON-ready: rates over the last `rate_window_s`, latency percentiles over the window."""
         t = now() if t_now is None else t_now
+        # under the lock only what the path's thread must not change meanwhile: a list copy is ~50x cheaper
+        # than building the array there, and the percentiles are taken outside it
         with self._lock:
-            lat = np.array(self._lat, dtype=float)
-            ins, outs = list(self._in), list(self._out)
+            lat_list = list(self._lat)
+            in_hz = self._rate(self._in, t, self.rate_window_s)
+            out_hz = self._rate(self._out, t, self.rate_window_s)
             counts = (self.inputs, self.outputs, self.skipped, self.errors)
             first, last_out = self.t_first_s, self.t_last_out_s
-
-        def ms(q: float) -> float | None:
-            return round(float(np.percentile(lat, q)) * 1e3, 4) if lat.size else None
-
+        lat = np.array(lat_list, dtype=float)
+        p50 = p99 = None
+        if lat.size:
+            p50, p99 = (round(float(v) * 1e3, 4) for v in np.percentile(lat, (50, 99)))
         span = (last_out - first) if (first is not None and last_out is not None) else 0.0
         return {
-            "input_hz": round(self._rate(ins, t, self.rate_window_s), 2),
-            "rate_hz": round(self._rate(outs, t, self.rate_window_s), 2),
+            "input_hz": round(in_hz, 2),
+            "rate_hz": round(out_hz, 2),
             "mean_rate_hz": round((counts[1] - 1) / span, 2) if span > 0 and counts[1] > 1 else 0.0,
-            "latency_p50_ms": ms(50),
-            "latency_p99_ms": ms(99),
+            "latency_p50_ms": p50,
+            "latency_p99_ms": p99,
             "latency_max_ms": round(float(lat.max()) * 1e3, 4) if lat.size else None,
             "latency_samples": int(lat.size),
             "inputs": counts[0],
