@@ -15,6 +15,11 @@ Targets (exit 1 on a miss): the glove -> hand path and the FT300 -> forearm path
 (>= 97 % of the glove's loop rate and of the FT300's 100 Hz) with p99 < 2 ms; the host process under 30 %
 of one core.
 
+Priority: the shipped sim.toml asks `[rig] priority = "realtime"` (and the twin realtime); `--host-priority
+normal` measures without it. The figures depend on how fast the shared machine is at the moment: the
+"machine: reference Python loop" rows time a fixed loop before and after the window, so a run on a slow
+moment (the same code costing more CPU, the twins' replies later) can be told from a regression.
+
 `--view tui` attaches the dashboard (glovity teleop's TeleopView, drawing into a pseudo-terminal that a
 thread drains, at 4 Hz, from the status this loop takes, as `run_teleop` hands it) and `--view plain` the
 plain log (1 line/s into the same terminal), so the host's CPU includes the view; the view thread's own
@@ -39,7 +44,7 @@ REPO = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(REPO / "host" / "src"))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from targets import Report  # noqa: E402
+from targets import Report, machine_speed_ms  # noqa: E402
 
 FT300_HZ = 100.0
 
@@ -112,6 +117,7 @@ def main() -> int:
         cfg.rig = dataclasses.replace(cfg.rig, priority=args.host_priority)
     glove_hz = float(cfg.twin.glove_loop_hz) if cfg.twin is not None else 100.0
     load0 = os.getloadavg()[0]
+    speed0 = machine_speed_ms()
     rt = Runtime(cfg).start()
     view = None
     try:
@@ -164,6 +170,7 @@ def main() -> int:
         if term is not None:
             term.close()
     wall = t1 - t0
+    speed1 = machine_speed_ms()
     rep = Report(f"teleop runtime on the world twin, {wall:.0f} s (load average at the start {load0:.1f})")
     device_hz = {"hand": glove_hz, "wrench": FT300_HZ}
     for name, p in st["paths"].items():
@@ -205,6 +212,8 @@ def main() -> int:
         rep.figure("host incl. the UR servo process", host_pct + ur_pct, "% of one core")
     phys = (st.get("twin") or {}).get("physics") or {}
     rep.figure("twin world real-time factor", phys.get("real_time_factor"))
+    rep.figure("machine: reference Python loop before the run (same code, lower is faster)", speed0, "ms")
+    rep.figure("machine: ... after it", speed1, "ms")
     rep.figure(f"twin process priority: {(rt.twin_info or {}).get('priority')}", None)
     rep.figure(f"host process priority: {st.get('priority')}", None)
     res = (st.get("task") or {}).get("results") or []

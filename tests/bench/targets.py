@@ -15,6 +15,7 @@ from __future__ import annotations
 import math
 import os
 import sys
+import time
 from dataclasses import dataclass
 
 _OPS = {
@@ -24,6 +25,19 @@ _OPS = {
     "<": lambda v, t: v < t,
     "==": lambda v, t: v == t,
 }
+
+
+def machine_speed_ms(n: int = 2_000_000) -> float:
+    """Wall time of a fixed pure-Python loop, best of 3: printed beside latency and CPU figures, so a run on
+    a slower moment of a shared machine (the same code costing more CPU) can be told from a regression."""
+    best = math.inf
+    for _ in range(3):
+        t0 = time.perf_counter()
+        s = 0
+        for i in range(n):
+            s += i
+        best = min(best, time.perf_counter() - t0)
+    return best * 1e3
 
 
 def _impossible() -> bool:
