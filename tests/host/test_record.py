@@ -379,3 +379,41 @@ def test_episode_record_is_json_in_the_store(tmp_path):
     attrs = json.loads((tmp_path / "ds" / "replay.zarr" / "meta" / ".zattrs").read_text())
     (ep,) = attrs["episodes"]
     assert ep["task"] == "page_flip" and ep["wall_anchor"]["uncertainty_s"] < 0.01
+
+
+class _FakeHandPath:
+    """What tap_hand_path reads of the runtime's HandPath: its bus's config, its own, and the observers."""
+
+    def __init__(self, bus_cfg, path_cfg):
+        self.bus = type("Bus", (), {"config": bus_cfg, "listeners": []})()
+        self.bus.add_listener = self.bus.listeners.append
+        self.bus.remove_listener = self.bus.listeners.remove
+        self.config = path_cfg
+        self.on_command = self.on_haptics = None
+
+
+def test_the_hand_force_streams_are_gated_at_the_rate_the_bus_guarantees_and_the_haptics_stale_time(tmp_path):
+    # regression: the hand and erm_cmd streams' nominal rate assumed a read after every glove-frame write
+    # (50 Hz); the bus defers a read that would meet the next frame, so loaded twins read forces at 36-45 Hz
+    # and every episode was flagged for cadence, and a 0.12 s silence the haptics path tolerates (its
+    # hand_stale_s is 0.2 s) was flagged stale
+    from glovity.devices.rh56.bus import HandBusConfig
+    from glovity.paths.hand_path import HandPathConfig
+    from glovity.record.taps import tap_hand_path
+
+    with make(tmp_path, table_rate_hz=10.0, end_grace_s=0.0) as rec:
+        tap = tap_hand_path(rec, _FakeHandPath(HandBusConfig(max_read_gap_s=0.02), HandPathConfig(hand_stale_s=0.2)))
+        hand, erm = tap.streams["hand"], tap.streams["erm_cmd"]
+        assert hand.schema.rate_hz == erm.schema.rate_hz == pytest.approx(25.0)  # 3 of 6 reads, one per 20 ms
+        assert hand.schema.stale_s == erm.schema.stale_s == 0.2
+        rec.start_episode()
+        t0 = time.monotonic()
+        wait_until(t0 + 1.5)
+        t, k = t0, 0
+        while t < t0 + 1.4:  # 40 Hz with one 0.12 s silence
+            hand.append(t, (500.0,) * 12)
+            erm.append(t, (0.0,) * 5)
+            k += 1
+            t = t0 + k * 0.025 + (0.095 if k > 20 else 0.0)
+        rep = rec.save_episode(success=True)
+    assert not {f["stream"] for f in rep.flags} & {"hand", "erm_cmd"}, rep.flags

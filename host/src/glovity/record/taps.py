@@ -11,9 +11,10 @@ the twins today. Each returns a `Tap` whose `remove()` detaches it.
 
 from __future__ import annotations
 
+
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -94,8 +95,10 @@ def tap_hand_path(rec: Recorder, path, glove_rate_hz: float = 100.0) -> Tap:
     """Hand commands (one per glove frame), ERM duty sent, and the RH56 angles and forces read."""
     cmd = rec.stream("hand_cmd", S.hand_cmd(glove_rate_hz))
     # the haptics path sends once per FORCE_ACT read (its watchdog at haptics_rate_hz only turns them off)
-    erm = rec.stream("erm_cmd", S.erm_cmd(_force_read_hz(path.bus)))
-    hand = rec.stream("hand", S.hand(_force_read_hz(path.bus)))
+    # gated as the haptics path itself judges its input: stale after its hand_stale_s
+    stale_s = getattr(getattr(path, "config", None), "hand_stale_s", None)
+    erm = rec.stream("erm_cmd", replace(S.erm_cmd(_force_read_hz(path.bus)), stale_after_s=stale_s))
+    hand = rec.stream("hand", replace(S.hand(_force_read_hz(path.bus)), stale_after_s=stale_s))
     undo = [
         _chain(path, "on_command", lambda t, a: cmd.append(t, a)),
         _chain(path, "on_haptics", lambda t, d: erm.append(t, d)),
@@ -112,9 +115,13 @@ def tap_hand_path(rec: Recorder, path, glove_rate_hz: float = 100.0) -> Tap:
 
 
 def _force_read_hz(bus) -> float:
-    # one force read every other read; a read follows each write at the glove rate
-    pattern = bus.config.read_pattern
-    return 100.0 * pattern.count("forces") / len(pattern)
+    """The force-read rate the bus guarantees, the hand and erm_cmd streams' nominal rate (their cadence
+    gate): a read is deferred while the next glove frame is due, but never for longer than max_read_gap_s,
+    and `read_pattern` reads forces in its share of reads. When every read fits after its write (a read per
+    glove frame) the rate is up to twice this; on a loaded twin it was 36-45 Hz against the 50 Hz that the
+    old nominal assumed, and every episode was flagged for cadence."""
+    cfg = bus.config
+    return cfg.read_pattern.count("forces") / len(cfg.read_pattern) / cfg.max_read_gap_s
 
 
 def tap_ft(rec: Recorder, ft, compensate, rate_hz: float = 100.0) -> Tap:
