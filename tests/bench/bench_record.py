@@ -555,7 +555,7 @@ def inproc_loop(
     mapper = WrenchMapper(cfg.with_servo_limits(np.full(4, 180.0), np.full(4, 120.0), np.full(4, 240.0)))
     rec = Recorder(
         RecorderConfig(
-            out_dir=str(root / "loop"), task="bench", image_compressor=os.environ.get("BENCH_IMAGES", "default")
+            out_dir=str(root / "loop"), task="bench", image_compressor=os.environ.get("BENCH_IMAGES", "none")
         )
     ).open()
     st_ft = rec.stream("ft", S.ft(rate_hz))
