@@ -1,6 +1,7 @@
 """End to end on twins: glove twin (real firmware) -> GloveLink -> retarget -> RH56 driver ->
 RH56 twin, and RH56 twin forces -> haptics -> GloveLink -> the glove twin's ERM PWM duties."""
 
+import contextlib
 import json
 import time
 
@@ -20,20 +21,27 @@ PROFILE = load_profile("rh56_right")
 POSE = (PROFILE.pinch_pose["index"], PROFILE.pinch_pose["thumb_bend"], PROFILE.pinch_pose["thumb_rotation"])
 
 
+@contextlib.contextmanager
+def hand_path_on(glove_port: str, hand_port: str):
+    """The real link, RH56 driver, bus and hand path between a glove on glove_port and a hand on hand_port."""
+    link = GloveLink(GloveLinkConfig(port=glove_port))
+    link.connect()
+    hand = RH56(RH56Config(port=hand_port))
+    bus = HandBus(hand, HandBusConfig(ramp_s=0.2))
+    path = HandPath(link, bus, Retargeter(PROFILE, RetargetCalibration(glove_id=link.glove_id)), HandPathConfig())
+    try:
+        with path:
+            yield link, path
+    finally:
+        hand.close()
+        link.close()
+
+
 @pytest.fixture
 def rig():
     with GloveTwin(motion="rest") as glove_twin, RH56Twin(wire_time=False) as hand_twin:
-        link = GloveLink(GloveLinkConfig(port=glove_twin.path))
-        link.connect()
-        hand = RH56(RH56Config(port=hand_twin.path))
-        bus = HandBus(hand, HandBusConfig(ramp_s=0.2))
-        path = HandPath(link, bus, Retargeter(PROFILE, RetargetCalibration(glove_id=link.glove_id)), HandPathConfig())
-        try:
-            with path:
-                yield glove_twin, hand_twin, link, path
-        finally:
-            hand.close()
-            link.close()
+        with hand_path_on(glove_twin.path, hand_twin.path) as (link, path):
+            yield glove_twin, hand_twin, link, path
 
 
 def hand_pinch_dofs(hand_twin):
@@ -182,18 +190,9 @@ def test_glove_frames_read_together_command_the_hand_once_from_the_newest():
 
     with FirmwareLinkGlove(rate_hz=30) as glove, RH56Twin(wire_time=False) as hand_twin:
         glove.burst = 3
-        link = GloveLink(GloveLinkConfig(port=glove.path))
-        link.connect()
-        hand = RH56(RH56Config(port=hand_twin.path))
-        bus = HandBus(hand, HandBusConfig(ramp_s=0.2))
-        path = HandPath(link, bus, Retargeter(PROFILE, RetargetCalibration(glove_id=link.glove_id)), HandPathConfig())
-        try:
-            with path:
-                assert wait_for(lambda: path.hand.glove_frames >= 60, 10.0)
-                frames, superseded = path.hand.glove_frames, path.hand.superseded
-                outputs = path.hand.meter.outputs
-        finally:
-            hand.close()
-            link.close()
+        with hand_path_on(glove.path, hand_twin.path) as (_link, path):
+            assert wait_for(lambda: path.hand.glove_frames >= 60, 10.0)
+            frames, superseded = path.hand.glove_frames, path.hand.superseded
+            outputs = path.hand.meter.outputs
     assert superseded >= frames // 2  # 2 of every 3 (a burst split over two reads marks fewer)
     assert outputs <= frames - superseded + 2  # one command per read at most (+ the ones in flight)
