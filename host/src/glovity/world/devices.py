@@ -17,7 +17,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from glovity.devices.arm.backend import ArmBackendState
-from glovity.devices.arm.kinematics import fk
+from glovity.devices.arm.kinematics import fk_pose
 
 GRAM_FORCE_N = 9.80665e-3
 FORCE_ACT_MAX_G = 1500.0  # the sensor saturates here, as in the standalone twin (thumb range 0-1500 g)
@@ -133,7 +133,9 @@ class MujocoArmBackend:
 
     def read(self) -> ArmBackendState:
         q, qd = self.world.arm_state()
-        tcp = fk(q, self.tcp_offset)[:3, 3]
+        # the scalar FK (fk_pose, tested against the DH matrix product): this runs every controller period
+        # (500 Hz) inside the physics thread, where the matrix product cost ~4x as much
+        tcp = fk_pose(q, self.tcp_offset)[:3]
         wrench, peak = self.world.external_wrench(point_m=tcp)
         return ArmBackendState(q_rad=q, qd_rad_s=qd, tcp_wrench_base=wrench, contact_force_n=peak)
 
