@@ -29,11 +29,18 @@ class FakeClock:
         return self.t
 
 
+_MADE: list = []  # every Forearm a test made: closed before its twin stops, whether or not the test passed
+
+
 @pytest.fixture
 def twin():
     tw = ForearmTwin(return_delay_time=0, initial_position_deg=START_DEG)
     tw.start()
     yield tw
+    # regression: a test that failed before its own close() left its port registered as open in this
+    # process; the next twin got the same pty path and 25 later tests failed "already open in this program"
+    while _MADE:
+        _MADE.pop().close()
     tw.stop()
     assert tw.error is None
 
@@ -44,7 +51,9 @@ def make(twin, clock=None, calibration=None, **kw):
     kw.setdefault("bus_watchdog_ms", min_watchdog_ms(kw["rx_timeout_floor_ms"]))
     cfg = ForearmConfig(port=twin.path, **kw)
     cal = calibration or calib.default_calibration(IDS, "test")
-    return Forearm(cfg, calibration=cal, clock=clock or FakeClock())
+    fa = Forearm(cfg, calibration=cal, clock=clock or FakeClock())
+    _MADE.append(fa)
+    return fa
 
 
 def prime(fa, clock):

@@ -1143,19 +1143,24 @@ class Forearm:
         self._note_ok()
         if check and any(v == xl330.BUS_WATCHDOG_ERROR for v in st.bus_watchdog):
             ids = self.config.servo_ids
-            try:  # confirmed servo by servo before it is reported
-                fired = [
-                    sid
-                    for sid, v in zip(ids, st.bus_watchdog)
-                    if v == xl330.BUS_WATCHDOG_ERROR
-                    and xl330.to_signed(self._read(sid, xl330.ADDR_BUS_WATCHDOG, 1, check_alert=False), 1)
-                    == xl330.BUS_WATCHDOG_ERROR
-                ]
-            except ForearmLinkError as exc:
-                self._note_failure(exc)
-                return st
-            if fired:
-                self._recover_from_watchdog(st, fired)
+            # Confirmed servo by servo and recovered in one hold of the bus lock: a neutral on another thread
+            # may have cleared and re-armed it since this status was read (`_clear_fired_watchdogs`); acting on
+            # the stale status then disarmed it again and sent the servos back to the positions in `st`
+            # (test_neutral_after_a_fired_bus_watchdog... read the register as 0 under make test's load)
+            with self._lock:
+                try:
+                    fired = [
+                        sid
+                        for sid, v in zip(ids, st.bus_watchdog)
+                        if v == xl330.BUS_WATCHDOG_ERROR
+                        and xl330.to_signed(self._read(sid, xl330.ADDR_BUS_WATCHDOG, 1, check_alert=False), 1)
+                        == xl330.BUS_WATCHDOG_ERROR
+                    ]
+                except ForearmLinkError as exc:
+                    self._note_failure(exc)
+                    return st
+                if fired:
+                    self._recover_from_watchdog(st, fired)
         return st
 
     def _read_status_once(self, check: bool) -> ForearmStatus | None:
