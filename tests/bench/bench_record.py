@@ -62,6 +62,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_wrench import cpu_split, spawn_twin, stop_twin  # noqa: E402
 from targets import Report  # noqa: E402
 
+from glovity.priority import PRIORITIES  # noqa: E402
+
 TARGET_ADDED_P99_MS = 0.5
 H, W, FPS = 480, 640, 30.0
 
@@ -282,6 +284,16 @@ class Probe:
         return out
 
 
+def pair_p99_diffs(by_pair: dict, phases: int, scale: float = 1.0) -> list[float]:
+    """p99 with the recorder minus p99 without, per adjacent pair of phases (x scale): the machine's load drifts
+    less within a pair than over the run."""
+    return [
+        float(np.percentile(by_pair[(i, "on")], 99) - np.percentile(by_pair[(i, "off")], 99)) * scale
+        for i in range(phases)
+        if (i, "on") in by_pair and (i, "off") in by_pair
+    ]
+
+
 LOADS = {"ft", "fc", "glove", "camera"}  # what a "with" phase records; --without removes some (ablation)
 
 
@@ -480,11 +492,7 @@ def control_path(phase_s: float, phases: int, root: Path, camera: str = "process
     by_pair: dict[tuple[int, str], list[float]] = {}
     for (_, ms, ph), i in zip(samples, pair_of):
         by_pair.setdefault((i, ph), []).append(ms * 1000)
-    pair_diffs = [
-        float(np.percentile(by_pair[(i, "on")], 99) - np.percentile(by_pair[(i, "off")], 99))
-        for i in range(phases)
-        if (i, "on") in by_pair and (i, "off") in by_pair
-    ]
+    pair_diffs = pair_p99_diffs(by_pair, phases)
     for ph in ("off", "on"):
         wc = np.array([c for c, (_, _, p) in zip(window_cpu, samples) if p == ph]) * 1000
         if wc.size:
@@ -624,11 +632,7 @@ def inproc_loop(
         if ring_prod is not None:
             ring_prod.stop()
     a = {p: np.array(v) * 1000 for p, v in lat.items()}
-    diffs = [
-        np.percentile(pairs[(i, "on")], 99) * 1000 - np.percentile(pairs[(i, "off")], 99) * 1000
-        for i in range(phases)
-        if (i, "on") in pairs and (i, "off") in pairs
-    ]
+    diffs = pair_p99_diffs(pairs, phases, scale=1000.0)
     return {
         "pair_p99_diff_median_ms": float(np.median(diffs)) if diffs else float("nan"),
         "pair_p99_diffs_ms": [round(float(d), 3) for d in diffs],
@@ -813,7 +817,7 @@ def main(argv=None) -> int:
     ap.add_argument("--twin-fps", default="30,15", help="the world twin camera's configured rates, comma-separated")
     ap.add_argument(
         "--host-priority",
-        choices=("realtime", "high", "normal"),
+        choices=PRIORITIES,
         default="realtime",
         help="this process's CPU priority, asked before any thread starts, as the shipped rig configs' [rig] "
         "priority (default realtime); the recorder's writer, the image writer and the camera source run below it",

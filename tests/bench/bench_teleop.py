@@ -46,6 +46,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from targets import Report, machine_speed_ms  # noqa: E402
 
+from glovity.priority import PRIORITIES  # noqa: E402
+
 FT300_HZ = 100.0
 
 
@@ -94,12 +96,8 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--duration-s", type=float, default=60.0)
     ap.add_argument("--config", default=None, help="rig config (default: the packaged configs/sim.toml)")
-    ap.add_argument(
-        "--twin-priority", choices=("realtime", "high", "normal"), default=None, help="override [twin] priority"
-    )
-    ap.add_argument(
-        "--host-priority", choices=("realtime", "high", "normal"), default=None, help="override [rig] priority"
-    )
+    ap.add_argument("--twin-priority", choices=PRIORITIES, default=None, help="override [twin] priority")
+    ap.add_argument("--host-priority", choices=PRIORITIES, default=None, help="override [rig] priority")
     ap.add_argument("--view", choices=("none", "tui", "plain"), default="none", help="attach the dashboard / log")
     args = ap.parse_args()
     term = _Terminal() if args.view != "none" else None

@@ -15,6 +15,11 @@ RT_PRIORITY = 10  # SCHED_RR priority ("realtime"): low among real-time tasks, a
 HIGH_NICE = -10
 
 
+def _check(priority: str) -> None:
+    if priority not in PRIORITIES:
+        raise ValueError(f"priority: must be one of {', '.join(PRIORITIES)}, got {priority!r}")
+
+
 def set_priority(priority: str, who: str = "this process") -> dict:
     """ "realtime": SCHED_RR at RT_PRIORITY (above every ordinary process; the kernel's RT throttling keeps
     5 % for them), falling back to "high" when refused; "high": nice HIGH_NICE; "normal": unchanged.
@@ -22,8 +27,7 @@ def set_priority(priority: str, who: str = "this process") -> dict:
     Returns {"asked", "got", "nice", "note", "before"}: what was asked, what the calling thread now has,
     why not when the system refused (no CAP_SYS_NICE / RLIMIT_RTPRIO / RLIMIT_NICE: it then runs as it
     was), and what it had before (for `restore`)."""
-    if priority not in PRIORITIES:
-        raise ValueError(f"priority: must be one of {', '.join(PRIORITIES)}, got {priority!r}")
+    _check(priority)
     before = (os.sched_getscheduler(0), os.sched_getparam(0).sched_priority, os.getpriority(os.PRIO_PROCESS, 0))
     asked, notes = priority, []
     if priority == "realtime":
@@ -78,8 +82,7 @@ def probe(priority: str) -> tuple[bool, str]:
     are per thread on Linux, so nothing else changes). Returns (allowed, what was found)."""
     import resource
 
-    if priority not in PRIORITIES:
-        raise ValueError(f"priority: must be one of {', '.join(PRIORITIES)}, got {priority!r}")
+    _check(priority)
     if priority == "normal":
         return True, "normal (nothing to ask)"
     out: dict = {}

@@ -9,6 +9,7 @@ from glovity.cli.arm import JOINTS
 from glovity.cli.hand import OBJECTS, _virtual_object
 from glovity.cli.ft import WRENCH, add_payload_sim
 from glovity.cli.wrench import SERVO_IDS
+from glovity.priority import PRIORITIES
 
 
 MOTIONS = (
@@ -300,7 +301,7 @@ def register(cli) -> None:
     p.add_argument("--arm-start", choices=("ready", "home"), default="ready", help="the arm's pose at start")
     p.add_argument(
         "--priority",
-        choices=("realtime", "high", "normal"),
+        choices=PRIORITIES,
         default="normal",
         help="CPU priority of the twin process: realtime (SCHED_RR), high (nice -10), normal (default); "
         "the first two need CAP_SYS_NICE or the rlimits, else it runs as it can and says so",

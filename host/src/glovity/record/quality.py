@@ -130,11 +130,11 @@ def assess(
             )
         if r["late"] > cfg.late_tolerance * max(1, r["samples"] - 1):
             _flag(flags, "late", name, f"{r['late']} late intervals, about {r['missed']} missed samples")
-        if s.schema.event:
-            pass  # its silences are the operator's (the clutch), not a stream's fault
-        elif r["samples"] == 0:
+        # an event stream's silences are the operator's (the clutch), not a stream's fault: no stale or cadence gate
+        timed = not s.schema.event
+        if timed and r["samples"] == 0:
             _flag(flags, "stale", name, "no samples")
-        elif r["stale"]:
+        elif timed and r["stale"]:
             _flag(
                 flags,
                 "stale",
@@ -145,7 +145,7 @@ def assess(
         for fname, n in r["saturated"].items():
             if n:
                 _flag(flags, "saturated", name, f"{fname}: {n} of {r['samples']} samples at the limit")
-        if r["rate_hz"] is not None and not s.schema.event:
+        if timed and r["rate_hz"] is not None:
             if r["rate_hz"] < cfg.min_rate_fraction * r["nominal_hz"]:
                 _flag(flags, "cadence", name, f"{r['rate_hz']:.1f} Hz, nominal {r['nominal_hz']:.1f} Hz")
             elif s.schema.kind == "lowdim" and r["rate_hz"] < table_rate_hz * cfg.min_rate_fraction:

@@ -527,8 +527,7 @@ class Recorder:
                 self._write_frames(ep, s, items, lo, hi)
             else:
                 self._write_rows(ep, s, items, lo, hi)
-        if ep is not None:
-            ep.staging.flush()
+        # nothing to flush: the staging files are unbuffered, every append is in the OS (survives a SIGKILL)
 
     def _write_rows(self, ep: _Episode, s: Stream, items: list, lo: float, hi: float) -> None:
         # One batch, a fixed number of numpy calls whatever its length: this thread holds the GIL the

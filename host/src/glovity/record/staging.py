@@ -146,9 +146,6 @@ class StagingEpisode:
         self._note_time(name, t)
         self._write(name, t.tobytes())
 
-    def flush(self) -> None:
-        """Nothing to do: every append is already in the OS (unbuffered files)."""
-
     def close(self) -> None:
         for f in self._files.values():
             f.close()

@@ -74,41 +74,16 @@ def fk(q_rad, tcp_offset=None, dh: tuple[DH, ...] = UR5E_DH) -> np.ndarray:
 def rotvec_to_matrix(rv) -> np.ndarray:
     """Rotation vector (axis * angle) -> 3x3 rotation matrix (Rodrigues).
 
-    Scalar math on purpose: the arm path calls this and `matrix_to_rotvec` several times per tracker pose
-    (100 Hz), and numpy's per-call overhead on 3-vectors cost ~4x the arithmetic."""
+    Through the scalar `_rv_to_rows` (as `matrix_to_rotvec` through `_rows_to_rv`): the arm path calls
+    both several times per tracker pose (100 Hz), and numpy's per-call overhead on 3-vectors cost ~4x the
+    arithmetic."""
     x, y, z = (float(v) for v in np.asarray(rv, dtype=float).reshape(3))
-    theta = math.sqrt(x * x + y * y + z * z)
-    if theta < 1e-12:  # first order: exact enough below 1e-12 rad
-        return np.array([[1.0, -z, y], [z, 1.0, -x], [-y, x, 1.0]])
-    kx, ky, kz = x / theta, y / theta, z / theta
-    s, c = math.sin(theta), math.cos(theta)
-    v = 1.0 - c
-    return np.array(
-        [
-            [c + v * kx * kx, v * kx * ky - s * kz, v * kx * kz + s * ky],
-            [v * kx * ky + s * kz, c + v * ky * ky, v * ky * kz - s * kx],
-            [v * kx * kz - s * ky, v * ky * kz + s * kx, c + v * kz * kz],
-        ]
-    )
+    return np.array(_rv_to_rows(x, y, z)).reshape(3, 3)
 
 
 def matrix_to_rotvec(r) -> np.ndarray:
     """3x3 rotation matrix -> rotation vector with angle in [0, pi]; stable near 0 and near pi."""
-    r = np.asarray(r, dtype=float)
-    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = r.tolist()
-    cos_t = max(-1.0, min(1.0, (r00 + r11 + r22 - 1.0) / 2.0))
-    theta = math.acos(cos_t)
-    wx, wy, wz = r21 - r12, r02 - r20, r10 - r01
-    if theta < 1e-9:
-        return np.array([0.5 * wx, 0.5 * wy, 0.5 * wz])
-    if math.pi - theta < 1e-6:
-        # Near pi the antisymmetric part vanishes: take the axis from the symmetric part.
-        m = (r + np.eye(3)) / 2.0
-        i = int(np.argmax(np.diag(m)))
-        axis = m[:, i] / np.sqrt(max(m[i, i], 1e-300))
-        return axis / np.linalg.norm(axis) * theta
-    f = theta / (2.0 * math.sin(theta))
-    return np.array([wx * f, wy * f, wz * f])
+    return np.array(_rows_to_rv(*np.asarray(r, dtype=float).reshape(9).tolist()))
 
 
 def pose_to_matrix(pose) -> np.ndarray:
